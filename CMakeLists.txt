@@ -1,0 +1,63 @@
+cmake_minimum_required(VERSION 3.18)
+project(mode_kernels LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_POSITION_INDEPENDENT_CODE ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+
+if(DEFINED SKBUILD)
+  set(MODE_BUILD_PYTHON_DEFAULT ON)
+else()
+  set(MODE_BUILD_PYTHON_DEFAULT OFF)
+endif()
+option(MODE_BUILD_PYTHON "Build the mode._C pybind11 module" ${MODE_BUILD_PYTHON_DEFAULT})
+option(MODE_BUILD_TESTS "Build the C++ tests (ctest)" OFF)
+option(MODE_SANITIZE "Build with AddressSanitizer + UndefinedBehaviorSanitizer" OFF)
+
+find_package(Python 3.10 REQUIRED COMPONENTS Interpreter Development.Module)
+
+# Eigen comes from the PyPI package cmeel-eigen; it lives in <site-packages>/cmeel.prefix,
+# which we locate through the (possibly isolated) build interpreter.
+execute_process(
+  COMMAND "${Python_EXECUTABLE}" -c
+    "import os, sys; print(next((os.path.join(p, 'cmeel.prefix') for p in sys.path if os.path.isdir(os.path.join(p, 'cmeel.prefix'))), ''))"
+  OUTPUT_VARIABLE MODE_CMEEL_PREFIX OUTPUT_STRIP_TRAILING_WHITESPACE)
+if(MODE_CMEEL_PREFIX)
+  list(APPEND CMAKE_PREFIX_PATH "${MODE_CMEEL_PREFIX}")
+endif()
+find_package(Eigen3 3.4 REQUIRED NO_MODULE)
+# GCC's libgomp is the runtime torch already loads, so the two share one thread pool.
+find_package(OpenMP REQUIRED COMPONENTS CXX)
+
+if(MODE_SANITIZE)
+  add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=all)
+  add_link_options(-fsanitize=address,undefined)
+endif()
+
+add_library(mode_kernels STATIC
+  csrc/kernels/swiglu_ref.cpp
+  csrc/build_info.cpp)
+target_include_directories(mode_kernels PUBLIC csrc)
+target_link_libraries(mode_kernels PUBLIC Eigen3::Eigen OpenMP::OpenMP_CXX)
+target_compile_definitions(mode_kernels PUBLIC EIGEN_DONT_PARALLELIZE
+  MODE_COMPILER_ID="${CMAKE_CXX_COMPILER_ID} ${CMAKE_CXX_COMPILER_VERSION}")
+target_compile_options(mode_kernels PRIVATE -Wall -Wextra)
+
+if(MODE_BUILD_PYTHON)
+  execute_process(COMMAND "${Python_EXECUTABLE}" -c "import pybind11; print(pybind11.get_cmake_dir())"
+    OUTPUT_VARIABLE MODE_PYBIND11_DIR OUTPUT_STRIP_TRAILING_WHITESPACE)
+  find_package(pybind11 CONFIG REQUIRED HINTS "${MODE_PYBIND11_DIR}")
+  pybind11_add_module(_C MODULE csrc/bindings.cpp)
+  target_link_libraries(_C PRIVATE mode_kernels)
+  install(TARGETS _C LIBRARY DESTINATION mode)
+endif()
+
+if(MODE_BUILD_TESTS)
+  enable_testing()
+  add_executable(test_kernels cpp_tests/test_kernels.cpp)
+  target_link_libraries(test_kernels PRIVATE mode_kernels)
+  add_test(NAME kernels COMMAND test_kernels)
+endif()

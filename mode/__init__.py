@@ -1,0 +1,16 @@
+"""mode: Mixture-of-Denoising-Experts (MoDE) diffusion policies.
+
+Public API: MoDEConfig, MoDE, EDM, sample, count_parameters, build_info.
+"""
+
+import torch  # noqa: F401  (loads torch's libgomp first, so the extension shares it)
+
+from .config import MoDEConfig
+from .diffusion import EDM, get_sigmas, sample
+from .kernels import build_info
+from .nn import MoDE, count_parameters
+
+__version__ = "0.1.0"
+
+__all__ = ["EDM", "MoDE", "MoDEConfig", "__version__", "build_info", "count_parameters",
+           "get_sigmas", "sample"]

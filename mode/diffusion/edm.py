@@ -1,0 +1,111 @@
+"""EDM (Karras et al. 2022): preconditioning, the training sigma density and the denoising loss."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from torch import Tensor
+
+DENSITIES = ("loglogistic", "lognormal", "loguniform")
+
+
+class EDM:
+    """D(x; s) = c_skip x + c_out F(c_in x, c_noise, context), with sigma_data = 0.5 by default.
+
+    Training sigmas come from a truncated density over [sigma_min, sigma_max], drawn by inverse CDF
+    in float64: "loglogistic" (default: ln sigma ~ Logistic(loc, scale), loc = ln 0.5, scale 0.5;
+    median 0.5, P(sigma > 10) ~ 0.25%), "lognormal" (ln sigma ~ N(loc, scale); EDM used -1.2, 1.2)
+    or "loguniform".
+    """
+
+    def __init__(self, sigma_data: float = 0.5, sigma_min: float = 1e-3, sigma_max: float = 80.0,
+                 density: str = "loglogistic", loc: float | None = None,
+                 scale: float | None = None):
+        if density not in DENSITIES:
+            raise ValueError(f"EDM.density={density!r}: must be one of {DENSITIES}")
+        if not 0 < sigma_min < sigma_max or not math.isfinite(sigma_max):
+            raise ValueError(f"EDM: need 0 < sigma_min < sigma_max < inf, got sigma_min={sigma_min}"
+                             f", sigma_max={sigma_max}")
+        if not sigma_data > 0:
+            raise ValueError(f"EDM.sigma_data={sigma_data!r}: must be > 0")
+        defaults = {"loglogistic": (math.log(0.5), 0.5), "lognormal": (-1.2, 1.2),
+                    "loguniform": (0.0, 1.0)}[density]
+        self.sigma_data, self.sigma_min, self.sigma_max = sigma_data, sigma_min, sigma_max
+        self.density = density
+        self.loc = defaults[0] if loc is None else float(loc)
+        self.scale = defaults[1] if scale is None else float(scale)
+        if not self.scale > 0:
+            raise ValueError(f"EDM.scale={self.scale!r}: must be > 0")
+
+    @classmethod
+    def for_model(cls, model: Any, **kwargs: Any) -> "EDM":
+        """An EDM with the sigma_data the model was configured (and trained) with."""
+        return cls(sigma_data=model.cfg.sigma_data, **kwargs)
+
+    def scalings(self, sigma: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """sigma [...] -> (c_skip, c_out, c_in, c_noise), each shaped like sigma."""
+        sd2 = self.sigma_data ** 2
+        c_skip = sd2 / (sigma ** 2 + sd2)
+        c_out = sigma * self.sigma_data / (sigma ** 2 + sd2).sqrt()
+        c_in = 1 / (sigma ** 2 + sd2).sqrt()
+        c_noise = sigma.log() / 4
+        return c_skip, c_out, c_in, c_noise
+
+    def denoise(self, model: Any, x: Tensor, sigma: Tensor, cond: dict[str, Tensor],
+                generator: torch.Generator | None = None) -> tuple[Tensor, Any]:
+        """x [B, chunk, A] noisy actions, sigma [B] -> (D(x; sigma) [B, chunk, A], model output)."""
+        sigma = sigma.to(x.dtype).reshape(-1)
+        c_skip, c_out, c_in, c_noise = (c.view(-1, 1, 1) for c in self.scalings(sigma))
+        out = model(c_in * x, c_noise.view(-1), cond, generator=generator)
+        return c_skip * x + c_out * out.out.to(x.dtype), out
+
+    def sample_sigma(self, n: int, generator: torch.Generator | None = None,
+                     device: torch.device | str | None = None) -> Tensor:
+        """n training sigmas [n] (float32) from the truncated density."""
+        lo, hi = math.log(self.sigma_min), math.log(self.sigma_max)
+        u = torch.rand(n, generator=generator, dtype=torch.float64)
+        if self.density == "loguniform":
+            log_sigma = lo + (hi - lo) * u
+        else:
+            if self.density == "loglogistic":
+                cdf = lambda y: 1.0 / (1.0 + math.exp(-(y - self.loc) / self.scale))  # noqa: E731
+            else:
+                cdf = lambda y: 0.5 * math.erfc(-(y - self.loc) / (self.scale * math.sqrt(2)))  # noqa: E731
+            # Inverse CDF restricted to [cdf(lo), cdf(hi)]: exact truncation, no rejection loop.
+            u = cdf(lo) + (cdf(hi) - cdf(lo)) * u
+            if self.density == "loglogistic":
+                log_sigma = self.loc + self.scale * torch.logit(u)
+            else:
+                log_sigma = self.loc + self.scale * torch.special.ndtri(u)
+        sigma = log_sigma.clamp(lo, hi).exp().to(torch.float32)
+        return sigma if device is None else sigma.to(device)
+
+    def loss(self, model: Any, actions: Tensor, cond: dict[str, Tensor],
+             mask: Tensor | None = None, generator: torch.Generator | None = None
+             ) -> tuple[Tensor, dict[str, Tensor]]:
+        """Denoising loss on clean action chunks [B, chunk, A].
+
+        x = a + sigma n; the network regresses (a - c_skip x) / c_out with plain MSE (EDM's
+        weighting 1/c_out^2 on ||D - a||^2). `mask` [B, chunk] (1 = real action, 0 = padding)
+        excludes padded steps. Returns (mse + lb_weight * lb_loss, {"mse", "lb_loss", "sigma"}).
+        """
+        B = actions.shape[0]
+        sigma = self.sample_sigma(B, generator, actions.device).to(actions.dtype)
+        noise = torch.randn(actions.shape, generator=generator, dtype=actions.dtype).to(actions.device)
+        x = actions + sigma.view(-1, 1, 1) * noise
+        c_skip, c_out, c_in, c_noise = (c.view(-1, 1, 1) for c in self.scalings(sigma))
+        target = (actions - c_skip * x) / c_out
+        out = model(c_in * x, c_noise.view(-1), cond, generator=generator)
+        err = (out.out.float() - target.float()).pow(2).mean(dim=-1)   # [B, chunk]
+        if mask is None:
+            mse = err.mean()
+        else:
+            if mask.shape != err.shape:
+                raise ValueError(f"mask: expected shape {list(err.shape)}, got {list(mask.shape)}")
+            m = mask.to(err.dtype)
+            mse = (err * m).sum() / m.sum().clamp_min(1.0)
+        lb_weight = getattr(getattr(model, "cfg", None), "lb_weight", 0.0)
+        loss = mse + lb_weight * out.lb_loss
+        return loss, {"mse": mse.detach(), "lb_loss": out.lb_loss.detach(), "sigma": sigma}

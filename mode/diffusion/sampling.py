@@ -1,0 +1,81 @@
+"""Sampling schedules and the DDIM sampler (first-order probability-flow ODE step)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import torch
+from torch import Tensor
+
+from .edm import EDM
+
+SCHEDULES = ("exponential", "karras", "linear")
+
+
+def get_sigmas(schedule: str = "exponential", steps: int = 10, sigma_min: float = 1e-3,
+               sigma_max: float = 80.0, rho: float = 7.0) -> Tensor:
+    """Noise levels [steps + 1] (float64), decreasing from sigma_max to sigma_min, then a trailing 0.
+
+    exponential: exp(linspace(ln max, ln min)); karras: rho-spaced (rho = 7); linear: linspace.
+    """
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule={schedule!r}: must be one of {SCHEDULES}")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps={steps!r}: must be a positive integer")
+    if not 0 < sigma_min <= sigma_max or not math.isfinite(sigma_max):
+        raise ValueError(f"need 0 < sigma_min <= sigma_max < inf, got sigma_min={sigma_min}, "
+                         f"sigma_max={sigma_max}")
+    t = torch.linspace(0, 1, steps, dtype=torch.float64) if steps > 1 else \
+        torch.zeros(1, dtype=torch.float64)
+    if schedule == "exponential":
+        sigmas = (math.log(sigma_max) + t * (math.log(sigma_min) - math.log(sigma_max))).exp()
+    elif schedule == "karras":
+        a, b = sigma_max ** (1 / rho), sigma_min ** (1 / rho)
+        sigmas = (a + t * (b - a)) ** rho
+    else:
+        sigmas = sigma_max + t * (sigma_min - sigma_max)
+    return torch.cat([sigmas, sigmas.new_zeros(1)])
+
+
+def ddim(denoiser: Callable[[Tensor, Tensor], Tensor], x: Tensor, sigmas: Tensor) -> Tensor:
+    """Integrate from x at sigmas[0] down the schedule: x <- (s'/s) x + (1 - s'/s) D(x; s).
+
+    `denoiser(x, sigma [B])` returns D(x; sigma). The last step (s' = 0) returns D. Deterministic:
+    no noise is added, no clipping, no guidance.
+    """
+    B = x.shape[0]
+    for i in range(len(sigmas) - 1):
+        s, s_next = float(sigmas[i]), float(sigmas[i + 1])
+        d = denoiser(x, torch.full((B,), s, dtype=x.dtype, device=x.device))
+        if s_next == 0.0:
+            x = d
+        else:
+            r = s_next / s
+            x = r * x + (1 - r) * d
+    return x
+
+
+def sample(model: Any, cond: dict[str, Tensor], noise: Tensor, steps: int = 10,
+           schedule: str = "exponential", sigma_min: float = 1e-3, sigma_max: float = 80.0,
+           edm: EDM | None = None) -> Tensor:
+    """Reference DDIM sampling of action chunks with a MoDE model in eval mode.
+
+    noise: standard normal [B, chunk, action_dim]; it is scaled by sigma_max here. Returns actions
+    [B, chunk, action_dim]. The same noise always gives the same actions.
+    """
+    if getattr(model, "training", False):
+        raise ValueError("sample: the model is in training mode (dropout, sampled routing); "
+                         "call model.eval() first")
+    cfg = model.cfg
+    expected = (cfg.action_horizon, cfg.action_dim)
+    if not isinstance(noise, Tensor) or noise.dim() != 3 or tuple(noise.shape[1:]) != expected:
+        raise ValueError(f"noise: expected [B, {expected[0]}, {expected[1]}], got "
+                         f"{tuple(noise.shape) if isinstance(noise, Tensor) else type(noise).__name__}")
+    if not noise.is_floating_point() or not torch.isfinite(noise).all():
+        raise ValueError("noise: must be a finite floating-point tensor")
+    edm = edm or EDM.for_model(model)
+    sigmas = get_sigmas(schedule, steps, sigma_min, sigma_max)
+    with torch.inference_mode():
+        return ddim(lambda x, s: edm.denoise(model, x, s, cond)[0], noise * sigmas[0].item(),
+                    sigmas)

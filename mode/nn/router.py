@@ -1,0 +1,79 @@
+"""Router: which experts each token uses, and the load-balancing loss.
+
+Under noise routing (MoDE) the router's input is the noise embedding alone, so the decision is a
+function of sigma and can be precomputed for a sampling schedule (expert caching).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+class Routing(NamedTuple):
+    """One MoE layer's routing decision for a batch."""
+
+    ids: Tensor      # [B, T, k] int64 expert ids, no repeats within a token
+    weights: Tensor  # [B, T, k] selected probabilities renormalised to sum to 1
+    probs: Tensor    # [B, T, E] full router softmax
+
+
+class Router(nn.Module):
+    """Linear(D, 2D) -> GELU -> Linear(2D, E), weights truncated-normal(0.02), zero biases."""
+
+    def __init__(self, dim: int, n_experts: int, init_std: float):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, n_experts))
+        for layer in (self.net[0], self.net[2]):
+            nn.init.trunc_normal_(layer.weight, std=init_std, a=-2 * init_std, b=2 * init_std)
+            nn.init.zeros_(layer.bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """x [..., D] -> probabilities [..., E]."""
+        logits = self.net(x).float()
+        # softmax subtracts the max internally, so large logits cannot overflow.
+        return F.softmax(logits, dim=-1)
+
+
+def select_experts(probs: Tensor, k: int, sample: bool,
+                   generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+    """probs [..., E] -> (ids [..., k], renormalised weights [..., k]).
+
+    sample=True: k draws without replacement from probs (training); False: deterministic top-k.
+    The weights are gathered from probs, so gradients reach the router through them.
+    """
+    flat = probs.reshape(-1, probs.shape[-1])
+    if sample:
+        ids = torch.multinomial(flat.detach(), k, replacement=False, generator=generator)
+    else:
+        ids = flat.topk(k, dim=-1).indices
+    weights = flat.gather(-1, ids)
+    weights = weights / weights.sum(dim=-1, keepdim=True)
+    shape = (*probs.shape[:-1], k)
+    return ids.reshape(shape), weights.reshape(shape)
+
+
+def load_balancing_loss(routing: Routing, mode: str = "softmax") -> Tensor:
+    """Switch-Transformer balance loss LB = E * sum_i f_i P_i over all tokens of the batch.
+
+    f_i: fraction of tokens whose selected experts include i (as in the paper's formula, so it sums
+    to k and LB = k at perfectly uniform routing); P_i: the mean full-softmax probability of
+    expert i (mode="softmax", the paper and the literature) or the mean renormalised selected weight
+    (mode="topk", the authors' code). Only P_i carries gradient.
+    """
+    E = routing.probs.shape[-1]
+    ids = routing.ids.reshape(-1, routing.ids.shape[-1])
+    hits = torch.zeros(ids.shape[0], E, device=ids.device).scatter_(1, ids, 1.0)
+    f = hits.mean(dim=0)
+    if mode == "softmax":
+        p = routing.probs.reshape(-1, E).mean(dim=0)
+    elif mode == "topk":
+        w = routing.weights.reshape(-1, routing.weights.shape[-1])
+        p = torch.zeros(ids.shape[0], E, device=w.device, dtype=w.dtype).scatter(1, ids, w)
+        p = p.mean(dim=0)
+    else:
+        raise ValueError(f"load_balancing_loss: unknown mode {mode!r}")
+    return E * (f * p).sum()
