@@ -10,7 +10,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import _C
+try:
+    from . import _C
+except ImportError as err:  # a source checkout on sys.path shadows the installed package
+    raise ImportError(
+        f"mode._C is not built next to {__file__}: install the package with `pip install .` and "
+        "run from outside the source folder (a source checkout does not contain the extension)"
+    ) from err
 
 
 def build_info() -> dict[str, str]:

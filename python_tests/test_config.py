@@ -1,0 +1,65 @@
+import json
+
+import pytest
+
+import mode
+from conftest import tiny_config
+
+
+@pytest.mark.parametrize("overrides, field", [
+    (dict(top_k=5, n_experts=4), "top_k"),
+    (dict(embed_dim=30, n_heads=4), "embed_dim"),
+    (dict(routing="content"), "routing"),
+    (dict(noise_conditioning="adaln"), "noise_conditioning"),
+    (dict(n_layers=0), "n_layers"),
+    (dict(attn_dropout=1.5), "attn_dropout"),
+    (dict(lb_weight=float("nan")), "lb_weight"),
+    (dict(shared_expert=True, top_k=1), "top_k"),
+    (dict(shared_expert=True, n_experts=1, top_k=1), "n_experts"),
+    (dict(embed_dim=2.5), "embed_dim"),
+    (dict(n_heads=True), "n_heads"),
+])
+def test_bad_values_name_the_field(overrides, field):
+    with pytest.raises(ValueError, match=rf"MoDEConfig\.{field}="):
+        tiny_config(**overrides)
+
+
+def test_unknown_field_is_rejected():
+    with pytest.raises(ValueError, match="unknown field.*n_expert"):
+        mode.MoDEConfig.from_dict({"n_expert": 4})
+    with pytest.raises(ValueError, match="unknown preset"):
+        mode.MoDEConfig.preset("huge")
+
+
+def test_presets_and_overrides():
+    paper = mode.MoDEConfig.preset("paper")
+    assert (paper.embed_dim, paper.n_layers, paper.n_heads, paper.n_experts, paper.top_k) == \
+        (1024, 8, 8, 4, 2)
+    assert (paper.action_horizon, paper.action_dim, paper.goal_dim, paper.obs_dim,
+            paper.n_obs_tokens) == (10, 7, 512, 512, 2)
+    assert paper.n_tokens == 14
+    small = mode.MoDEConfig.preset("small", action_dim=4)
+    assert (small.embed_dim, small.n_layers, small.n_heads, small.action_dim) == (256, 4, 4, 4)
+    with pytest.raises(ValueError, match="MoDEConfig.top_k="):
+        mode.MoDEConfig.preset("small", top_k=9)
+
+
+def test_json_round_trip(tmp_path):
+    cfg = tiny_config(routing="token", shared_expert=True, noise_conditioning="film",
+                      lb_weight=0.1, block_style="authors")
+    assert mode.MoDEConfig.from_json(cfg.to_json()) == cfg
+    path = tmp_path / "config.json"
+    cfg.to_json(path)
+    assert mode.MoDEConfig.from_json(path) == cfg
+    assert json.loads(path.read_text())["routing"] == "token"
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match="invalid JSON"):
+        mode.MoDEConfig.from_json(path)
+
+
+def test_derived_token_layout():
+    assert tiny_config().n_tokens == 1 + 1 + 2 + 5
+    assert tiny_config(noise_conditioning="film").n_tokens == 1 + 2 + 5
+    assert tiny_config(noise_conditioning="attention").has_noise_token is False
+    shared = tiny_config(shared_expert=True, n_experts=4, top_k=2)
+    assert (shared.n_routed_experts, shared.routed_top_k) == (3, 1)

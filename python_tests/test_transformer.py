@@ -1,0 +1,211 @@
+import pytest
+import torch
+
+import mode
+from conftest import random_cond, tiny_config
+
+VARIANTS = [
+    dict(),
+    dict(routing="token"),
+    dict(top_k=1),
+    dict(shared_expert=True),
+    dict(n_experts=1, top_k=1),                       # Dense-small
+    dict(n_experts=1, top_k=1, mlp_ratio=16),         # Dense-large
+    dict(noise_conditioning="film"),
+    dict(noise_conditioning="token"),                 # no noise-conditioned attention
+    dict(noise_conditioning="attention"),             # no input noise token
+    dict(noise_embedding="fourier"),
+    dict(block_style="authors"),
+    dict(router_sampling="token"),
+    dict(lb_probs="topk"),
+    dict(n_obs_tokens=0),
+]
+
+
+def call(model, x, sigma, cond):
+    return model(x, torch.as_tensor(sigma).expand(x.shape[0]).log() / 4, cond)
+
+
+@pytest.mark.parametrize("overrides", VARIANTS, ids=lambda d: ",".join(f"{k}={v}" for k, v in d.items()) or "mode")
+def test_every_variant_trains_and_samples(overrides):
+    cfg = tiny_config(**overrides)
+    model = mode.MoDE(cfg)
+    cond = random_cond(cfg, 3)
+    actions = torch.randn(3, cfg.action_horizon, cfg.action_dim)
+    loss, info = mode.EDM.for_model(model).loss(model.train(), actions, cond)
+    loss.backward()
+    assert torch.isfinite(loss)
+    grads = [p.grad for p in model.parameters() if p.requires_grad]
+    assert all(g is not None for g in grads) or cfg.top_k < cfg.n_experts
+    out = mode.sample(model.eval(), cond, torch.randn(3, cfg.action_horizon, cfg.action_dim), steps=3)
+    assert out.shape == (3, cfg.action_horizon, cfg.action_dim) and torch.isfinite(out).all()
+    if cfg.has_router:
+        assert info["lb_loss"] > 0
+    else:
+        assert info["lb_loss"] == 0
+
+
+@pytest.mark.parametrize("overrides", [dict(), dict(routing="token"), dict(noise_conditioning="film")])
+def test_causality(overrides):
+    cfg = tiny_config(**overrides)
+    model = mode.MoDE(cfg).eval()
+    cond = random_cond(cfg, 2)
+    x = torch.randn(2, cfg.action_horizon, cfg.action_dim)
+    base = call(model, x, 0.7, cond).out
+    for j in range(cfg.action_horizon):
+        x2 = x.clone()
+        x2[:, j] += 3.0 * torch.randn(2, cfg.action_dim)
+        out = call(model, x2, 0.7, cond).out
+        torch.testing.assert_close(out[:, :j], base[:, :j], rtol=0, atol=1e-6)
+        assert (out[:, j:] - base[:, j:]).abs().amax() > 1e-4
+
+
+def sharpen_routers(model, factor=200.0):
+    """Random routers are almost uniform; scale their last layer so content changes would show."""
+    with torch.no_grad():
+        for block in model.blocks:
+            block.moe.router.net[2].weight.mul_(factor)
+
+
+def test_noise_routing_depends_on_sigma_only():
+    cfg = tiny_config(n_layers=3)
+    model = mode.MoDE(cfg).eval()
+    sharpen_routers(model)
+    sigma = torch.tensor([0.05, 0.05, 3.0, 3.0])
+    ref = model(torch.randn(4, cfg.action_horizon, cfg.action_dim), sigma.log() / 4,
+                random_cond(cfg, 4)).routing
+    for _ in range(5):
+        r = model(torch.randn(4, cfg.action_horizon, cfg.action_dim) * 10, sigma.log() / 4,
+                  random_cond(cfg, 4)).routing
+        for a, b in zip(ref, r):
+            assert torch.equal(a.ids, b.ids)
+            torch.testing.assert_close(a.weights, b.weights, rtol=0, atol=0)
+    # Every token of a sample shares the decision, and the decision can change with sigma.
+    for layer in ref:
+        assert (layer.ids == layer.ids[:, :1]).all()
+    sigmas = torch.exp(torch.linspace(-7, 4.4, 64))
+    r = model(torch.zeros(64, cfg.action_horizon, cfg.action_dim), sigmas.log() / 4,
+              random_cond(cfg, 64)).routing
+    assert any(len({tuple(row) for row in layer.ids[:, 0].sort(-1).values.tolist()}) > 1
+               for layer in r)
+
+
+def test_token_routing_depends_on_content():
+    cfg = tiny_config(routing="token")
+    model = mode.MoDE(cfg).eval()
+    sharpen_routers(model)
+    sigma = torch.full((4,), 0.5)
+    a = model(torch.randn(4, cfg.action_horizon, cfg.action_dim), sigma.log() / 4, random_cond(cfg, 4))
+    b = model(torch.randn(4, cfg.action_horizon, cfg.action_dim), sigma.log() / 4, random_cond(cfg, 4))
+    assert any(not torch.equal(ra.ids, rb.ids) for ra, rb in zip(a.routing, b.routing))
+
+
+def test_eval_routing_is_deterministic_and_training_routing_samples():
+    cfg = tiny_config()
+    model = mode.MoDE(cfg)
+    x = torch.randn(256, cfg.action_horizon, cfg.action_dim)
+    c = torch.full((256,), -0.2)
+    cond = random_cond(cfg, 256)
+    model.eval()
+    r1, r2 = model(x, c, cond).routing, model(x, c, cond).routing
+    assert all(torch.equal(a.ids, b.ids) for a, b in zip(r1, r2))
+    assert all((a.ids[:, 0] == a.ids[0, 0]).all() for a in r1)
+    model.train()
+    g = torch.Generator().manual_seed(3)
+    r = model(x, c, cond, generator=g).routing
+    # Near-uniform router at init: 256 per-sample draws at one sigma must use several pairs.
+    pairs = {tuple(sorted(row)) for row in r[0].ids[:, 0].tolist()}
+    assert len(pairs) >= 4
+    assert all((layer.ids[..., 0] != layer.ids[..., 1]).all() for layer in r)
+
+
+def test_gradients_reach_the_router_without_the_balance_loss():
+    cfg = tiny_config(lb_weight=0.0, attn_dropout=0.0, resid_dropout=0.0, mlp_dropout=0.0)
+    model = mode.MoDE(cfg).train()
+    loss, _ = mode.EDM.for_model(model).loss(model, torch.randn(8, cfg.action_horizon, cfg.action_dim),
+                                             random_cond(cfg, 8))
+    loss.backward()
+    for block in model.blocks:
+        assert block.moe.router.net[0].weight.grad.abs().sum() > 0
+
+
+def test_noise_token_and_noise_conditioned_attention():
+    cfg = tiny_config()
+    model = mode.MoDE(cfg).eval()
+    x = torch.randn(1, cfg.action_horizon, cfg.action_dim)
+    c = torch.tensor([0.3])
+    cond = random_cond(cfg, 1)
+    e = model.noise_emb(c)
+    # The affine noise embedding: e(c) = W2 (w1 c + b1), affine in c = ln(sigma) / 4.
+    e0, e1, e2 = (model.noise_emb(torch.tensor([v])) for v in (0.0, 1.0, 2.0))
+    torch.testing.assert_close(e2 - e1, e1 - e0, atol=1e-6, rtol=0)
+    # The first token entering block 0 is the noise embedding itself.
+    seen = {}
+
+    def hook(module, args, out):
+        seen["x"] = args[0]
+
+    model.blocks[0].register_forward_hook(hook)
+    model(x, c, cond)
+    torch.testing.assert_close(seen["x"][:, 0], e)
+
+
+def test_input_validation_names_the_problem():
+    cfg = tiny_config()
+    model = mode.MoDE(cfg).eval()
+    x = torch.randn(2, cfg.action_horizon, cfg.action_dim)
+    c = torch.zeros(2)
+    cond = random_cond(cfg, 2)
+    with pytest.raises(ValueError, match=r"x: expected \[B, 5, 3\]"):
+        model(torch.randn(2, 4, 3), c, cond)
+    with pytest.raises(ValueError, match="missing keys \\['obs'\\]"):
+        model(x, c, {"goal": cond["goal"]})
+    with pytest.raises(ValueError, match="unknown keys \\['image'\\]"):
+        model(x, c, {**cond, "image": cond["goal"]})
+    with pytest.raises(ValueError, match=r"cond\['goal'\]: expected shape \[2, 6\]"):
+        model(x, c, {**cond, "goal": torch.randn(2, 5)})
+    with pytest.raises(ValueError, match="c_noise"):
+        model(x, torch.zeros(3), cond)
+    with pytest.raises(ValueError, match="training mode"):
+        mode.sample(model.train(), cond, x)
+    with pytest.raises(ValueError, match="noise: must be a finite"):
+        mode.sample(model.eval(), cond, torch.full_like(x, float("nan")))
+
+
+def analytic_counts(cfg):
+    D, L, H, hd = cfg.embed_dim, cfg.n_layers, cfg.expert_hidden, cfg.head_dim
+    E, k, A = cfg.n_experts, cfg.top_k, cfg.action_dim
+    expert = 2 * H * D + 2 * H + D * H
+    router = D * 2 * D + 2 * D + 2 * D * E + E
+    block = (D + 3 * D * D + 3 * D + D * D + 2 * hd + D) + E * expert + router
+    embed = (D + D) + D * D + cfg.goal_dim * D + cfg.obs_dim * D + A * D + (cfg.n_tokens - 1) * D
+    total = L * block + embed + D + D * A + A
+    active = total - L * ((E - k) * expert + router)
+    return total, active, L * block, L * (block - (E - k) * expert - router)
+
+
+def test_count_parameters_paper_preset_matches_the_formula():
+    cfg = mode.MoDEConfig.preset("paper")
+    with torch.device("meta"):
+        model = mode.MoDE(cfg)
+    counts = mode.count_parameters(model)
+    total, active, blocks_total, blocks_active = analytic_counts(cfg)
+    assert counts == {"total": total, "active": active}
+    # MODE_FACTS section 7: the transformer (blocks) has ~453M total, ~235M active parameters.
+    assert blocks_total == pytest.approx(453e6, rel=0.005)
+    assert blocks_active == pytest.approx(235e6, rel=0.005)
+
+
+def test_count_parameters_variants():
+    D, L = 32, 2
+    expert = 12 * D * D + 8 * D
+    base = mode.count_parameters(mode.MoDE(tiny_config()))
+    top1 = mode.count_parameters(mode.MoDE(tiny_config(top_k=1)))
+    assert base["total"] == top1["total"]
+    assert base["active"] - top1["active"] == L * expert
+    token = mode.count_parameters(mode.MoDE(tiny_config(routing="token")))
+    router = D * 2 * D + 2 * D + 2 * D * 4 + 4
+    assert token["active"] - base["active"] == L * router
+    dense = mode.count_parameters(mode.MoDE(tiny_config(n_experts=1, top_k=1)))
+    assert dense["total"] == dense["active"]
+    assert base["total"] - dense["total"] == L * (3 * expert + router)
