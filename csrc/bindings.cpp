@@ -17,6 +17,8 @@ namespace py = pybind11;
 
 namespace {
 
+constexpr int kMaxThreads = 1024;
+
 std::string shape_str(const py::array& a) {
   std::ostringstream s;
   s << "(";
@@ -69,6 +71,10 @@ py::array_t<float> swiglu_experts_ref(const py::array& x, const py::array& w_in,
   if (k == 0 || k > E)
     throw py::value_error("ids: need between 1 and n_experts=" + std::to_string(E) +
                           " experts, got " + std::to_string(k));
+
+  if (num_threads < 0 || num_threads > kMaxThreads)
+    throw py::value_error("num_threads must be in [0, " + std::to_string(kMaxThreads) +
+                          "] (0 = OpenMP default), got " + std::to_string(num_threads));
 
   const py::ssize_t T = x.shape(0);
   py::array_t<float> out({T, D});

@@ -209,3 +209,14 @@ def test_count_parameters_variants():
     dense = mode.count_parameters(mode.MoDE(tiny_config(n_experts=1, top_k=1)))
     assert dense["total"] == dense["active"]
     assert base["total"] - dense["total"] == L * (3 * expert + router)
+
+
+def test_rmsnorm_values_and_zero_input_gradient():
+    norm = mode.nn.RMSNorm(4, eps=1e-6)
+    x = torch.tensor([[1.0, -2.0, 3.0, -4.0], [0.0, 0.0, 0.0, 0.0]], requires_grad=True)
+    y = norm(x)
+    rms = (30.0 / 4) ** 0.5
+    torch.testing.assert_close(y[0], x[0].detach() / rms)
+    assert (y[1] == 0).all()
+    y.sum().backward()
+    assert torch.isfinite(x.grad).all()

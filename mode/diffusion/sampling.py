@@ -35,6 +35,7 @@ def get_sigmas(schedule: str = "exponential", steps: int = 10, sigma_min: float 
         sigmas = (a + t * (b - a)) ** rho
     else:
         sigmas = sigma_max + t * (sigma_min - sigma_max)
+    sigmas[-1], sigmas[0] = sigma_min, sigma_max      # exact endpoints despite exp(log(.))
     return torch.cat([sigmas, sigmas.new_zeros(1)])
 
 

@@ -13,6 +13,7 @@ class RMSNorm(nn.Module):
         self.weight = nn.Parameter(torch.ones(dim))
 
     def forward(self, x: Tensor) -> Tensor:
-        # max(rms, eps) rather than sqrt(ms + eps): exact scale invariance for non-tiny inputs.
-        rms = x.pow(2).mean(dim=-1, keepdim=True).sqrt().clamp_min(self.eps)
-        return self.weight * (x / rms)
+        # max(rms, eps) = sqrt(max(ms, eps^2)): exact scale invariance for non-tiny inputs, and the
+        # clamp sits before the sqrt so an all-zero token (e.g. a zero goal) has finite gradients.
+        ms = x.pow(2).mean(dim=-1, keepdim=True)
+        return self.weight * (x * ms.clamp_min(self.eps * self.eps).rsqrt())

@@ -1,0 +1,134 @@
+"""The native fp32 kernel against plain PyTorch references, and its argument checks."""
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import mode
+from mode import _C, kernels
+from mode.nn import SwiGLUExperts, swiglu_reference
+
+
+def bank(E, D, H, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(E, 2 * H, D, generator=g) / D ** 0.5, 0.1 * torch.randn(E, 2 * H, generator=g),
+            torch.randn(E, D, H, generator=g) / H ** 0.5)
+
+
+def loop_reference(x, w_in, b_in, w_out, ids, weights):
+    """Sum over experts, one at a time, in float64."""
+    x64 = x.double()
+    out = torch.zeros_like(x64)
+    H = w_out.shape[-1]
+    for e, w in zip(ids.tolist(), weights.double()):
+        h = x64 @ w_in[e].double().T + b_in[e].double()
+        out += w * (h[:, :H] * torch.nn.functional.silu(h[:, H:])) @ w_out[e].double().T
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(T=st.integers(0, 40), D=st.integers(1, 70), H=st.integers(1, 90), E=st.integers(1, 5),
+       data=st.data())
+def test_kernel_equals_references_on_random_shapes(T, D, H, E, data):
+    k = data.draw(st.integers(1, E))
+    ids = torch.tensor(data.draw(st.permutations(range(E)))[:k], dtype=torch.int64)
+    weights = torch.tensor(data.draw(st.lists(st.floats(-2, 2, width=32), min_size=k, max_size=k)),
+                           dtype=torch.float32)
+    threads = data.draw(st.integers(1, 3))
+    w_in, b_in, w_out = bank(E, D, H, seed=T + D)
+    x = torch.randn(T, D)
+    ref = loop_reference(x, w_in, b_in, w_out, ids, weights)
+    got = kernels.swiglu_experts_ref(x, w_in, b_in, w_out, ids, weights, num_threads=threads)
+    fused = swiglu_reference(x, w_in, b_in, w_out, ids, weights)
+    assert got.shape == (T, D) and got.dtype == torch.float32
+    tol = 1e-5 * (1 + ref.abs().max().item() if T else 1)
+    torch.testing.assert_close(got.double(), ref, atol=tol, rtol=1e-4)
+    torch.testing.assert_close(fused.double(), ref, atol=tol, rtol=1e-4)
+
+
+def test_kernel_matches_the_moe_dispatch_at_paper_width_slice():
+    experts = SwiGLUExperts(4, 256, 1024, dropout=0.0).eval()
+    x = torch.randn(14, 256)
+    ids, w = torch.tensor([3, 1]), torch.tensor([0.6, 0.4])
+    loop = experts(x, ids.expand(14, 2), w.expand(14, 2))
+    native = kernels.swiglu_experts_ref(x, experts.w_in, experts.b_in, experts.w_out, ids, w)
+    torch.testing.assert_close(native, loop.detach(), atol=1e-5, rtol=1e-4)
+
+
+def test_non_contiguous_activations_are_accepted():
+    w_in, b_in, w_out = bank(3, 16, 8)
+    x = torch.randn(16, 10).T                                     # [10, 16], transposed strides
+    ids, w = torch.tensor([0, 2]), torch.tensor([0.5, 0.5])
+    torch.testing.assert_close(kernels.swiglu_experts_ref(x, w_in, b_in, w_out, ids, w),
+                               loop_reference(x, w_in, b_in, w_out, ids, w).float(),
+                               atol=1e-5, rtol=1e-4)
+
+
+def np_args(E=3, D=8, H=4, T=2, k=2):
+    w_in, b_in, w_out = (t.numpy() for t in bank(E, D, H))
+    return dict(x=np.ones((T, D), np.float32), w_in=w_in, b_in=b_in, w_out=w_out,
+                ids=np.arange(k, dtype=np.int64), weights=np.full(k, 0.5, np.float32))
+
+
+@pytest.mark.parametrize("change, error, match", [
+    (dict(x=np.ones((2, 8), np.float64)), TypeError, "x: expected dtype float32"),
+    (dict(ids=np.arange(2, dtype=np.int32)), TypeError, "ids: expected dtype int64"),
+    (dict(x=np.ones((2, 7), np.float32)), ValueError, "x: dimension 1 must be 8"),
+    (dict(x=np.ones((2, 8, 1), np.float32)), ValueError, "x: expected 2 dimensions"),
+    (dict(b_in=np.ones((3, 7), np.float32)), ValueError, "b_in: dimension 1 must be 8"),
+    (dict(w_out=np.ones((3, 8, 5), np.float32)), ValueError, "w_out: dimension 2 must be 4"),
+    (dict(w_in=np.ones((3, 7, 8), np.float32)), ValueError, "must be even"),
+    (dict(w_in=np.ones((0, 8, 8), np.float32)), ValueError, "must be positive"),
+    (dict(ids=np.array([0, 3], np.int64)), ValueError, "expert id 3 out of range"),
+    (dict(ids=np.array([-1, 0], np.int64)), ValueError, "out of range"),
+    (dict(ids=np.zeros(0, np.int64), weights=np.zeros(0, np.float32)), ValueError, "between 1"),
+    (dict(ids=np.arange(4, dtype=np.int64) % 3, weights=np.ones(4, np.float32)), ValueError, "between 1"),
+    (dict(weights=np.array([np.nan, 1], np.float32)), ValueError, "not finite"),
+    (dict(weights=np.ones(3, np.float32)), ValueError, "weights: dimension 0 must be 2"),
+    (dict(x=np.ones((8, 2), np.float32).T), ValueError, "C-contiguous"),
+    (dict(x=[[1.0] * 8]), TypeError, "incompatible function arguments"),
+    (dict(x=None), TypeError, "incompatible function arguments"),
+])
+def test_binding_rejects_bad_arguments(change, error, match):
+    args = np_args()
+    args.update(change)
+    with pytest.raises(error, match=match):
+        _C.swiglu_experts_ref(**args, num_threads=1)
+
+
+def test_binding_rejects_absurd_thread_counts():
+    for threads in (-1, 100_000):
+        with pytest.raises(ValueError, match="num_threads"):
+            _C.swiglu_experts_ref(**np_args(), num_threads=threads)
+
+
+def test_binding_rejects_misaligned_buffers():
+    args = np_args()
+    raw = np.zeros(2 * 8 * 4 + 1, np.uint8)[1:].view(np.float32).reshape(2, 8)
+    assert not raw.flags.aligned
+    args["x"] = raw
+    with pytest.raises(ValueError, match="aligned"):
+        _C.swiglu_experts_ref(**args)
+
+
+def test_wrapper_checks_device_and_dtype():
+    w_in, b_in, w_out = bank(2, 4, 4)
+    ids, w = torch.tensor([0]), torch.tensor([1.0])
+    with pytest.raises(TypeError, match="x: expected dtype torch.float32"):
+        kernels.swiglu_experts_ref(torch.ones(1, 4, dtype=torch.bfloat16), w_in, b_in, w_out, ids, w)
+    with pytest.raises(TypeError, match="expected a torch.Tensor"):
+        kernels.swiglu_experts_ref(np.ones((1, 4), np.float32), w_in, b_in, w_out, ids, w)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        kernels.swiglu_experts_ref(torch.ones(1, 4), w_in.transpose(1, 2), b_in, w_out, ids, w)
+
+
+def test_build_info_and_a_single_openmp_runtime():
+    info = mode.build_info()
+    assert {"compiler", "compiled_isa", "cpu_features", "openmp", "omp_max_threads", "eigen"} <= set(info)
+    assert int(info["omp_max_threads"]) >= 1 and info["eigen"].startswith("3.4")
+    kernels.swiglu_experts_ref(torch.ones(2, 4), *bank(2, 4, 4), torch.tensor([0]), torch.tensor([1.0]))
+    with open("/proc/self/maps") as maps:
+        gomp = {line.split()[-1] for line in maps if "libgomp" in line}
+    assert len(gomp) <= 1, f"two OpenMP runtimes loaded: {gomp}"
