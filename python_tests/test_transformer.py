@@ -220,3 +220,22 @@ def test_rmsnorm_values_and_zero_input_gradient():
     assert (y[1] == 0).all()
     y.sum().backward()
     assert torch.isfinite(x.grad).all()
+
+
+@pytest.mark.parametrize("conditioning, adds_e", [("token+attention", True), ("attention", True),
+                                                   ("token", False)])
+def test_noise_embedding_enters_every_attention(conditioning, adds_e):
+    cfg = tiny_config(n_layers=3, noise_conditioning=conditioning)
+    model = mode.MoDE(cfg).eval()
+    c = torch.tensor([0.4, -1.0])
+    e = model.noise_emb(c).unsqueeze(1)
+    seen = []
+    for block in model.blocks:  # record each block's input, then its attention's input
+        block.register_forward_pre_hook(lambda m, args: seen.append(args[0]))
+        block.attn.register_forward_pre_hook(lambda m, args: seen.append(args[0]))
+    model(torch.randn(2, cfg.action_horizon, cfg.action_dim), c, random_cond(cfg, 2))
+    assert len(seen) == 2 * cfg.n_layers
+    for i, block in enumerate(model.blocks):
+        block_in, attn_in = seen[2 * i], seen[2 * i + 1]
+        expected = block.attn_norm(block_in) + (e if adds_e else 0)
+        torch.testing.assert_close(attn_in, expected)
