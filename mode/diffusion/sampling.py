@@ -57,6 +57,16 @@ def ddim(denoiser: Callable[[Tensor, Tensor], Tensor], x: Tensor, sigmas: Tensor
     return x
 
 
+def check_noise(cfg: Any, noise: Tensor) -> None:
+    """Raise ValueError unless noise is a finite float tensor [B, chunk, action_dim]."""
+    expected = (cfg.action_horizon, cfg.action_dim)
+    if not isinstance(noise, Tensor) or noise.dim() != 3 or tuple(noise.shape[1:]) != expected:
+        raise ValueError(f"noise: expected [B, {expected[0]}, {expected[1]}], got "
+                         f"{tuple(noise.shape) if isinstance(noise, Tensor) else type(noise).__name__}")
+    if not noise.is_floating_point() or not torch.isfinite(noise).all():
+        raise ValueError("noise: must be a finite floating-point tensor")
+
+
 def sample(model: Any, cond: dict[str, Tensor], noise: Tensor, steps: int = 10,
            schedule: str = "exponential", sigma_min: float = 1e-3, sigma_max: float = 80.0,
            edm: EDM | None = None) -> Tensor:
@@ -68,13 +78,7 @@ def sample(model: Any, cond: dict[str, Tensor], noise: Tensor, steps: int = 10,
     if getattr(model, "training", False):
         raise ValueError("sample: the model is in training mode (dropout, sampled routing); "
                          "call model.eval() first")
-    cfg = model.cfg
-    expected = (cfg.action_horizon, cfg.action_dim)
-    if not isinstance(noise, Tensor) or noise.dim() != 3 or tuple(noise.shape[1:]) != expected:
-        raise ValueError(f"noise: expected [B, {expected[0]}, {expected[1]}], got "
-                         f"{tuple(noise.shape) if isinstance(noise, Tensor) else type(noise).__name__}")
-    if not noise.is_floating_point() or not torch.isfinite(noise).all():
-        raise ValueError("noise: must be a finite floating-point tensor")
+    check_noise(model.cfg, noise)
     edm = edm or EDM.for_model(model)
     sigmas = get_sigmas(schedule, steps, sigma_min, sigma_max)
     with torch.inference_mode():

@@ -1,0 +1,214 @@
+"""compile_cached: MoDE inference with the router removed and per-step constants folded.
+
+For a fixed sampling schedule the route table gives every (step, layer) its experts and weights.
+Exact folds, all plain algebra:
+- the noise embedding e_i is constant per step, so the noise token is a per-step constant and the
+  noise term of attention, (RMSNorm(x) + e_i) W + b, becomes RMSNorm(x) W + (e_i W + b): a
+  per-(step, layer) q/k/v bias;
+- FiLM (when configured) is a per-(step, layer) gain folded into the RMSNorm weight, plus a shift
+  folded into that bias;
+- the chosen experts run as one fused call reading the stacked expert weights in place.
+The compiled object follows the model's weights: when any parameter changes (an optimizer step,
+load_state_dict, an EMA swap) the table and folds are rebuilt before the next sampling.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from . import kernels
+from .diffusion import EDM, get_sigmas
+from .diffusion.sampling import check_noise
+from .nn import MoDE
+from .route_table import RouteTable, check_cacheable
+
+BACKENDS = ("native", "torch")
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+class CachedMoDE:
+    """A MoDE model compiled for one sampling schedule; `.sample(cond, noise)` equals
+    `mode.sample(model.eval(), cond, noise, ...)` with the same schedule.
+
+    backend "native": expert MLPs through mode._C (fp32); "torch": every op in PyTorch eager
+    (the paper's cached fused MLP in PyTorch; also the only backend for dtype="bfloat16" for now).
+    """
+
+    def __init__(self, model: MoDE, steps: int = 10, schedule: str = "exponential",
+                 sigma_min: float = 1e-3, sigma_max: float = 80.0, dtype: str = "float32",
+                 backend: str = "native"):
+        check_cacheable(model)
+        if dtype not in DTYPES:
+            raise ValueError(f"dtype={dtype!r}: must be one of {sorted(DTYPES)}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend={backend!r}: must be one of {BACKENDS}")
+        if backend == "native" and dtype != "float32":
+            raise ValueError(f"backend='native' supports dtype='float32' only in this version; "
+                             f"use backend='torch' for dtype={dtype!r}")
+        if next(model.parameters()).device.type != "cpu":
+            raise ValueError("compile_cached targets the CPU; move the model with .cpu() first")
+        self.model = model
+        self.cfg = model.cfg
+        self.dtype = DTYPES[dtype]
+        self.backend = backend
+        self.schedule = (schedule, steps, sigma_min, sigma_max)
+        self.sigmas = get_sigmas(schedule, steps, sigma_min, sigma_max)
+        self.rebuilds = 0
+        self._fingerprint: tuple | None = None
+        self._build()
+
+    # ---- building ----------------------------------------------------------------------
+    def _weights_fingerprint(self) -> tuple:
+        # _version bumps on every in-place write (optimizer step, load_state_dict's copy_);
+        # data_ptr changes when a parameter's storage is swapped (EMA swap, .data = ...).
+        return tuple((p.data_ptr(), p._version) for p in self.model.parameters())
+
+    @torch.no_grad()
+    def _build(self) -> None:
+        model, cfg = self.model, self.cfg
+        self.table = RouteTable.build(model, self.sigmas)
+        S, L, D = self.table.steps, cfg.n_layers, cfg.embed_dim
+        mdtype = next(model.parameters()).dtype
+        sigma = self.sigmas[:S].to(mdtype)
+        c_skip, c_out, c_in, c_noise = EDM.for_model(model).scalings(sigma)
+        self.scalings = [(c_skip[i], c_out[i], c_in[i]) for i in range(S)]
+        e = model.noise_emb(c_noise)                                # [S, D]
+        cast = lambda t: t.detach().to(self.dtype)  # noqa: E731  (no copy for float32)
+        self.noise_token = cast(e)
+        self.layers = []
+        for block in model.blocks:
+            attn_gain = block.attn_norm.weight.expand(S, D)
+            mlp_gain = block.mlp_norm.weight.expand(S, D)
+            attn_shift = e if cfg.noise_in_attention else torch.zeros_like(e)
+            mlp_shift = None
+            if block.film is not None:
+                g1, b1, g2, b2 = block.film(e).chunk(4, dim=-1)     # [S, D] each
+                attn_gain, mlp_gain = attn_gain * (1 + g1), mlp_gain * (1 + g2)
+                attn_shift, mlp_shift = b1, b2
+            qkv = block.attn.qkv
+            moe = block.moe
+            self.layers.append(dict(
+                attn_gain=cast(attn_gain.contiguous()),
+                qkv_bias=cast(attn_shift @ qkv.weight.T + qkv.bias),       # [S, 3D]
+                qkv_w=cast(qkv.weight), proj_w=cast(block.attn.proj.weight),
+                q_gain=cast(block.attn.q_norm.weight), k_gain=cast(block.attn.k_norm.weight),
+                mlp_gain=cast(mlp_gain.contiguous()),
+                mlp_shift=None if mlp_shift is None else cast(mlp_shift),
+                experts=[cast(moe.experts.w_in), cast(moe.experts.b_in), cast(moe.experts.w_out)],
+                shared=None if moe.shared is None else
+                [cast(moe.shared.w_in), cast(moe.shared.b_in), cast(moe.shared.w_out)],
+            ))
+        self.goal_w = cast(model.goal_proj.weight)
+        self.obs_w = None if model.obs_proj is None else cast(model.obs_proj.weight)
+        self.action_w = cast(model.action_proj.weight)
+        self.pos = cast(model.pos_emb[0])
+        self.norm_gain = cast(model.norm.weight)
+        self.head_w, self.head_b = cast(model.head.weight), cast(model.head.bias)
+        self._shared_ids = torch.zeros(1, dtype=torch.int64)
+        self._shared_w = torch.ones(1, dtype=torch.float32)
+        self._fingerprint = self._weights_fingerprint()
+
+    def refresh(self) -> bool:
+        """Rebuild the table and folds if the model's weights changed; True when rebuilt."""
+        if self._weights_fingerprint() == self._fingerprint:
+            return False
+        self._build()
+        self.rebuilds += 1
+        return True
+
+    # ---- inference ---------------------------------------------------------------------
+    def _rms(self, x: Tensor) -> Tensor:
+        eps = self.cfg.norm_eps
+        return x * x.pow(2).mean(dim=-1, keepdim=True).clamp_min(eps * eps).rsqrt()
+
+    def _experts(self, bank: list[Tensor], m: Tensor, ids: Tensor, weights: Tensor) -> Tensor:
+        if self.backend == "native":
+            return kernels.swiglu_experts_ref(m, *bank, ids, weights)
+        w_in, b_in, w_out = bank
+        H = w_out.shape[-1]
+        out = None
+        for e, w in zip(ids.tolist(), weights.tolist()):
+            value, gate = F.linear(m, w_in[e], b_in[e]).split(H, dim=-1)
+            y = F.linear(value * F.silu(gate), w_out[e]) * w
+            out = y if out is None else out + y
+        return out
+
+    def _block(self, i: int, layer: int, h: Tensor) -> Tensor:
+        cfg, p = self.cfg, self.layers[layer]
+        B, T, D = h.shape
+        nh, hd = cfg.n_heads, cfg.head_dim
+        a = (self._rms(h) * p["attn_gain"][i]).view(B * T, D)
+        qkv = torch.addmm(p["qkv_bias"][i], a, p["qkv_w"].T).view(B, T, 3, nh, hd)
+        q, k, v = qkv.unbind(dim=2)
+        q = (self._rms(q) * p["q_gain"]).transpose(1, 2)
+        k = (self._rms(k) * p["k_gain"]).transpose(1, 2)
+        y = F.scaled_dot_product_attention(q, k, v.transpose(1, 2), is_causal=True)
+        h = h + (y.transpose(1, 2).reshape(B * T, D) @ p["proj_w"].T).view(B, T, D)
+        m = self._rms(h) * p["mlp_gain"][i]
+        if p["mlp_shift"] is not None:
+            m = m + p["mlp_shift"][i]
+        flat = m.reshape(B * T, D)
+        ids, weights = self.table.lookup(i, layer)
+        y = self._experts(p["experts"], flat, ids, weights)
+        if p["shared"] is not None:
+            y = y + self._experts(p["shared"], flat, self._shared_ids, self._shared_w)
+        base = h if cfg.block_style == "prenorm" else m
+        return base + y.view(B, T, D)
+
+    def _cond_tokens(self, cond: dict[str, Tensor]) -> Tensor:
+        """Goal and observation tokens with positions: the same at every step of one sampling."""
+        parts = [(cond["goal"].to(self.dtype) @ self.goal_w.T).unsqueeze(1)]
+        if self.obs_w is not None:
+            parts.append(cond["obs"].to(self.dtype) @ self.obs_w.T)
+        tokens = torch.cat(parts, dim=1)
+        return tokens + self.pos[: tokens.shape[1]]
+
+    def denoise(self, step: int, x: Tensor, cond_tokens: Tensor) -> Tensor:
+        """D(x; sigma_step) for noisy actions x [B, chunk, A] (model dtype)."""
+        cfg = self.cfg
+        c_skip, c_out, c_in = self.scalings[step]
+        B = x.shape[0]
+        act = (c_in * x).to(self.dtype) @ self.action_w.T + self.pos[cond_tokens.shape[1]:]
+        parts = [cond_tokens, act]
+        if cfg.has_noise_token:
+            parts.insert(0, self.noise_token[step].expand(B, 1, -1))
+        h = torch.cat(parts, dim=1)
+        for layer in range(cfg.n_layers):
+            h = self._block(step, layer, h)
+        h = self._rms(h[:, -cfg.action_horizon:]) * self.norm_gain
+        out = F.linear(h, self.head_w, self.head_b)
+        return c_skip * x + c_out * out.to(x.dtype)
+
+    def sample(self, cond: dict[str, Tensor], noise: Tensor) -> Tensor:
+        """noise: standard normal [B, chunk, action_dim] -> actions [B, chunk, action_dim]."""
+        check_noise(self.cfg, noise)
+        self.model.check_inputs(noise, torch.zeros(noise.shape[0]), cond)
+        self.refresh()
+        with torch.inference_mode():
+            cond_tokens = self._cond_tokens(cond)
+            x = noise * self.sigmas[0].item()
+            for i in range(self.table.steps):
+                d = self.denoise(i, x, cond_tokens)
+                s, s_next = float(self.sigmas[i]), float(self.sigmas[i + 1])
+                x = d if s_next == 0.0 else (s_next / s) * x + (1 - s_next / s) * d
+        return x
+
+    def __repr__(self) -> str:
+        name, steps, lo, hi = self.schedule
+        return (f"CachedMoDE(schedule={name!r}, steps={steps}, sigma=[{lo}, {hi}], "
+                f"dtype={str(self.dtype).replace('torch.', '')}, backend={self.backend!r})")
+
+
+def compile_cached(model: Any, steps: int = 10, schedule: str = "exponential",
+                   sigma_min: float = 1e-3, sigma_max: float = 80.0, dtype: str = "float32",
+                   backend: str = "native") -> CachedMoDE:
+    """Precompute the experts of every denoising step and return a fast inference object.
+
+    Raises NotCacheableError (a ValueError) for token routing instead of silently falling back.
+    """
+    return CachedMoDE(model, steps=steps, schedule=schedule, sigma_min=sigma_min,
+                      sigma_max=sigma_max, dtype=dtype, backend=backend)

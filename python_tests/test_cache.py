@@ -1,0 +1,138 @@
+"""compile_cached equals the uncached eval-mode reference; the route table follows the weights."""
+
+import pytest
+import torch
+
+import mode
+from mode.diffusion import get_sigmas
+from conftest import random_cond, tiny_config
+
+VARIANTS = [dict(), dict(top_k=1), dict(shared_expert=True), dict(n_experts=1, top_k=1),
+            dict(noise_conditioning="film"), dict(noise_conditioning="token"),
+            dict(noise_conditioning="attention"), dict(block_style="authors"),
+            dict(noise_embedding="fourier"), dict(n_obs_tokens=0)]
+
+
+def trained_like(model, seed=0):
+    """Random routers are near-uniform; spread every weight so routes differ between steps."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+        for block in model.blocks:
+            if block.moe.router is not None:
+                block.moe.router.net[2].weight.mul_(40)
+    return model.eval()
+
+
+@pytest.mark.parametrize("backend", ["native", "torch"])
+@pytest.mark.parametrize("overrides", VARIANTS,
+                         ids=lambda d: ",".join(f"{k}={v}" for k, v in d.items()) or "mode")
+def test_fp32_cached_sampling_equals_the_reference(overrides, backend):
+    cfg = tiny_config(n_layers=3, **overrides)
+    model = trained_like(mode.MoDE(cfg))
+    cond = random_cond(cfg, 3)
+    noise = torch.randn(3, cfg.action_horizon, cfg.action_dim)
+    for schedule, steps in (("exponential", 10), ("karras", 4)):
+        ref = mode.sample(model, cond, noise, steps=steps, schedule=schedule)
+        fast = mode.compile_cached(model, steps=steps, schedule=schedule, backend=backend)
+        got = fast.sample(cond, noise)
+        assert (got - ref).abs().max() <= 1e-4
+
+
+def test_small_preset_cached_equals_reference_over_ten_steps():
+    cfg = mode.MoDEConfig.preset("small", n_layers=2)
+    model = trained_like(mode.MoDE(cfg))
+    cond = random_cond(cfg, 2)
+    noise = torch.randn(2, cfg.action_horizon, cfg.action_dim)
+    fast = mode.compile_cached(model)
+    ref = mode.sample(model, cond, noise)
+    assert (fast.sample(cond, noise) - ref).abs().max() <= 1e-4
+    # The routes really change along the schedule in this model (a real test of the table).
+    assert len({tuple(r) for r in fast.table.ids[:, 0].tolist()}) > 1
+
+
+def test_route_table_matches_eval_routing_at_each_step():
+    cfg = tiny_config(n_layers=3)
+    model = trained_like(mode.MoDE(cfg))
+    sigmas = get_sigmas("exponential", 10)
+    table = mode.RouteTable.build(model, sigmas)
+    assert table.ids.shape == (10, 3, 2) and table.matches(sigmas)
+    assert not table.matches(get_sigmas("exponential", 10, sigma_min=2e-3))
+    for i in range(10):
+        s = torch.full((2,), float(sigmas[i]))
+        routing = model(torch.randn(2, cfg.action_horizon, cfg.action_dim), s.log() / 4,
+                        random_cond(cfg, 2)).routing
+        for layer, r in enumerate(routing):
+            ids, w = table.lookup(i, layer)
+            assert torch.equal(r.ids[0, 0], ids)
+            torch.testing.assert_close(r.weights[0, 0], w)
+    assert table.usage().sum() == 10 * 3 * 2
+    with pytest.raises(IndexError):
+        table.lookup(10, 0)
+
+
+def test_token_routing_is_refused():
+    model = mode.MoDE(tiny_config(routing="token")).eval()
+    with pytest.raises(mode.NotCacheableError, match="routing='token'"):
+        mode.compile_cached(model)
+
+
+def test_bad_arguments():
+    model = mode.MoDE(tiny_config()).eval()
+    with pytest.raises(ValueError, match="dtype"):
+        mode.compile_cached(model, dtype="float8")
+    with pytest.raises(ValueError, match="backend='native' supports dtype='float32'"):
+        mode.compile_cached(model, dtype="bfloat16")
+    fast = mode.compile_cached(model)
+    cfg = model.cfg
+    with pytest.raises(ValueError, match="noise: expected"):
+        fast.sample(random_cond(cfg, 1), torch.randn(1, 4, 3))
+    with pytest.raises(ValueError, match="missing keys"):
+        fast.sample({"goal": torch.randn(1, cfg.goal_dim)}, torch.randn(1, 5, 3))
+
+
+def test_weight_changes_rebuild_the_table():
+    cfg = tiny_config(n_layers=2)
+    model = trained_like(mode.MoDE(cfg))
+    fast = mode.compile_cached(model)
+    cond = random_cond(cfg, 2)
+    noise = torch.randn(2, cfg.action_horizon, cfg.action_dim)
+    fast.sample(cond, noise)
+    assert fast.rebuilds == 0
+    # An optimizer step (in-place update).
+    model.train()
+    loss, _ = mode.EDM.for_model(model).loss(model, torch.randn(4, 5, 3), random_cond(cfg, 4))
+    loss.backward()
+    torch.optim.SGD(model.parameters(), lr=10.0).step()
+    model.eval()
+    torch.testing.assert_close(fast.sample(cond, noise), mode.sample(model, cond, noise),
+                               atol=1e-4, rtol=0)
+    assert fast.rebuilds == 1
+    # load_state_dict of other weights (e.g. an EMA copy).
+    other = trained_like(mode.MoDE(cfg), seed=7)
+    model.load_state_dict(other.state_dict())
+    torch.testing.assert_close(fast.sample(cond, noise), mode.sample(model, cond, noise),
+                               atol=1e-4, rtol=0)
+    assert fast.rebuilds == 2
+    # Swapping a parameter's storage.
+    with torch.no_grad():
+        block = model.blocks[0].moe.router.net[2]
+        block.weight.data = -block.weight.data.clone()
+    torch.testing.assert_close(fast.sample(cond, noise), mode.sample(model, cond, noise),
+                               atol=1e-4, rtol=0)
+    assert fast.rebuilds == 3
+    fast.sample(cond, noise)
+    assert fast.rebuilds == 3
+
+
+def test_bfloat16_torch_backend_is_close():
+    cfg = tiny_config(n_layers=2)
+    model = trained_like(mode.MoDE(cfg))
+    cond = random_cond(cfg, 4)
+    noise = torch.randn(4, cfg.action_horizon, cfg.action_dim)
+    ref = mode.sample(model, cond, noise)
+    got = mode.compile_cached(model, dtype="bfloat16", backend="torch").sample(cond, noise)
+    assert got.dtype == torch.float32
+    err = (got - ref).abs().max()
+    assert err < 0.1 * ref.abs().max()
