@@ -11,6 +11,7 @@
 #include <vector>
 
 #include "build_info.h"
+#include "kernels/packed.h"
 #include "kernels/swiglu_ref.h"
 
 namespace py = pybind11;
@@ -49,6 +50,12 @@ void check_array(const py::array& a, const char* name, const std::vector<py::ssi
                           std::to_string(alignof(T)) + " bytes");
 }
 
+void check_threads(int num_threads) {
+  if (num_threads < 0 || num_threads > kMaxThreads)
+    throw py::value_error("num_threads must be in [0, " + std::to_string(kMaxThreads) +
+                          "] (0 = OpenMP default), got " + std::to_string(num_threads));
+}
+
 py::array_t<float> swiglu_experts_ref(const py::array& x, const py::array& w_in,
                                       const py::array& b_in, const py::array& w_out,
                                       const py::array& ids, const py::array& weights,
@@ -72,9 +79,7 @@ py::array_t<float> swiglu_experts_ref(const py::array& x, const py::array& w_in,
     throw py::value_error("ids: need between 1 and n_experts=" + std::to_string(E) +
                           " experts, got " + std::to_string(k));
 
-  if (num_threads < 0 || num_threads > kMaxThreads)
-    throw py::value_error("num_threads must be in [0, " + std::to_string(kMaxThreads) +
-                          "] (0 = OpenMP default), got " + std::to_string(num_threads));
+  check_threads(num_threads);
 
   const py::ssize_t T = x.shape(0);
   py::array_t<float> out({T, D});
@@ -96,6 +101,87 @@ py::array_t<float> swiglu_experts_ref(const py::array& x, const py::array& w_in,
   return out;
 }
 
+// A Linear layer's weight packed once (fp32 or bf16); forward(x, bias) = x W^T + bias.
+class PackedLinear {
+ public:
+  PackedLinear(const py::array& weight, const std::string& dtype)
+      : w_(make(weight, dtype)) {}
+  py::array_t<float> forward(const py::array& x, const py::object& bias, int num_threads) const {
+    check_threads(num_threads);
+    check_array<float>(x, "x", {-1, w_.cols()});
+    const float* bp = nullptr;
+    py::array b;
+    if (!bias.is_none()) {
+      b = py::array::ensure(bias);
+      if (!b) throw py::type_error("bias: expected a numpy array or None");
+      check_array<float>(b, "bias", {w_.rows()});
+      bp = static_cast<const float*>(b.data());
+    }
+    const py::ssize_t M = x.shape(0);
+    py::array_t<float> y({M, static_cast<py::ssize_t>(w_.rows())});
+    const auto* xp = static_cast<const float*>(x.data());
+    float* yp = y.mutable_data();
+    {
+      py::gil_scoped_release release;
+      mode::packed_linear(xp, M, w_.cols(), w_, bp, yp, w_.rows(), num_threads);
+    }
+    return y;
+  }
+  const mode::PackedMatrix& matrix() const { return w_; }
+
+ private:
+  static mode::PackedMatrix make(const py::array& weight, const std::string& dtype) {
+    check_array<float>(weight, "weight", {-1, -1});
+    if (weight.shape(0) == 0 || weight.shape(1) == 0)
+      throw py::value_error("weight: both dimensions must be positive, got shape " +
+                            shape_str(weight));
+    return mode::PackedMatrix(static_cast<const float*>(weight.data()), weight.shape(0),
+                              weight.shape(1), mode::parse_weight_type(dtype));
+  }
+  mode::PackedMatrix w_;
+};
+
+std::unique_ptr<mode::PackedExperts> make_packed_experts(const py::array& w_in,
+                                                         const py::array& b_in,
+                                                         const py::array& w_out,
+                                                         const std::string& dtype) {
+  check_array<float>(w_in, "w_in", {-1, -1, -1});
+  const py::ssize_t E = w_in.shape(0), H2 = w_in.shape(1), D = w_in.shape(2);
+  if (H2 % 2 != 0 || E == 0 || H2 == 0 || D == 0)
+    throw py::value_error("w_in: expected [n_experts, 2*hidden, dim] with positive sizes, got " +
+                          shape_str(w_in));
+  check_array<float>(b_in, "b_in", {E, H2});
+  check_array<float>(w_out, "w_out", {E, D, H2 / 2});
+  const auto type = mode::parse_weight_type(dtype);
+  return std::make_unique<mode::PackedExperts>(
+      static_cast<const float*>(w_in.data()), static_cast<const float*>(b_in.data()),
+      static_cast<const float*>(w_out.data()), E, D, H2 / 2, type);
+}
+
+py::array_t<float> packed_experts_forward(const mode::PackedExperts& self, const py::array& x,
+                                          const py::array& ids, const py::array& weights,
+                                          int num_threads) {
+  check_threads(num_threads);
+  check_array<float>(x, "x", {-1, self.dim()});
+  check_array<int64_t>(ids, "ids", {-1});
+  const py::ssize_t k = ids.shape(0);
+  check_array<float>(weights, "weights", {k});
+  if (k == 0 || k > self.n_experts())
+    throw py::value_error("ids: need between 1 and n_experts=" +
+                          std::to_string(self.n_experts()) + " experts, got " + std::to_string(k));
+  const py::ssize_t M = x.shape(0);
+  py::array_t<float> out({M, static_cast<py::ssize_t>(self.dim())});
+  const auto* xp = static_cast<const float*>(x.data());
+  const auto* idp = static_cast<const int64_t*>(ids.data());
+  const auto* wp = static_cast<const float*>(weights.data());
+  float* op = out.mutable_data();
+  {
+    py::gil_scoped_release release;
+    self.forward(xp, M, idp, wp, k, op, num_threads);
+  }
+  return out;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(_C, m) {
@@ -107,4 +193,36 @@ PYBIND11_MODULE(_C, m) {
         py::arg("num_threads") = 0,
         "fp32 reference fused SwiGLU of the chosen experts: x [T, D], w_in [E, 2H, D], "
         "b_in [E, 2H], w_out [E, D, H], ids int64 [k], weights float32 [k] -> [T, D].");
+  m.def("kernel_isa", &mode::kernel_isa, "The micro-kernel the packed kernels dispatch to.");
+  m.def("set_kernel_isa", &mode::set_kernel_isa, py::arg("isa"),
+        "Force 'generic' or 'avx2' packed kernels ('auto' = detect); for tests and benchmarks.");
+
+  py::class_<PackedLinear>(m, "PackedLinear")
+      .def(py::init<const py::array&, const std::string&>(), py::arg("weight"),
+           py::arg("dtype") = "float32",
+           "Pack a Linear weight [N, K] (fp32) once, stored as 'float32' or 'bfloat16'.")
+      .def("forward", &PackedLinear::forward, py::arg("x"), py::arg("bias") = py::none(),
+           py::arg("num_threads") = 0, "x [M, K] float32 (+ bias [N]) -> [M, N] float32.")
+      .def_property_readonly("shape", [](const PackedLinear& p) {
+        return py::make_tuple(p.matrix().rows(), p.matrix().cols());
+      })
+      .def_property_readonly("dtype", [](const PackedLinear& p) {
+        return mode::weight_type_name(p.matrix().type());
+      })
+      .def_property_readonly("nbytes", [](const PackedLinear& p) { return p.matrix().nbytes(); });
+
+  py::class_<mode::PackedExperts>(m, "PackedExperts")
+      .def(py::init(&make_packed_experts), py::arg("w_in"), py::arg("b_in"), py::arg("w_out"),
+           py::arg("dtype") = "float32",
+           "Pack an expert bank (w_in [E, 2H, D], b_in [E, 2H], w_out [E, D, H]) once.")
+      .def("forward", &packed_experts_forward, py::arg("x"), py::arg("ids"), py::arg("weights"),
+           py::arg("num_threads") = 0,
+           "Fused SwiGLU of the chosen experts: x [M, D], ids int64 [k], weights float32 [k].")
+      .def_property_readonly("n_experts", &mode::PackedExperts::n_experts)
+      .def_property_readonly("dim", &mode::PackedExperts::dim)
+      .def_property_readonly("hidden", &mode::PackedExperts::hidden)
+      .def_property_readonly("dtype", [](const mode::PackedExperts& p) {
+        return mode::weight_type_name(p.type());
+      })
+      .def_property_readonly("nbytes", &mode::PackedExperts::nbytes);
 }

@@ -34,8 +34,10 @@ class CachedMoDE:
     """A MoDE model compiled for one sampling schedule; `.sample(cond, noise)` equals
     `mode.sample(model.eval(), cond, noise, ...)` with the same schedule.
 
-    backend "native": expert MLPs through mode._C (fp32); "torch": every op in PyTorch eager
-    (the paper's cached fused MLP in PyTorch; also the only backend for dtype="bfloat16" for now).
+    backend "native": the q/k/v, output and expert matmuls run on weights packed once by mode._C
+    (fp32 or bf16 storage, fp32 activations and accumulation); "torch": the same folded
+    computation in PyTorch eager on weight views (the paper's cached fused MLP in PyTorch), in
+    the chosen dtype.
     """
 
     def __init__(self, model: MoDE, steps: int = 10, schedule: str = "exponential",
@@ -46,15 +48,14 @@ class CachedMoDE:
             raise ValueError(f"dtype={dtype!r}: must be one of {sorted(DTYPES)}")
         if backend not in BACKENDS:
             raise ValueError(f"backend={backend!r}: must be one of {BACKENDS}")
-        if backend == "native" and dtype != "float32":
-            raise ValueError(f"backend='native' supports dtype='float32' only in this version; "
-                             f"use backend='torch' for dtype={dtype!r}")
         if next(model.parameters()).device.type != "cpu":
             raise ValueError("compile_cached targets the CPU; move the model with .cpu() first")
         self.model = model
         self.cfg = model.cfg
         self.dtype = DTYPES[dtype]
         self.backend = backend
+        # Native kernels keep activations fp32 whatever the weight dtype.
+        self.act_dtype = torch.float32 if backend == "native" else self.dtype
         self.schedule = (schedule, steps, sigma_min, sigma_max)
         self.sigmas = get_sigmas(schedule, steps, sigma_min, sigma_max)
         self.rebuilds = 0
@@ -73,11 +74,14 @@ class CachedMoDE:
         self.table = RouteTable.build(model, self.sigmas)
         S, L, D = self.table.steps, cfg.n_layers, cfg.embed_dim
         mdtype = next(model.parameters()).dtype
+        self.nbytes = 0                                              # packed native weights
+        self._shared_ids = torch.zeros(1, dtype=torch.int64)
+        self._shared_w = torch.ones(1, dtype=torch.float32)
         sigma = self.sigmas[:S].to(mdtype)
         c_skip, c_out, c_in, c_noise = EDM.for_model(model).scalings(sigma)
         self.scalings = [(c_skip[i], c_out[i], c_in[i]) for i in range(S)]
         e = model.noise_emb(c_noise)                                # [S, D]
-        cast = lambda t: t.detach().to(self.dtype)  # noqa: E731  (no copy for float32)
+        cast = lambda t: t.detach().to(self.act_dtype)  # noqa: E731  (no copy for float32)
         self.noise_token = cast(e)
         self.layers = []
         for block in model.blocks:
@@ -90,26 +94,20 @@ class CachedMoDE:
                 attn_gain, mlp_gain = attn_gain * (1 + g1), mlp_gain * (1 + g2)
                 attn_shift, mlp_shift = b1, b2
             qkv = block.attn.qkv
-            moe = block.moe
-            self.layers.append(dict(
+            layer = dict(
                 attn_gain=cast(attn_gain.contiguous()),
                 qkv_bias=cast(attn_shift @ qkv.weight.T + qkv.bias),       # [S, 3D]
-                qkv_w=cast(qkv.weight), proj_w=cast(block.attn.proj.weight),
                 q_gain=cast(block.attn.q_norm.weight), k_gain=cast(block.attn.k_norm.weight),
                 mlp_gain=cast(mlp_gain.contiguous()),
-                mlp_shift=None if mlp_shift is None else cast(mlp_shift),
-                experts=[cast(moe.experts.w_in), cast(moe.experts.b_in), cast(moe.experts.w_out)],
-                shared=None if moe.shared is None else
-                [cast(moe.shared.w_in), cast(moe.shared.b_in), cast(moe.shared.w_out)],
-            ))
+                mlp_shift=None if mlp_shift is None else cast(mlp_shift))
+            layer.update(self._linear_ops(block))
+            self.layers.append(layer)
         self.goal_w = cast(model.goal_proj.weight)
         self.obs_w = None if model.obs_proj is None else cast(model.obs_proj.weight)
         self.action_w = cast(model.action_proj.weight)
         self.pos = cast(model.pos_emb[0])
         self.norm_gain = cast(model.norm.weight)
         self.head_w, self.head_b = cast(model.head.weight), cast(model.head.bias)
-        self._shared_ids = torch.zeros(1, dtype=torch.int64)
-        self._shared_w = torch.ones(1, dtype=torch.float32)
         self._fingerprint = self._weights_fingerprint()
 
     def refresh(self) -> bool:
@@ -125,45 +123,66 @@ class CachedMoDE:
         eps = self.cfg.norm_eps
         return x * x.pow(2).mean(dim=-1, keepdim=True).clamp_min(eps * eps).rsqrt()
 
-    def _experts(self, bank: list[Tensor], m: Tensor, ids: Tensor, weights: Tensor) -> Tensor:
+    def _linear_ops(self, block: Any) -> dict[str, Any]:
+        """The block's big matmuls as callables: packed native kernels, or PyTorch on views."""
+        moe = block.moe
+        banks = [moe.experts] + ([moe.shared] if moe.shared is not None else [])
         if self.backend == "native":
-            return kernels.swiglu_experts_ref(m, *bank, ids, weights)
-        w_in, b_in, w_out = bank
-        H = w_out.shape[-1]
-        out = None
-        for e, w in zip(ids.tolist(), weights.tolist()):
-            value, gate = F.linear(m, w_in[e], b_in[e]).split(H, dim=-1)
-            y = F.linear(value * F.silu(gate), w_out[e]) * w
-            out = y if out is None else out + y
-        return out
+            dt = "float32" if self.dtype == torch.float32 else "bfloat16"
+            qkv = kernels.PackedLinear(block.attn.qkv.weight, dt)
+            proj = kernels.PackedLinear(block.attn.proj.weight, dt)
+            packed = [kernels.PackedExperts(b.w_in, b.b_in, b.w_out, dt) for b in banks]
+            self.nbytes += qkv.nbytes + proj.nbytes + sum(p.nbytes for p in packed)
+            return dict(qkv=qkv, proj=proj, experts=packed[0],
+                        shared=packed[1] if len(packed) > 1 else None)
+        qkv_w = block.attn.qkv.weight.detach().to(self.dtype)
+        proj_w = block.attn.proj.weight.detach().to(self.dtype)
+        weights = [[t.detach().to(self.dtype) for t in (b.w_in, b.b_in, b.w_out)] for b in banks]
+
+        def experts_op(bank: list[Tensor]):
+            w_in, b_in, w_out = bank
+            H = w_out.shape[-1]
+
+            def run(m: Tensor, ids: Tensor, router_w: Tensor) -> Tensor:
+                out = None
+                for e, w in zip(ids.tolist(), router_w.tolist()):
+                    value, gate = F.linear(m, w_in[e], b_in[e]).split(H, dim=-1)
+                    y = F.linear(value * F.silu(gate), w_out[e]) * w
+                    out = y if out is None else out + y
+                return out
+            return run
+
+        return dict(qkv=lambda a, bias: torch.addmm(bias, a, qkv_w.T),
+                    proj=lambda y: y @ proj_w.T, experts=experts_op(weights[0]),
+                    shared=experts_op(weights[1]) if len(weights) > 1 else None)
 
     def _block(self, i: int, layer: int, h: Tensor) -> Tensor:
         cfg, p = self.cfg, self.layers[layer]
         B, T, D = h.shape
         nh, hd = cfg.n_heads, cfg.head_dim
         a = (self._rms(h) * p["attn_gain"][i]).view(B * T, D)
-        qkv = torch.addmm(p["qkv_bias"][i], a, p["qkv_w"].T).view(B, T, 3, nh, hd)
+        qkv = p["qkv"](a, p["qkv_bias"][i]).view(B, T, 3, nh, hd)
         q, k, v = qkv.unbind(dim=2)
         q = (self._rms(q) * p["q_gain"]).transpose(1, 2)
         k = (self._rms(k) * p["k_gain"]).transpose(1, 2)
         y = F.scaled_dot_product_attention(q, k, v.transpose(1, 2), is_causal=True)
-        h = h + (y.transpose(1, 2).reshape(B * T, D) @ p["proj_w"].T).view(B, T, D)
+        h = h + p["proj"](y.transpose(1, 2).reshape(B * T, D)).view(B, T, D)
         m = self._rms(h) * p["mlp_gain"][i]
         if p["mlp_shift"] is not None:
             m = m + p["mlp_shift"][i]
         flat = m.reshape(B * T, D)
         ids, weights = self.table.lookup(i, layer)
-        y = self._experts(p["experts"], flat, ids, weights)
+        y = p["experts"](flat, ids, weights)
         if p["shared"] is not None:
-            y = y + self._experts(p["shared"], flat, self._shared_ids, self._shared_w)
+            y = y + p["shared"](flat, self._shared_ids, self._shared_w)
         base = h if cfg.block_style == "prenorm" else m
         return base + y.view(B, T, D)
 
     def _cond_tokens(self, cond: dict[str, Tensor]) -> Tensor:
         """Goal and observation tokens with positions: the same at every step of one sampling."""
-        parts = [(cond["goal"].to(self.dtype) @ self.goal_w.T).unsqueeze(1)]
+        parts = [(cond["goal"].to(self.act_dtype) @ self.goal_w.T).unsqueeze(1)]
         if self.obs_w is not None:
-            parts.append(cond["obs"].to(self.dtype) @ self.obs_w.T)
+            parts.append(cond["obs"].to(self.act_dtype) @ self.obs_w.T)
         tokens = torch.cat(parts, dim=1)
         return tokens + self.pos[: tokens.shape[1]]
 
@@ -172,7 +191,7 @@ class CachedMoDE:
         cfg = self.cfg
         c_skip, c_out, c_in = self.scalings[step]
         B = x.shape[0]
-        act = (c_in * x).to(self.dtype) @ self.action_w.T + self.pos[cond_tokens.shape[1]:]
+        act = (c_in * x).to(self.act_dtype) @ self.action_w.T + self.pos[cond_tokens.shape[1]:]
         parts = [cond_tokens, act]
         if cfg.has_noise_token:
             parts.insert(0, self.noise_token[step].expand(B, 1, -1))

@@ -49,3 +49,54 @@ def swiglu_experts_ref(x: Tensor, w_in: Tensor, b_in: Tensor, w_out: Tensor, ids
         _cpu_view(w_out, "w_out", torch.float32), _cpu_view(ids, "ids", torch.int64),
         _cpu_view(weights, "weights", torch.float32), threads)
     return torch.from_numpy(out)
+
+
+def _rows(x: Tensor, name: str) -> np.ndarray:
+    """[..., K] float32 tensor -> a C-contiguous [M, K] numpy view (copied only if needed)."""
+    return _cpu_view(x.reshape(-1, x.shape[-1]).contiguous(), name, torch.float32)
+
+
+class PackedLinear:
+    """y = x W^T + bias with W [N, K] packed once in panels of 16 rows ("float32" or "bfloat16";
+    bf16 weights are widened in registers, activations and accumulation stay fp32)."""
+
+    def __init__(self, weight: Tensor, dtype: str = "float32"):
+        self._impl = _C.PackedLinear(_cpu_view(weight.detach().contiguous(), "weight",
+                                               torch.float32), dtype)
+        self.out_features, self.in_features = self._impl.shape
+        self.dtype = dtype
+        self.nbytes = self._impl.nbytes
+
+    def __call__(self, x: Tensor, bias: Tensor | None = None) -> Tensor:
+        b = None if bias is None else _cpu_view(bias.contiguous(), "bias", torch.float32)
+        y = self._impl.forward(_rows(x, "x"), b, torch.get_num_threads())
+        return torch.from_numpy(y).view(*x.shape[:-1], self.out_features)
+
+
+class PackedExperts:
+    """An MoE layer's SwiGLU experts packed once; calling it runs the chosen experts fused:
+    value/gate GEMM, SiLU * value * router weight in registers, one accumulated down-projection."""
+
+    def __init__(self, w_in: Tensor, b_in: Tensor, w_out: Tensor, dtype: str = "float32"):
+        self._impl = _C.PackedExperts(*(_cpu_view(t.detach().contiguous(), name, torch.float32)
+                                        for t, name in ((w_in, "w_in"), (b_in, "b_in"),
+                                                        (w_out, "w_out"))), dtype)
+        self.dtype = dtype
+        self.nbytes = self._impl.nbytes
+
+    def __call__(self, x: Tensor, ids: Tensor, weights: Tensor) -> Tensor:
+        """x [..., D], ids int64 [k], weights float32 [k] -> [..., D]."""
+        y = self._impl.forward(_rows(x, "x"), _cpu_view(ids.contiguous(), "ids", torch.int64),
+                               _cpu_view(weights.contiguous(), "weights", torch.float32),
+                               torch.get_num_threads())
+        return torch.from_numpy(y).view(x.shape)
+
+
+def kernel_isa() -> str:
+    """The micro-kernel the packed kernels run on this CPU: "avx2" or "generic"."""
+    return _C.kernel_isa()
+
+
+def set_kernel_isa(isa: str) -> None:
+    """Force "generic" or "avx2" packed kernels, or "auto"; for tests and benchmarks."""
+    _C.set_kernel_isa(isa)

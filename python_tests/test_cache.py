@@ -82,8 +82,8 @@ def test_bad_arguments():
     model = mode.MoDE(tiny_config()).eval()
     with pytest.raises(ValueError, match="dtype"):
         mode.compile_cached(model, dtype="float8")
-    with pytest.raises(ValueError, match="backend='native' supports dtype='float32'"):
-        mode.compile_cached(model, dtype="bfloat16")
+    with pytest.raises(ValueError, match="backend"):
+        mode.compile_cached(model, backend="gpu")
     fast = mode.compile_cached(model)
     cfg = model.cfg
     with pytest.raises(ValueError, match="noise: expected"):
@@ -126,13 +126,15 @@ def test_weight_changes_rebuild_the_table():
     assert fast.rebuilds == 3
 
 
-def test_bfloat16_torch_backend_is_close():
+@pytest.mark.parametrize("backend", ["native", "torch"])
+def test_bfloat16_is_close(backend):
     cfg = tiny_config(n_layers=2)
     model = trained_like(mode.MoDE(cfg))
     cond = random_cond(cfg, 4)
     noise = torch.randn(4, cfg.action_horizon, cfg.action_dim)
     ref = mode.sample(model, cond, noise)
-    got = mode.compile_cached(model, dtype="bfloat16", backend="torch").sample(cond, noise)
+    got = mode.compile_cached(model, dtype="bfloat16", backend=backend).sample(cond, noise)
     assert got.dtype == torch.float32
     err = (got - ref).abs().max()
-    assert err < 0.1 * ref.abs().max()
+    # bf16 weights keep ~3 significant digits; measured errors here are ~1e-2 of the action scale.
+    assert err < 0.05 * ref.abs().max()
