@@ -100,38 +100,56 @@ __attribute__((target("avx2,fma"))) inline __m256 load8(const uint16_t* p) {
 template <int MR, typename W>
 __attribute__((target("avx2,fma"))) void tile_avx2(const float* x, int64_t ldx, const W* w,
                                                    int64_t K, float* acc, bool accumulate) {
+  // Accumulators start at zero and the previous partial sums are added at the end, so GCC keeps
+  // all 2*MR of them in registers (a conditional initial load made it spill them every k).
   __m256 c0[MR], c1[MR];
-  for (int r = 0; r < MR; ++r) {
-    c0[r] = accumulate ? _mm256_loadu_ps(acc + r * kPanel) : _mm256_setzero_ps();
-    c1[r] = accumulate ? _mm256_loadu_ps(acc + r * kPanel + 8) : _mm256_setzero_ps();
-  }
+#pragma GCC unroll 8
+  for (int r = 0; r < MR; ++r) c0[r] = c1[r] = _mm256_setzero_ps();
   for (int64_t k = 0; k < K; ++k) {
     const __m256 w0 = load8(w + k * kPanel), w1 = load8(w + k * kPanel + 8);
+#pragma GCC unroll 8
     for (int r = 0; r < MR; ++r) {
       const __m256 a = _mm256_broadcast_ss(x + r * ldx + k);
       c0[r] = _mm256_fmadd_ps(a, w0, c0[r]);
       c1[r] = _mm256_fmadd_ps(a, w1, c1[r]);
     }
   }
+#pragma GCC unroll 8
   for (int r = 0; r < MR; ++r) {
+    if (accumulate) {
+      c0[r] = _mm256_add_ps(c0[r], _mm256_loadu_ps(acc + r * kPanel));
+      c1[r] = _mm256_add_ps(c1[r], _mm256_loadu_ps(acc + r * kPanel + 8));
+    }
     _mm256_storeu_ps(acc + r * kPanel, c0[r]);
     _mm256_storeu_ps(acc + r * kPanel + 8, c1[r]);
   }
 }
 
+// K is cut into blocks whose slice of the panel (16 x 256 fp32 = 16 KB) stays in L1 while every
+// 6-token tile passes over it; only the first tile pays for the read from memory.
+constexpr int64_t kBlockK = 256;
+
 template <typename W>
 __attribute__((target("avx2,fma"))) void panel_avx2(const float* x, int64_t m, int64_t ldx,
                                                     const W* w, int64_t K, float* acc,
                                                     bool accumulate) {
-  int64_t r = 0;
-  for (; r + 6 <= m; r += 6) tile_avx2<6>(x + r * ldx, ldx, w, K, acc + r * kPanel, accumulate);
-  switch (m - r) {
-    case 5: tile_avx2<5>(x + r * ldx, ldx, w, K, acc + r * kPanel, accumulate); break;
-    case 4: tile_avx2<4>(x + r * ldx, ldx, w, K, acc + r * kPanel, accumulate); break;
-    case 3: tile_avx2<3>(x + r * ldx, ldx, w, K, acc + r * kPanel, accumulate); break;
-    case 2: tile_avx2<2>(x + r * ldx, ldx, w, K, acc + r * kPanel, accumulate); break;
-    case 1: tile_avx2<1>(x + r * ldx, ldx, w, K, acc + r * kPanel, accumulate); break;
-    default: break;
+  for (int64_t k0 = 0; k0 < K; k0 += kBlockK) {
+    const int64_t kc = std::min(kBlockK, K - k0);
+    const bool acc_in = accumulate || k0 > 0;
+    const float* xk = x + k0;
+    const W* wk = w + k0 * kPanel;
+    int64_t r = 0;
+    for (; r + 6 <= m; r += 6) tile_avx2<6>(xk + r * ldx, ldx, wk, kc, acc + r * kPanel, acc_in);
+    float* a = acc + r * kPanel;
+    const float* xr = xk + r * ldx;
+    switch (m - r) {
+      case 5: tile_avx2<5>(xr, ldx, wk, kc, a, acc_in); break;
+      case 4: tile_avx2<4>(xr, ldx, wk, kc, a, acc_in); break;
+      case 3: tile_avx2<3>(xr, ldx, wk, kc, a, acc_in); break;
+      case 2: tile_avx2<2>(xr, ldx, wk, kc, a, acc_in); break;
+      case 1: tile_avx2<1>(xr, ldx, wk, kc, a, acc_in); break;
+      default: break;
+    }
   }
 }
 
