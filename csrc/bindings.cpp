@@ -5,12 +5,14 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
+#include <cmath>
 #include <cstdint>
 #include <sstream>
 #include <string>
 #include <vector>
 
 #include "build_info.h"
+#include "kernels/cached_block.h"
 #include "kernels/packed.h"
 #include "kernels/swiglu_ref.h"
 
@@ -182,6 +184,84 @@ py::array_t<float> packed_experts_forward(const mode::PackedExperts& self, const
   return out;
 }
 
+template <typename T>
+std::vector<T> to_vector(const py::array& a, const char* name, const std::vector<py::ssize_t>& shape) {
+  check_array<T>(a, name, shape);
+  const auto* p = static_cast<const T*>(a.data());
+  return std::vector<T>(p, p + a.size());
+}
+
+std::unique_ptr<mode::CachedBlock> make_cached_block(
+    const py::array& qkv_w, const py::array& proj_w, const py::tuple& experts,
+    const py::object& shared, const py::array& q_gain, const py::array& k_gain,
+    const py::array& attn_gain, const py::array& qkv_bias, const py::array& mlp_gain,
+    const py::object& mlp_shift, const py::array& ids, const py::array& weights, int64_t n_heads,
+    float eps, bool prenorm, const std::string& dtype) {
+  const auto type = mode::parse_weight_type(dtype);
+  check_array<float>(attn_gain, "attn_gain", {-1, -1});
+  const py::ssize_t S = attn_gain.shape(0), D = attn_gain.shape(1);
+  if (S == 0 || D == 0) throw py::value_error("attn_gain: expected [steps, dim] with positive sizes");
+  if (n_heads <= 0 || D % n_heads != 0)
+    throw py::value_error("n_heads must be positive and divide dim=" + std::to_string(D));
+  check_array<int64_t>(ids, "ids", {S, -1});
+  const py::ssize_t k = ids.shape(1);
+  mode::BlockConstants c;
+  c.steps = S;
+  c.dim = D;
+  c.n_heads = n_heads;
+  c.k = k;
+  c.eps = eps;
+  c.prenorm = prenorm;
+  c.q_gain = to_vector<float>(q_gain, "q_gain", {D / n_heads});
+  c.k_gain = to_vector<float>(k_gain, "k_gain", {D / n_heads});
+  c.attn_gain = to_vector<float>(attn_gain, "attn_gain", {S, D});
+  c.mlp_gain = to_vector<float>(mlp_gain, "mlp_gain", {S, D});
+  c.qkv_bias = to_vector<float>(qkv_bias, "qkv_bias", {S, 3 * D});
+  if (!mlp_shift.is_none()) c.mlp_shift = to_vector<float>(py::array::ensure(mlp_shift), "mlp_shift", {S, D});
+  c.ids = to_vector<int64_t>(ids, "ids", {S, k});
+  c.weights = to_vector<float>(weights, "weights", {S, k});
+  for (float w : c.weights)
+    if (!std::isfinite(w)) throw py::value_error("weights: router weights must be finite");
+  check_array<float>(qkv_w, "qkv_w", {3 * D, D});
+  check_array<float>(proj_w, "proj_w", {D, D});
+  auto bank = [&](const py::tuple& t, const char* name) {
+    if (t.size() != 3) throw py::value_error(std::string(name) + ": expected (w_in, b_in, w_out)");
+    auto pe = make_packed_experts(t[0].cast<py::array>(), t[1].cast<py::array>(),
+                                  t[2].cast<py::array>(), dtype);
+    if (pe->dim() != D) throw py::value_error(std::string(name) + ": expert dim must be " + std::to_string(D));
+    return pe;
+  };
+  auto routed = bank(experts, "experts");
+  std::unique_ptr<mode::PackedExperts> shared_bank;
+  if (!shared.is_none()) shared_bank = bank(shared.cast<py::tuple>(), "shared");
+  for (int64_t id : c.ids)
+    if (id < 0 || id >= routed->n_experts())
+      throw py::value_error("ids: expert id " + std::to_string(id) + " out of range [0, " +
+                            std::to_string(routed->n_experts()) + ")");
+  if (k > routed->n_experts()) throw py::value_error("ids: more experts per step than experts");
+  return std::make_unique<mode::CachedBlock>(
+      std::move(c),
+      mode::PackedMatrix(static_cast<const float*>(qkv_w.data()), 3 * D, D, type),
+      mode::PackedMatrix(static_cast<const float*>(proj_w.data()), D, D, type), std::move(routed),
+      std::move(shared_bank));
+}
+
+void cached_block_forward(const mode::CachedBlock& self, py::array& h, int64_t batch,
+                          int64_t tokens, int64_t step, int num_threads) {
+  check_threads(num_threads);
+  check_array<float>(h, "h", {-1, self.dim()});
+  if (!h.writeable()) throw py::value_error("h: must be writeable (it is updated in place)");
+  if (batch < 0 || tokens <= 0 || batch * tokens != h.shape(0))
+    throw py::value_error("h: expected batch * tokens = " + std::to_string(batch * tokens) +
+                          " rows, got " + std::to_string(h.shape(0)));
+  if (step < 0 || step >= self.steps())
+    throw py::value_error("step " + std::to_string(step) + " outside [0, " +
+                          std::to_string(self.steps()) + ")");
+  float* hp = static_cast<float*>(h.mutable_data());
+  py::gil_scoped_release release;
+  self.forward(hp, batch, tokens, step, num_threads);
+}
+
 }  // namespace
 
 PYBIND11_MODULE(_C, m) {
@@ -225,4 +305,17 @@ PYBIND11_MODULE(_C, m) {
         return mode::weight_type_name(p.type());
       })
       .def_property_readonly("nbytes", &mode::PackedExperts::nbytes);
+
+  py::class_<mode::CachedBlock>(m, "CachedBlock")
+      .def(py::init(&make_cached_block), py::arg("qkv_w"), py::arg("proj_w"), py::arg("experts"),
+           py::arg("shared"), py::arg("q_gain"), py::arg("k_gain"), py::arg("attn_gain"),
+           py::arg("qkv_bias"), py::arg("mlp_gain"), py::arg("mlp_shift"), py::arg("ids"),
+           py::arg("weights"), py::arg("n_heads"), py::arg("eps"), py::arg("prenorm"),
+           py::arg("dtype") = "float32",
+           "A transformer block compiled for a schedule: packed weights + per-step folds.")
+      .def("forward", &cached_block_forward, py::arg("h"), py::arg("batch"), py::arg("tokens"),
+           py::arg("step"), py::arg("num_threads") = 0,
+           "Update the residual stream h [batch * tokens, dim] in place for one denoising step.")
+      .def_property_readonly("steps", &mode::CachedBlock::steps)
+      .def_property_readonly("nbytes", &mode::CachedBlock::nbytes);
 }

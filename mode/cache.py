@@ -34,8 +34,8 @@ class CachedMoDE:
     """A MoDE model compiled for one sampling schedule; `.sample(cond, noise)` equals
     `mode.sample(model.eval(), cond, noise, ...)` with the same schedule.
 
-    backend "native": the q/k/v, output and expert matmuls run on weights packed once by mode._C
-    (fp32 or bf16 storage, fp32 activations and accumulation); "torch": the same folded
+    backend "native": each block is one mode._C call on weights packed once (fp32 or bf16
+    storage, fp32 activations and accumulation) with the folds baked in; "torch": the same folded
     computation in PyTorch eager on weight views (the paper's cached fused MLP in PyTorch), in
     the chosen dtype.
     """
@@ -74,7 +74,7 @@ class CachedMoDE:
         self.table = RouteTable.build(model, self.sigmas)
         S, L, D = self.table.steps, cfg.n_layers, cfg.embed_dim
         mdtype = next(model.parameters()).dtype
-        self.nbytes = 0                                              # packed native weights
+        self.nbytes = 0                         # bytes held by the native blocks (packed weights)
         self._shared_ids = torch.zeros(1, dtype=torch.int64)
         self._shared_w = torch.ones(1, dtype=torch.float32)
         sigma = self.sigmas[:S].to(mdtype)
@@ -84,7 +84,7 @@ class CachedMoDE:
         cast = lambda t: t.detach().to(self.act_dtype)  # noqa: E731  (no copy for float32)
         self.noise_token = cast(e)
         self.layers = []
-        for block in model.blocks:
+        for index, block in enumerate(model.blocks):
             attn_gain = block.attn_norm.weight.expand(S, D)
             mlp_gain = block.mlp_norm.weight.expand(S, D)
             attn_shift = e if cfg.noise_in_attention else torch.zeros_like(e)
@@ -93,14 +93,18 @@ class CachedMoDE:
                 g1, b1, g2, b2 = block.film(e).chunk(4, dim=-1)     # [S, D] each
                 attn_gain, mlp_gain = attn_gain * (1 + g1), mlp_gain * (1 + g2)
                 attn_shift, mlp_shift = b1, b2
-            qkv = block.attn.qkv
+            qkv_bias = attn_shift @ block.attn.qkv.weight.T + block.attn.qkv.bias  # [S, 3D]
+            if self.backend == "native":
+                self.layers.append(self._native_block(block, attn_gain, qkv_bias, mlp_gain,
+                                                      mlp_shift, self.table.ids[:, index],
+                                                      self.table.weights[:, index]))
+                continue
             layer = dict(
-                attn_gain=cast(attn_gain.contiguous()),
-                qkv_bias=cast(attn_shift @ qkv.weight.T + qkv.bias),       # [S, 3D]
+                attn_gain=cast(attn_gain.contiguous()), qkv_bias=cast(qkv_bias),
                 q_gain=cast(block.attn.q_norm.weight), k_gain=cast(block.attn.k_norm.weight),
                 mlp_gain=cast(mlp_gain.contiguous()),
                 mlp_shift=None if mlp_shift is None else cast(mlp_shift))
-            layer.update(self._linear_ops(block))
+            layer.update(self._torch_ops(block))
             self.layers.append(layer)
         self.goal_w = cast(model.goal_proj.weight)
         self.obs_w = None if model.obs_proj is None else cast(model.obs_proj.weight)
@@ -123,18 +127,25 @@ class CachedMoDE:
         eps = self.cfg.norm_eps
         return x * x.pow(2).mean(dim=-1, keepdim=True).clamp_min(eps * eps).rsqrt()
 
-    def _linear_ops(self, block: Any) -> dict[str, Any]:
-        """The block's big matmuls as callables: packed native kernels, or PyTorch on views."""
+    def _native_block(self, block: Any, attn_gain: Tensor, qkv_bias: Tensor, mlp_gain: Tensor,
+                      mlp_shift: Tensor | None, ids: Tensor, weights: Tensor) -> Any:
+        moe = block.moe
+        bank = lambda b: (b.w_in, b.b_in, b.w_out)  # noqa: E731
+        native = kernels.CachedBlock(
+            qkv_w=block.attn.qkv.weight, proj_w=block.attn.proj.weight, experts=bank(moe.experts),
+            shared=None if moe.shared is None else bank(moe.shared),
+            q_gain=block.attn.q_norm.weight, k_gain=block.attn.k_norm.weight,
+            attn_gain=attn_gain, qkv_bias=qkv_bias, mlp_gain=mlp_gain, mlp_shift=mlp_shift,
+            ids=ids, weights=weights, n_heads=self.cfg.n_heads, eps=self.cfg.norm_eps,
+            prenorm=self.cfg.block_style == "prenorm",
+            dtype="float32" if self.dtype == torch.float32 else "bfloat16")
+        self.nbytes += native.nbytes
+        return native
+
+    def _torch_ops(self, block: Any) -> dict[str, Any]:
+        """The block's matmuls in PyTorch eager on views of the weights (no per-step copies)."""
         moe = block.moe
         banks = [moe.experts] + ([moe.shared] if moe.shared is not None else [])
-        if self.backend == "native":
-            dt = "float32" if self.dtype == torch.float32 else "bfloat16"
-            qkv = kernels.PackedLinear(block.attn.qkv.weight, dt)
-            proj = kernels.PackedLinear(block.attn.proj.weight, dt)
-            packed = [kernels.PackedExperts(b.w_in, b.b_in, b.w_out, dt) for b in banks]
-            self.nbytes += qkv.nbytes + proj.nbytes + sum(p.nbytes for p in packed)
-            return dict(qkv=qkv, proj=proj, experts=packed[0],
-                        shared=packed[1] if len(packed) > 1 else None)
         qkv_w = block.attn.qkv.weight.detach().to(self.dtype)
         proj_w = block.attn.proj.weight.detach().to(self.dtype)
         weights = [[t.detach().to(self.dtype) for t in (b.w_in, b.b_in, b.w_out)] for b in banks]
@@ -157,6 +168,9 @@ class CachedMoDE:
                     shared=experts_op(weights[1]) if len(weights) > 1 else None)
 
     def _block(self, i: int, layer: int, h: Tensor) -> Tensor:
+        if self.backend == "native":
+            self.layers[layer](h, i)                                # in place
+            return h
         cfg, p = self.cfg, self.layers[layer]
         B, T, D = h.shape
         nh, hd = cfg.n_heads, cfg.head_dim
@@ -195,7 +209,7 @@ class CachedMoDE:
         parts = [cond_tokens, act]
         if cfg.has_noise_token:
             parts.insert(0, self.noise_token[step].expand(B, 1, -1))
-        h = torch.cat(parts, dim=1)
+        h = torch.cat(parts, dim=1).contiguous()
         for layer in range(cfg.n_layers):
             h = self._block(step, layer, h)
         h = self._rms(h[:, -cfg.action_horizon:]) * self.norm_gain

@@ -100,3 +100,37 @@ def kernel_isa() -> str:
 def set_kernel_isa(isa: str) -> None:
     """Force "generic" or "avx2" packed kernels, or "auto"; for tests and benchmarks."""
     _C.set_kernel_isa(isa)
+
+
+class CachedBlock:
+    """One transformer block compiled for a schedule (see csrc/kernels/cached_block.h): packed
+    q/k/v, output and expert weights plus per-step folded gains, q/k/v bias, MLP shift and route
+    table rows. Calling it advances the residual stream of one denoising step in place."""
+
+    def __init__(self, *, qkv_w: Tensor, proj_w: Tensor, experts: tuple[Tensor, Tensor, Tensor],
+                 shared: tuple[Tensor, Tensor, Tensor] | None, q_gain: Tensor, k_gain: Tensor,
+                 attn_gain: Tensor, qkv_bias: Tensor, mlp_gain: Tensor, mlp_shift: Tensor | None,
+                 ids: Tensor, weights: Tensor, n_heads: int, eps: float, prenorm: bool,
+                 dtype: str = "float32"):
+        def f32(t: Tensor, name: str) -> np.ndarray:
+            return _cpu_view(t.detach().float().contiguous(), name, torch.float32)
+
+        def bank(b, name):
+            return None if b is None else tuple(f32(t, f"{name}[{i}]") for i, t in enumerate(b))
+
+        self._impl = _C.CachedBlock(
+            f32(qkv_w, "qkv_w"), f32(proj_w, "proj_w"), bank(experts, "experts"),
+            bank(shared, "shared"), f32(q_gain, "q_gain"), f32(k_gain, "k_gain"),
+            f32(attn_gain, "attn_gain"), f32(qkv_bias, "qkv_bias"), f32(mlp_gain, "mlp_gain"),
+            None if mlp_shift is None else f32(mlp_shift, "mlp_shift"),
+            _cpu_view(ids.contiguous(), "ids", torch.int64), f32(weights, "weights"),
+            int(n_heads), float(eps), bool(prenorm), dtype)
+        self.nbytes = self._impl.nbytes
+
+    def __call__(self, h: Tensor, step: int) -> None:
+        """h [B, T, D] contiguous float32, updated in place."""
+        if not h.is_contiguous():
+            raise ValueError("h: must be contiguous (it is updated in place)")
+        B, T, D = h.shape
+        self._impl.forward(_cpu_view(h, "h", torch.float32).reshape(B * T, D), B, T, step,
+                           torch.get_num_threads())
