@@ -138,3 +138,47 @@ def test_bfloat16_is_close(backend):
     err = (got - ref).abs().max()
     # bf16 weights keep ~3 significant digits; measured errors here are ~1e-2 of the action scale.
     assert err < 0.05 * ref.abs().max()
+
+
+def test_generic_kernels_give_the_same_sampling():
+    """The fallback for CPUs without AVX2 runs the same packed layout."""
+    from mode import kernels
+    cfg = tiny_config(n_layers=2, shared_expert=True)
+    model = trained_like(mode.MoDE(cfg))
+    cond = random_cond(cfg, 2)
+    noise = torch.randn(2, cfg.action_horizon, cfg.action_dim)
+    ref = mode.sample(model, cond, noise)
+    kernels.set_kernel_isa("generic")
+    try:
+        got = mode.compile_cached(model).sample(cond, noise)
+    finally:
+        kernels.set_kernel_isa("auto")
+    assert (got - ref).abs().max() <= 1e-4
+
+
+def test_native_block_rejects_bad_calls():
+    cfg = tiny_config(n_layers=1)
+    fast = mode.compile_cached(mode.MoDE(cfg).eval(), steps=3)
+    block = fast.layers[0]
+    h = torch.randn(2, cfg.n_tokens, cfg.embed_dim)
+    with pytest.raises(ValueError, match="step 3 outside"):
+        block(h, 3)
+    with pytest.raises(ValueError, match="h: dimension 1 must be 32"):
+        block(torch.randn(2, cfg.n_tokens, 31), 0)
+    with pytest.raises(ValueError, match="contiguous"):
+        block(h.transpose(0, 1), 0)
+    before = h.clone()
+    block(h, 2)
+    assert not torch.equal(h, before)       # updated in place
+
+
+def test_compiled_memory_is_close_to_the_expert_weights():
+    cfg = mode.MoDEConfig.preset("small", n_layers=2)
+    model = mode.MoDE(cfg).eval()
+    for dtype, size in (("float32", 4), ("bfloat16", 2)):
+        fast = mode.compile_cached(model, dtype=dtype)
+        expert_bytes = sum(b.moe.experts.w_in.numel() + b.moe.experts.w_out.numel()
+                           for b in model.blocks) * size
+        # Packed experts + packed attention (4D^2 next to 48D^2) + per-step folds, and no copy
+        # per step or expert pair: within the 1.1x budget of the expert weights alone.
+        assert expert_bytes < fast.nbytes <= 1.1 * expert_bytes

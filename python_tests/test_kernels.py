@@ -132,3 +132,89 @@ def test_build_info_and_a_single_openmp_runtime():
     with open("/proc/self/maps") as maps:
         gomp = {line.split()[-1] for line in maps if "libgomp" in line}
     assert len(gomp) <= 1, f"two OpenMP runtimes loaded: {gomp}"
+
+
+# ---- packed kernels (PackedLinear, PackedExperts): both ISAs against PyTorch references -------
+
+def bf16_round(t):
+    return t.to(torch.bfloat16).float()
+
+
+@settings(max_examples=25, deadline=None)
+@given(M=st.integers(0, 30), N=st.integers(1, 70), K=st.integers(1, 300),
+       dtype=st.sampled_from(["float32", "bfloat16"]), bias=st.booleans(),
+       threads=st.integers(1, 3))
+def test_packed_linear_equals_torch(M, N, K, dtype, bias, threads):
+    old_threads = torch.get_num_threads()
+    for isa_name in ("auto", "generic"):
+        kernels.set_kernel_isa(isa_name)
+        try:
+            w = torch.randn(N, K)
+            b = torch.randn(N) if bias else None
+            x = torch.randn(M, K)
+            lin = kernels.PackedLinear(w, dtype)
+            torch.set_num_threads(threads)
+            got = lin(x, b)
+            wr = w if dtype == "float32" else bf16_round(w)
+            ref = x.double() @ wr.double().T + (b.double() if bias else 0)
+            assert got.shape == (M, N)
+            torch.testing.assert_close(got.double(), ref, atol=1e-4 * (1 + K ** 0.5), rtol=1e-4)
+        finally:
+            kernels.set_kernel_isa("auto")
+            torch.set_num_threads(old_threads)
+
+
+@settings(max_examples=25, deadline=None)
+@given(T=st.integers(0, 40), D=st.integers(1, 70), H=st.integers(1, 90), E=st.integers(1, 4),
+       dtype=st.sampled_from(["float32", "bfloat16"]), data=st.data())
+def test_packed_experts_equal_the_reference(T, D, H, E, dtype, data):
+    k = data.draw(st.integers(1, E))
+    ids = torch.tensor(data.draw(st.permutations(range(E)))[:k], dtype=torch.int64)
+    weights = torch.rand(k) + 0.1
+    w_in, b_in, w_out = bank(E, D, H, seed=T * 7 + H)
+    x = torch.randn(T, D)
+    packed = kernels.PackedExperts(w_in, b_in, w_out, dtype)
+    rounded = (w_in, w_out) if dtype == "float32" else (bf16_round(w_in), bf16_round(w_out))
+    ref = loop_reference(x, rounded[0], b_in, rounded[1], ids, weights)
+    for isa_name in ("auto", "generic"):
+        kernels.set_kernel_isa(isa_name)
+        try:
+            got = packed(x, ids, weights)
+        finally:
+            kernels.set_kernel_isa("auto")
+        tol = 2e-5 * (1 + ref.abs().max().item() if T else 1)
+        torch.testing.assert_close(got.double(), ref, atol=tol, rtol=1e-4)
+
+
+def test_packed_bf16_error_against_fp32_is_small_and_stated():
+    """bf16 weights (8-bit mantissa): measured relative error on a 1024-wide expert pair."""
+    E, D, H = 2, 256, 1024
+    w_in, b_in, w_out = bank(E, D, H)
+    x = torch.randn(14, D)
+    ids, w = torch.tensor([0, 1]), torch.tensor([0.6, 0.4])
+    ref = loop_reference(x, w_in, b_in, w_out, ids, w)
+    got = kernels.PackedExperts(w_in, b_in, w_out, "bfloat16")(x, ids, w).double()
+    rel = ((got - ref).norm() / ref.norm()).item()
+    assert rel < 8e-3          # bf16 rounding of each weight is ~2^-9 relative
+
+
+def test_packed_kernels_reject_bad_input():
+    lin = kernels.PackedLinear(torch.randn(8, 4))
+    with pytest.raises(ValueError, match="x: dimension 1 must be 4"):
+        lin(torch.randn(3, 5))
+    with pytest.raises(ValueError, match="bias: dimension 0 must be 8"):
+        lin(torch.randn(3, 4), torch.randn(7))
+    with pytest.raises(ValueError, match="weight dtype must be"):
+        kernels.PackedLinear(torch.randn(8, 4), "float16")
+    with pytest.raises(ValueError, match="both dimensions must be positive"):
+        kernels.PackedLinear(torch.randn(0, 4))
+    experts = kernels.PackedExperts(*bank(3, 8, 4))
+    with pytest.raises(ValueError, match="expert id 3 out of range"):
+        experts(torch.randn(2, 8), torch.tensor([0, 3]), torch.tensor([0.5, 0.5]))
+    with pytest.raises(ValueError, match="not finite"):
+        experts(torch.randn(2, 8), torch.tensor([0, 1]), torch.tensor([float("inf"), 0.5]))
+    with pytest.raises(TypeError, match="ids: expected dtype torch.int64"):
+        experts(torch.randn(2, 8), torch.tensor([0, 1], dtype=torch.int32), torch.tensor([0.5, 0.5]))
+    with pytest.raises(ValueError, match="isa must be"):
+        kernels.set_kernel_isa("sse9")
+    assert kernels.kernel_isa() in ("avx2", "generic")
