@@ -1,0 +1,196 @@
+"""The cached MoDE denoiser D(x; sigma_i) for step i of a fixed schedule, with every fold applied.
+
+Exact folds, all plain algebra (see cache.py for when they are rebuilt):
+- the noise embedding e_i is constant per step, so the noise token is a per-step constant and the
+  noise term of attention, (RMSNorm(x) + e_i) W + b, becomes RMSNorm(x) W + (e_i W + b): a
+  per-(step, layer) q/k/v bias;
+- FiLM (when configured) becomes a per-(step, layer) gain folded into the RMSNorm weight and a
+  shift folded into that bias (attention) or kept as a per-step shift (MLP);
+- the router is gone: each (step, layer) runs its table row's experts, fused.
+
+Two implementations of the blocks share the embedding and output code: TorchCachedDenoiser (plain
+PyTorch on views of the model's weights, an nn.Module that torch.compile can freeze) and
+NativeCachedDenoiser (one mode._C call per block on weights packed once).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from . import kernels
+from .diffusion import EDM
+from .nn import MoDE
+from .route_table import RouteTable
+
+
+@dataclass
+class LayerFolds:
+    attn_gain: Tensor         # [S, D] RMSNorm gain of the attention input (FiLM folded in)
+    qkv_bias: Tensor          # [S, 3D] q/k/v bias with the noise embedding (or FiLM shift) folded in
+    mlp_gain: Tensor          # [S, D]
+    mlp_shift: Tensor | None  # [S, D] FiLM shift of the MLP input, None without FiLM
+
+
+@torch.no_grad()
+def fold_layers(model: MoDE, e: Tensor) -> list[LayerFolds]:
+    """Per-(step, layer) constants from the noise embeddings e [S, D] of the schedule's steps."""
+    cfg = model.cfg
+    folds = []
+    for block in model.blocks:
+        S, D = e.shape
+        attn_gain = block.attn_norm.weight.expand(S, D)
+        mlp_gain = block.mlp_norm.weight.expand(S, D)
+        attn_shift = e if cfg.noise_in_attention else torch.zeros_like(e)
+        mlp_shift = None
+        if block.film is not None:
+            g1, b1, g2, b2 = block.film(e).chunk(4, dim=-1)
+            attn_gain, mlp_gain = attn_gain * (1 + g1), mlp_gain * (1 + g2)
+            attn_shift, mlp_shift = b1, b2
+        qkv_bias = attn_shift @ block.attn.qkv.weight.T + block.attn.qkv.bias
+        folds.append(LayerFolds(attn_gain.contiguous(), qkv_bias, mlp_gain.contiguous(), mlp_shift))
+    return folds
+
+
+def rms(x: Tensor, eps: float) -> Tensor:
+    """x / max(rms(x), eps), without the gain."""
+    return x * x.pow(2).mean(dim=-1, keepdim=True).clamp_min(eps * eps).rsqrt()
+
+
+class CachedDenoiser(nn.Module):
+    """Token embedding and output head of the cached model; subclasses run the blocks.
+
+    forward(x, cond_tokens, step) = D(x; sigma_step) for noisy actions x [B, chunk, A];
+    cond_tokens [B, n_cond, D] from cond_tokens(cond) (constant over one sampling).
+    """
+
+    def __init__(self, model: MoDE, table: RouteTable, act_dtype: torch.dtype):
+        super().__init__()
+        cfg = self.cfg = model.cfg
+        self.act_dtype = act_dtype
+        S = table.steps
+        sigma = table.sigmas[:S].to(next(model.parameters()).dtype)
+        c_skip, c_out, c_in, c_noise = EDM.for_model(model).scalings(sigma)
+        # Python floats: the per-step scalings are constants of the compiled program.
+        self.scalings = [(float(c_skip[i]), float(c_out[i]), float(c_in[i])) for i in range(S)]
+        with torch.no_grad():
+            e = model.noise_emb(c_noise)                               # [S, D]
+        self.folds = fold_layers(model, e)
+        cast = lambda t: t.detach().to(act_dtype)  # noqa: E731  (a view for float32)
+        self.register_buffer("noise_token", cast(e), persistent=False)
+        self.register_buffer("goal_w", cast(model.goal_proj.weight), persistent=False)
+        self.register_buffer("obs_w", None if model.obs_proj is None else
+                             cast(model.obs_proj.weight), persistent=False)
+        self.register_buffer("action_w", cast(model.action_proj.weight), persistent=False)
+        self.register_buffer("pos", cast(model.pos_emb[0]), persistent=False)
+        self.register_buffer("norm_gain", cast(model.norm.weight), persistent=False)
+        self.register_buffer("head_w", cast(model.head.weight), persistent=False)
+        self.register_buffer("head_b", cast(model.head.bias), persistent=False)
+
+    def cond_tokens(self, cond: dict[str, Tensor]) -> Tensor:
+        parts = [(cond["goal"].to(self.act_dtype) @ self.goal_w.T).unsqueeze(1)]
+        if self.obs_w is not None:
+            parts.append(cond["obs"].to(self.act_dtype) @ self.obs_w.T)
+        tokens = torch.cat(parts, dim=1)
+        return tokens + self.pos[: tokens.shape[1]]
+
+    def blocks(self, h: Tensor, step: int) -> Tensor:
+        raise NotImplementedError
+
+    def forward(self, x: Tensor, cond_tokens: Tensor, step: int) -> Tensor:
+        cfg = self.cfg
+        c_skip, c_out, c_in = self.scalings[step]
+        act = (c_in * x).to(self.act_dtype) @ self.action_w.T + self.pos[cond_tokens.shape[1]:]
+        parts = [cond_tokens, act]
+        if cfg.has_noise_token:
+            parts.insert(0, self.noise_token[step].expand(x.shape[0], 1, -1))
+        h = self.blocks(torch.cat(parts, dim=1).contiguous(), step)
+        h = rms(h[:, -cfg.action_horizon:], cfg.norm_eps) * self.norm_gain
+        out = F.linear(h, self.head_w, self.head_b)
+        return c_skip * x + c_out * out.to(x.dtype)
+
+
+class TorchCachedDenoiser(CachedDenoiser):
+    """Blocks in PyTorch eager, experts looped over the step's table row on weight views."""
+
+    def __init__(self, model: MoDE, table: RouteTable, dtype: torch.dtype):
+        super().__init__(model, table, dtype)
+        cast = lambda t: t.detach().to(dtype)  # noqa: E731
+        # Python (expert, weight) lists: constant per step for eager code and for torch.compile.
+        self.routes = [[list(zip(table.ids[i, l].tolist(), table.weights[i, l].tolist()))
+                        for l in range(self.cfg.n_layers)] for i in range(table.steps)]
+        self.has_shared = [block.moe.shared is not None for block in model.blocks]
+        for l, (block, f) in enumerate(zip(model.blocks, self.folds)):
+            moe = block.moe
+            tensors = dict(attn_gain=f.attn_gain, qkv_bias=f.qkv_bias, mlp_gain=f.mlp_gain,
+                           mlp_shift=f.mlp_shift, qkv_w=block.attn.qkv.weight,
+                           proj_w=block.attn.proj.weight, q_gain=block.attn.q_norm.weight,
+                           k_gain=block.attn.k_norm.weight, w_in=moe.experts.w_in,
+                           b_in=moe.experts.b_in, w_out=moe.experts.w_out)
+            if moe.shared is not None:
+                tensors.update(s_in=moe.shared.w_in, s_b=moe.shared.b_in, s_out=moe.shared.w_out)
+            for name, t in tensors.items():
+                self.register_buffer(f"l{l}_{name}", None if t is None else cast(t),
+                                     persistent=False)
+
+    def _expert(self, l: int, prefix: tuple[str, str, str], e: int, m: Tensor) -> Tensor:
+        w_in, b_in, w_out = (getattr(self, f"l{l}_{n}") for n in prefix)
+        value, gate = F.linear(m, w_in[e], b_in[e]).chunk(2, dim=-1)
+        return F.linear(value * F.silu(gate), w_out[e])
+
+    def blocks(self, h: Tensor, step: int) -> Tensor:
+        cfg = self.cfg
+        B, T, D = h.shape
+        eps = cfg.norm_eps
+        for l in range(cfg.n_layers):
+            g = lambda n: getattr(self, f"l{l}_{n}")  # noqa: E731
+            a = (rms(h, eps) * g("attn_gain")[step]).view(B * T, D)
+            qkv = torch.addmm(g("qkv_bias")[step], a, g("qkv_w").T)
+            q, k, v = qkv.view(B, T, 3, cfg.n_heads, cfg.head_dim).unbind(dim=2)
+            q = (rms(q, eps) * g("q_gain")).transpose(1, 2)
+            k = (rms(k, eps) * g("k_gain")).transpose(1, 2)
+            y = F.scaled_dot_product_attention(q, k, v.transpose(1, 2), is_causal=True)
+            h = h + (y.transpose(1, 2).reshape(B * T, D) @ g("proj_w").T).view(B, T, D)
+            m = rms(h, eps) * g("mlp_gain")[step]
+            if g("mlp_shift") is not None:
+                m = m + g("mlp_shift")[step]
+            flat = m.view(B * T, D)
+            out = None
+            for e, w in self.routes[step][l]:
+                y = self._expert(l, ("w_in", "b_in", "w_out"), e, flat) * w
+                out = y if out is None else out + y
+            if self.has_shared[l]:
+                out = out + self._expert(l, ("s_in", "s_b", "s_out"), 0, flat)
+            h = (h if cfg.block_style == "prenorm" else m) + out.view(B, T, D)
+        return h
+
+
+class NativeCachedDenoiser(CachedDenoiser):
+    """Each block is one mode._C call on weights packed once (fp32 or bf16 storage); activations
+    and accumulation stay fp32."""
+
+    def __init__(self, model: MoDE, table: RouteTable, dtype: torch.dtype):
+        super().__init__(model, table, torch.float32)
+        name = {torch.float32: "float32", torch.bfloat16: "bfloat16"}[dtype]
+        bank = lambda b: (b.w_in, b.b_in, b.w_out)  # noqa: E731
+        self.native = []
+        for l, (block, f) in enumerate(zip(model.blocks, self.folds)):
+            moe = block.moe
+            self.native.append(kernels.CachedBlock(
+                qkv_w=block.attn.qkv.weight, proj_w=block.attn.proj.weight,
+                experts=bank(moe.experts), shared=None if moe.shared is None else bank(moe.shared),
+                q_gain=block.attn.q_norm.weight, k_gain=block.attn.k_norm.weight,
+                attn_gain=f.attn_gain, qkv_bias=f.qkv_bias, mlp_gain=f.mlp_gain,
+                mlp_shift=f.mlp_shift, ids=table.ids[:, l], weights=table.weights[:, l],
+                n_heads=self.cfg.n_heads, eps=self.cfg.norm_eps,
+                prenorm=self.cfg.block_style == "prenorm", dtype=name))
+        self.folds = []                     # baked into the native blocks; drop the copies
+        self.nbytes = sum(b.nbytes for b in self.native)
+
+    def blocks(self, h: Tensor, step: int) -> Tensor:
+        for block in self.native:
+            block(h, step)                  # in place
+        return h
