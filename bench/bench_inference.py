@@ -1,0 +1,297 @@
+"""Side-by-side MoDE inference on this CPU: uncached, cached PyTorch, torch.compile, native.
+
+Every method runs in the same process and run, on the same model weights, input and thread count:
+  uncached_eager        (i)    mode.sample on the MoDE model (router + loop over experts)
+  cached_torch_fp32     (ii)   compile_cached(backend="torch"): the paper's cached fused MLP
+  compiled_fp32         (iii)  torch.compile (inductor, freezing) of (ii)
+  compiled_bf16         (iii-b) the same in bf16
+  cached_torch_bf16     (iv)   (ii) in bf16, eager
+  native_fp32           (v)    compile_cached (native packed kernels, fp32 weights)
+  native_bf16           (vi)   compile_cached (native, bf16 weights)
+  dense_active_*        (vii)  a dense transformer with MoDE's active parameters (eager / native)
+  dense_total_*         (viii) a dense transformer with MoDE's total parameters (eager / native)
+Two timings per method: a full 10-step sampling with the real route table (a different expert
+pair per step, so the working set is all experts, as in use) and one denoising step repeated
+(a fixed pair: the weights it touches can stay in cache). Medians with p25/p75 over repeats.
+
+  python bench/bench_inference.py                       # default matrix (~40 min on 2 cores)
+  python bench/bench_inference.py --presets small --batches 1 --methods native_fp32,cached_torch_fp32
+Writes bench/results/inference.json and PNG plots (matplotlib, optional).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+import mode
+from mode.diffusion import get_sigmas
+
+METHODS = ["uncached_eager", "cached_torch_fp32", "compiled_fp32", "compiled_bf16",
+           "cached_torch_bf16", "native_fp32", "native_bf16", "dense_active_eager",
+           "dense_active_native", "dense_total_eager", "dense_total_native"]
+STEP = 5  # the repeated single step (a mid-schedule noise level)
+
+
+def timed(fn, repeats: int, budget_s: float) -> dict:
+    fn()                                                # warm-up (and compile)
+    times = []
+    start = time.perf_counter()
+    while len(times) < repeats and (len(times) < 2 or time.perf_counter() - start < budget_s):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    q = statistics.quantiles(times, n=4) if len(times) >= 2 else [times[0]] * 3
+    return {"median_s": statistics.median(times), "p25_s": q[0], "p75_s": q[2], "n": len(times)}
+
+
+def rss_mb() -> tuple[float, float]:
+    with open("/proc/self/statm") as f:
+        current = int(f.read().split()[1]) * resource.getpagesize() / 2**20
+    return current, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def machine_peaks() -> dict:
+    """Read bandwidth and GEMM throughput measured in this run, with torch's threads."""
+    x = torch.ones(2**28)                               # 1 GiB fp32
+    read = timed(lambda: x.sum(), 5, 10)["median_s"]
+    del x
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    fp32 = timed(lambda: a @ b, 5, 10)["median_s"]
+    ab, bb = a.bfloat16(), b.bfloat16()
+    bf16 = timed(lambda: ab @ bb, 3, 20)["median_s"]
+    flops = 2 * 2048**3
+    return {"read_GBps": 2**30 / read / 1e9, "gemm_fp32_GFLOPs": flops / fp32 / 1e9,
+            "gemm_bf16_GFLOPs": flops / bf16 / 1e9}
+
+
+def analytic(cfg: mode.MoDEConfig, batch: int) -> dict:
+    """FLOPs and weight bytes of one cached forward (router excluded: it is precomputed)."""
+    D, L, H, T = cfg.embed_dim, cfg.n_layers, cfg.expert_hidden, cfg.n_tokens
+    experts = cfg.top_k                              # active experts per token, shared included
+    per_token = L * (2 * 4 * D * D + experts * 2 * 3 * D * H)
+    attention = L * batch * cfg.n_heads * 2 * 2 * cfg.head_dim * T * (T + 1) / 2  # causal QK, PV
+    io = batch * (2 * cfg.goal_dim * D + 2 * cfg.n_obs_tokens * cfg.obs_dim * D
+                  + cfg.action_horizon * 2 * (cfg.action_dim * D + D * cfg.action_dim))
+    params = L * (4 * D * D + experts * (3 * D * H + 2 * H))
+    return {"flops": batch * T * per_token + attention + io, "weight_params": params}
+
+
+def counted_flops(model: mode.MoDE, cond: dict, x: torch.Tensor) -> int:
+    from torch.utils.flop_counter import FlopCounterMode
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        mode.EDM.for_model(model).denoise(model, x, torch.full((x.shape[0],), 0.5), cond)
+    return counter.get_total_flops()
+
+
+def dense_twin(cfg: mode.MoDEConfig, which: str) -> mode.MoDE:
+    """Dense transformer with MoDE's active (k experts) or total (E experts) MLP width."""
+    ratio = cfg.mlp_ratio * (cfg.top_k if which == "active" else cfg.n_experts)
+    return mode.MoDE(mode.MoDEConfig.from_dict({**cfg.to_dict(), "n_experts": 1, "top_k": 1,
+                                                "mlp_ratio": ratio, "shared_expert": False}))
+
+
+def compiled(model: mode.MoDE, dtype: str) -> mode.CachedMoDE:
+    import torch._inductor.config as inductor_config
+    inductor_config.freezing = True
+    torch._dynamo.config.cache_size_limit = 256
+    fast = mode.compile_cached(model, backend="torch", dtype=dtype)
+    fast.denoiser = torch.compile(fast.denoiser, dynamic=False)
+    return fast
+
+
+def build(method: str, model: mode.MoDE, dense: dict) -> tuple[object, mode.MoDE]:
+    if method == "uncached_eager":
+        return None, model
+    if method.startswith("dense_"):
+        _, which, kind = method.split("_")
+        twin = dense[which]
+        return (None if kind == "eager" else mode.compile_cached(twin)), twin
+    if method.startswith("compiled_"):
+        return compiled(model, "float32" if method.endswith("fp32") else "bfloat16"), model
+    backend = "torch" if method.startswith("cached_torch") else "native"
+    return mode.compile_cached(model, backend=backend,
+                               dtype="float32" if method.endswith("fp32") else "bfloat16"), model
+
+
+def run_case(preset: str, batch: int, methods: list[str], args, peaks: dict) -> list[dict]:
+    torch.manual_seed(0)
+    cfg = mode.MoDEConfig.preset(preset)
+    model = mode.MoDE(cfg).eval()
+    with torch.no_grad():           # spread the routers so routes change along the schedule
+        for block in model.blocks:
+            block.moe.router.net[2].weight.mul_(50)
+    dense = {w: dense_twin(cfg, w).eval() for w in ("active", "total")
+             if any(m.startswith(f"dense_{w}") for m in methods)}
+    g = torch.Generator().manual_seed(1)
+    cond = {"goal": torch.randn(batch, cfg.goal_dim, generator=g),
+            "obs": torch.randn(batch, cfg.n_obs_tokens, cfg.obs_dim, generator=g)}
+    noise = torch.randn(batch, cfg.action_horizon, cfg.action_dim, generator=g)
+    sigma_step = float(get_sigmas("exponential", 10)[STEP])
+    size = batch * cfg.n_tokens * mode.count_parameters(model)["active"]
+    if size > args.step_limit:
+        print(f"{preset} B={batch}: skipped (tokens x active params {size:.2g} > --step-limit)")
+        return [{"preset": preset, "batch": batch, "skipped": "over --step-limit"}]
+    chunk_ok = size <= args.chunk_limit
+    reference = mode.sample(model, cond, noise) if chunk_ok else None
+    rows = []
+    for method in methods:
+        if method.startswith("compiled_") and batch > args.compile_max_batch:
+            rows.append({"preset": preset, "batch": batch, "method": method,
+                         "skipped": f"torch.compile only up to batch {args.compile_max_batch}"})
+            continue
+        t0 = time.perf_counter()
+        fast, net = build(method, model, dense)
+        build_s = time.perf_counter() - t0
+        row = {"preset": preset, "batch": batch, "method": method, "build_s": build_s}
+        edm = mode.EDM.for_model(net)
+        if fast is None:
+            x = noise * sigma_step
+            s = torch.full((batch,), sigma_step)
+
+            def step():
+                with torch.inference_mode():
+                    edm.denoise(net, x, s, cond)
+
+            def chunk():
+                return mode.sample(net, cond, noise)
+        else:
+            with torch.inference_mode():
+                ct = fast.denoiser.cond_tokens(cond)
+            x = noise * sigma_step
+
+            def step():
+                with torch.inference_mode():
+                    fast.denoiser(x, ct, STEP)
+
+            def chunk():
+                return fast.sample(cond, noise)
+        row["step"] = timed(step, args.repeats, args.budget)
+        if chunk_ok and (not method.startswith("compiled_") or batch <= args.compile_chunk_batch):
+            row["chunk"] = timed(chunk, max(3, args.repeats // 2), args.budget)
+            if reference is not None and not method.startswith("dense_"):
+                row["max_abs_err_vs_uncached"] = float((chunk() - reference).abs().max())
+        a = analytic(net.cfg, batch)
+        bytes_per = 2 if "bf16" in method else 4
+        t_step = row["step"]["median_s"]
+        row.update(flops_per_forward=a["flops"], weight_bytes_per_forward=a["weight_params"] * bytes_per,
+                   GFLOPs=a["flops"] / t_step / 1e9,
+                   GBps=a["weight_params"] * bytes_per / t_step / 1e9,
+                   fraction_of_gemm_peak=a["flops"] / t_step / 1e9 /
+                   peaks["gemm_bf16_GFLOPs" if "bf16" in method else "gemm_fp32_GFLOPs"],
+                   fraction_of_read_bw=a["weight_params"] * bytes_per / t_step / 1e9 / peaks["read_GBps"])
+        if fast is not None and getattr(fast, "nbytes", 0):
+            row["compiled_bytes"] = fast.nbytes
+        row["rss_mb"], row["peak_rss_mb"] = rss_mb()
+        rows.append(row)
+        chunk_txt = f"{row['chunk']['median_s'] * 1e3:9.1f} ms/chunk" if "chunk" in row else " " * 18
+        print(f"{preset:5s} B={batch:<4d} {method:20s} {t_step * 1e3:9.2f} ms/step {chunk_txt} "
+              f"{row['GFLOPs']:6.1f} GFLOP/s", flush=True)
+        del fast
+        if method.startswith("compiled_"):
+            torch._dynamo.reset()
+    return rows
+
+
+def ratios(rows: list[dict]) -> list[dict]:
+    """The issue's target ratios, for every (preset, batch) measured."""
+    out = []
+    pairs = [("native_bf16", "compiled_bf16"), ("native_bf16", "cached_torch_fp32"),
+             ("native_fp32", "compiled_fp32"), ("native_fp32", "cached_torch_fp32"),
+             ("native_fp32", "uncached_eager"), ("native_bf16", "native_fp32"),
+             ("native_fp32", "dense_active_native"), ("native_fp32", "dense_total_native")]
+    keyed = {(r["preset"], r["batch"], r["method"]): r for r in rows if "step" in r}
+    rows = [r for r in rows if "method" in r]
+    for preset, batch in sorted({(r["preset"], r["batch"]) for r in rows}):
+        for fast, base in pairs:
+            f, b = keyed.get((preset, batch, fast)), keyed.get((preset, batch, base))
+            if not f or not b:
+                continue
+            entry = {"preset": preset, "batch": batch, "method": fast, "vs": base,
+                     "speedup_step": b["step"]["median_s"] / f["step"]["median_s"]}
+            if "chunk" in f and "chunk" in b:
+                entry["speedup_chunk"] = b["chunk"]["median_s"] / f["chunk"]["median_s"]
+            out.append(entry)
+    return out
+
+
+def plot(rows: list[dict], out_dir: Path) -> list[str]:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib not installed: no plots (pip install matplotlib)")
+        return []
+    files = []
+    for preset in sorted({r["preset"] for r in rows}):
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for method in METHODS:
+            pts = sorted((r["flops_per_forward"] / 1e9, r["step"]["median_s"] * 1e3) for r in rows
+                         if r.get("preset") == preset and r.get("method") == method and "step" in r)
+            if pts:
+                ax.plot(*zip(*pts), marker="o", label=method)
+        ax.set(xscale="log", yscale="log", xlabel="GFLOPs per forward (batch 1, 8, 64, 512)",
+               ylabel="ms per forward (one denoising step)", title=f"MoDE inference, {preset} preset")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+        path = out_dir / f"inference_{preset}.png"
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        files.append(str(path))
+    return files
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--presets", default="small,paper")
+    p.add_argument("--batches", default="1,8,64,512")
+    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("--budget", type=float, default=20.0, help="seconds per timing before stopping early")
+    p.add_argument("--chunk-limit", type=float, default=1e10,
+                   help="time full chunks only where tokens x active params <= this")
+    p.add_argument("--step-limit", type=float, default=2.5e11,
+                   help="skip a (preset, batch) whose tokens x active params exceed this")
+    p.add_argument("--compile-max-batch", type=int, default=8)
+    p.add_argument("--compile-chunk-batch", type=int, default=1)
+    p.add_argument("--out", default=str(Path(__file__).parent / "results" / "inference.json"))
+    args = p.parse_args(argv)
+    methods = args.methods.split(",")
+    unknown = sorted(set(methods) - set(METHODS))
+    if unknown:
+        p.error(f"unknown methods {unknown}; choose from {METHODS}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    peaks = machine_peaks()
+    print(json.dumps(peaks))
+    rows = []
+    for preset in args.presets.split(","):
+        for batch in (int(b) for b in args.batches.split(",")):
+            rows += run_case(preset, batch, methods, args, peaks)
+    result = {"machine": {"python": sys.version.split()[0], "torch": torch.__version__,
+                          "threads": torch.get_num_threads(), "cpu": platform.processor(),
+                          "build": mode.build_info(), "kernel_isa": mode.kernels.kernel_isa(),
+                          **peaks},
+              "args": vars(args), "rows": rows, "ratios": ratios(rows)}
+    result["plots"] = plot(rows, out.parent)
+    out.write_text(json.dumps(result, indent=2))
+    for r in result["ratios"]:
+        chunk = f"  chunk x{r['speedup_chunk']:.2f}" if "speedup_chunk" in r else ""
+        print(f"{r['preset']:5s} B={r['batch']:<4d} {r['method']} vs {r['vs']}: "
+              f"step x{r['speedup_step']:.2f}{chunk}")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
