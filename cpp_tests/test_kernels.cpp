@@ -1,12 +1,16 @@
 // ctest: the Eigen reference kernel against a plain triple loop, on odd sizes and thread counts,
 // and its argument checks.
+#include <array>
 #include <cmath>
+#include <cstring>
 #include <cstdio>
 #include <random>
 #include <stdexcept>
 #include <vector>
 
 #include "build_info.h"
+#include "kernels/cached_block.h"
+#include "kernels/packed.h"
 #include "kernels/swiglu_ref.h"
 
 namespace {
@@ -87,6 +91,75 @@ void expect_throw(F f, const char* what) {
   check(false, what);
 }
 
+float bf16_round(float f) {
+  uint32_t bits;
+  std::memcpy(&bits, &f, 4);
+  bits += 0x7fffu + ((bits >> 16) & 1u);
+  bits &= 0xffff0000u;
+  std::memcpy(&f, &bits, 4);
+  return f;
+}
+
+// Packed kernels (both ISAs, both weight types) against the naive loops above.
+void run_packed_case(const Case& c, mode::WeightType type, std::mt19937& rng) {
+  std::normal_distribution<float> n01(0.0f, 1.0f);
+  auto fill = [&](size_t n, float scale) {
+    std::vector<float> v(n);
+    for (auto& f : v) f = scale * n01(rng);
+    return v;
+  };
+  const int64_t T = c.tokens, D = c.dim, H = c.hidden, E = c.experts;
+  auto x = fill(T * D, 1.0f);
+  auto w_in = fill(E * 2 * H * D, 1.0f / std::sqrt(float(D)));
+  auto b_in = fill(E * 2 * H, 0.1f);
+  auto w_out = fill(E * D * H, 1.0f / std::sqrt(float(H)));
+  mode::PackedExperts packed(w_in.data(), b_in.data(), w_out.data(), E, D, H, type);
+  if (type == mode::WeightType::kBF16) {
+    for (auto& f : w_in) f = bf16_round(f);
+    for (auto& f : w_out) f = bf16_round(f);
+  }
+  auto ref = naive(x, w_in, b_in, w_out, c);
+  for (const char* isa : {"auto", "generic"}) {
+    mode::set_kernel_isa(isa);
+    std::vector<float> out(T * D, -1.0f);
+    packed.forward(x.data(), T, c.ids.data(), c.weights.data(), static_cast<int64_t>(c.ids.size()),
+                   out.data(), 2);
+    double max_err = 0.0, max_ref = 0.0;
+    for (size_t i = 0; i < ref.size(); ++i) {
+      max_err = std::fmax(max_err, std::fabs(out[i] - ref[i]));
+      max_ref = std::fmax(max_ref, std::fabs(ref[i]));
+    }
+    const bool ok = max_err <= 1e-4 * (1.0 + max_ref);
+    std::printf("%s packed %s %s T=%lld D=%lld H=%lld max_err=%.3g\n", ok ? "ok  " : "FAIL",
+                mode::weight_type_name(type).c_str(), mode::kernel_isa().c_str(), (long long)T,
+                (long long)D, (long long)H, max_err);
+    if (!ok) ++failures;
+  }
+  mode::set_kernel_isa("auto");
+}
+
+void run_packed_linear(int64_t M, int64_t N, int64_t K, std::mt19937& rng) {
+  std::normal_distribution<float> n01(0.0f, 1.0f);
+  std::vector<float> w(N * K), x(M * K), bias(N);
+  for (auto& f : w) f = n01(rng);
+  for (auto& f : x) f = n01(rng);
+  for (auto& f : bias) f = n01(rng);
+  mode::PackedMatrix packed(w.data(), N, K, mode::WeightType::kF32);
+  std::vector<float> y(M * N);
+  mode::packed_linear(x.data(), M, K, packed, bias.data(), y.data(), N, 2);
+  double max_err = 0.0;
+  for (int64_t m = 0; m < M; ++m)
+    for (int64_t n = 0; n < N; ++n) {
+      double r = bias[n];
+      for (int64_t k = 0; k < K; ++k) r += double(x[m * K + k]) * w[n * K + k];
+      max_err = std::fmax(max_err, std::fabs(r - y[m * N + n]));
+    }
+  const bool ok = max_err <= 1e-3;
+  std::printf("%s packed_linear M=%lld N=%lld K=%lld max_err=%.3g\n", ok ? "ok  " : "FAIL",
+              (long long)M, (long long)N, (long long)K, max_err);
+  if (!ok) ++failures;
+}
+
 }  // namespace
 
 int main() {
@@ -102,6 +175,13 @@ int main() {
   };
   for (const auto& c : cases)
     for (int threads : {1, 2, 3}) run_case(c, threads, rng);
+
+  for (const auto& c : cases)
+    for (auto type : {mode::WeightType::kF32, mode::WeightType::kBF16}) run_packed_case(c, type, rng);
+  for (auto mnk : {std::array<int64_t, 3>{1, 16, 8}, {14, 33, 300}, {7, 5, 1}, {40, 70, 513}})
+    run_packed_linear(mnk[0], mnk[1], mnk[2], rng);
+  expect_throw([] { mode::parse_weight_type("float16"); }, "unknown weight type must throw");
+  expect_throw([] { mode::set_kernel_isa("neon"); }, "unknown isa must throw");
 
   std::vector<float> buf(64, 0.0f);
   std::vector<int64_t> ids{0, 2};
