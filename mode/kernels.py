@@ -6,6 +6,9 @@ The bindings re-check everything themselves, so a wrong call raises instead of c
 
 from __future__ import annotations
 
+import itertools
+import weakref
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -51,12 +54,70 @@ def swiglu_experts_ref(x: Tensor, w_in: Tensor, b_in: Tensor, w_out: Tensor, ids
     return torch.from_numpy(out)
 
 
+# ---- torch.library custom ops: the packed objects are reached through integer handles so that
+# torch.compile can trace calls to them (fake implementations give the output shapes).
+# Weak values: a packed object is freed as soon as its owner drops it.
+_HANDLES: weakref.WeakValueDictionary[int, object] = weakref.WeakValueDictionary()
+_NEXT_HANDLE = itertools.count(1)
+
+
+def _register(obj: object) -> int:
+    handle = next(_NEXT_HANDLE)
+    _HANDLES[handle] = obj
+    return handle
+
+
+def _lookup(handle: int):
+    try:
+        return _HANDLES[handle]
+    except KeyError:
+        raise ValueError(f"no packed kernel object with handle {handle} (was it freed?)") from None
+
+
+@torch.library.custom_op("mode::packed_linear", mutates_args=())
+def _packed_linear_op(x: Tensor, handle: int, bias: Tensor | None) -> Tensor:
+    return _lookup(handle)._run(x, bias)
+
+
+@_packed_linear_op.register_fake
+def _(x: Tensor, handle: int, bias: Tensor | None) -> Tensor:
+    return x.new_empty(*x.shape[:-1], _lookup(handle).out_features)
+
+
+@torch.library.custom_op("mode::packed_experts", mutates_args=())
+def _packed_experts_op(x: Tensor, handle: int, ids: Tensor, weights: Tensor) -> Tensor:
+    return _lookup(handle)._run(x, ids, weights)
+
+
+@_packed_experts_op.register_fake
+def _(x: Tensor, handle: int, ids: Tensor, weights: Tensor) -> Tensor:
+    return torch.empty_like(x)
+
+
+@torch.library.custom_op("mode::cached_block_", mutates_args=("h",))
+def _cached_block_op(h: Tensor, handle: int, step: int) -> None:
+    _lookup(handle)._run(h, step)
+
+
+@_cached_block_op.register_fake
+def _(h: Tensor, handle: int, step: int) -> None:
+    return None
+
+
+class _Handled:
+    """Eager calls go straight to the binding; under torch.compile they go through the custom
+    op (found by handle), which the compiler can trace."""
+
+    def _register(self) -> None:
+        self._handle = _register(self)
+
+
 def _rows(x: Tensor, name: str) -> np.ndarray:
     """[..., K] float32 tensor -> a C-contiguous [M, K] numpy view (copied only if needed)."""
     return _cpu_view(x.reshape(-1, x.shape[-1]).contiguous(), name, torch.float32)
 
 
-class PackedLinear:
+class PackedLinear(_Handled):
     """y = x W^T + bias with W [N, K] packed once in panels of 16 rows ("float32" or "bfloat16";
     bf16 weights are widened in registers, activations and accumulation stay fp32)."""
 
@@ -66,14 +127,20 @@ class PackedLinear:
         self.out_features, self.in_features = self._impl.shape
         self.dtype = dtype
         self.nbytes = self._impl.nbytes
+        self._register()
 
     def __call__(self, x: Tensor, bias: Tensor | None = None) -> Tensor:
+        if torch.compiler.is_compiling():
+            return _packed_linear_op(x, self._handle, bias)
+        return self._run(x, bias)
+
+    def _run(self, x: Tensor, bias: Tensor | None) -> Tensor:
         b = None if bias is None else _cpu_view(bias.contiguous(), "bias", torch.float32)
         y = self._impl.forward(_rows(x, "x"), b, torch.get_num_threads())
         return torch.from_numpy(y).view(*x.shape[:-1], self.out_features)
 
 
-class PackedExperts:
+class PackedExperts(_Handled):
     """An MoE layer's SwiGLU experts packed once; calling it runs the chosen experts fused:
     value/gate GEMM, SiLU * value * router weight in registers, one accumulated down-projection."""
 
@@ -83,9 +150,15 @@ class PackedExperts:
                                                         (w_out, "w_out"))), dtype)
         self.dtype = dtype
         self.nbytes = self._impl.nbytes
+        self._register()
 
     def __call__(self, x: Tensor, ids: Tensor, weights: Tensor) -> Tensor:
         """x [..., D], ids int64 [k], weights float32 [k] -> [..., D]."""
+        if torch.compiler.is_compiling():
+            return _packed_experts_op(x, self._handle, ids, weights)
+        return self._run(x, ids, weights)
+
+    def _run(self, x: Tensor, ids: Tensor, weights: Tensor) -> Tensor:
         y = self._impl.forward(_rows(x, "x"), _cpu_view(ids.contiguous(), "ids", torch.int64),
                                _cpu_view(weights.contiguous(), "weights", torch.float32),
                                torch.get_num_threads())
@@ -102,7 +175,7 @@ def set_kernel_isa(isa: str) -> None:
     _C.set_kernel_isa(isa)
 
 
-class CachedBlock:
+class CachedBlock(_Handled):
     """One transformer block compiled for a schedule (see csrc/kernels/cached_block.h): packed
     q/k/v, output and expert weights plus per-step folded gains, q/k/v bias, MLP shift and route
     table rows. Calling it advances the residual stream of one denoising step in place."""
@@ -126,9 +199,16 @@ class CachedBlock:
             _cpu_view(ids.contiguous(), "ids", torch.int64), f32(weights, "weights"),
             int(n_heads), float(eps), bool(prenorm), dtype)
         self.nbytes = self._impl.nbytes
+        self._register()
 
     def __call__(self, h: Tensor, step: int) -> None:
         """h [B, T, D] contiguous float32, updated in place."""
+        if torch.compiler.is_compiling():
+            _cached_block_op(h, self._handle, step)
+            return
+        self._run(h, step)
+
+    def _run(self, h: Tensor, step: int) -> None:
         if not h.is_contiguous():
             raise ValueError("h: must be contiguous (it is updated in place)")
         B, T, D = h.shape

@@ -218,3 +218,19 @@ def test_packed_kernels_reject_bad_input():
     with pytest.raises(ValueError, match="isa must be"):
         kernels.set_kernel_isa("sse9")
     assert kernels.kernel_isa() in ("avx2", "generic")
+
+
+def test_packed_kernels_trace_under_torch_compile():
+    """Registered as torch.library custom ops: a user's torch.compile keeps them in one graph."""
+    w_in, b_in, w_out = bank(3, 16, 24)
+    experts = kernels.PackedExperts(w_in, b_in, w_out)
+    lin = kernels.PackedLinear(torch.randn(16, 16))
+    ids, w = torch.tensor([2, 0]), torch.tensor([0.25, 0.75])
+
+    def f(x):
+        return experts(lin(x).relu(), ids, w) * 2
+
+    x = torch.randn(5, 16)
+    got = torch.compile(f, fullgraph=True, backend="eager")(x)
+    torch.testing.assert_close(got, f(x))
+    torch.library.opcheck(torch.ops.mode.packed_experts.default, (x, experts._handle, ids, w))
