@@ -66,11 +66,11 @@ def machine_peaks() -> dict:
     del x
     a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
     fp32 = timed(lambda: a @ b, 5, 10)["median_s"]
-    ab, bb = a.bfloat16(), b.bfloat16()
+    # bf16 at 1024^3: without AVX512-BF16/AMX torch's bf16 GEMM can be ~1 GFLOP/s.
+    ab, bb = a[:1024, :1024].bfloat16(), b[:1024, :1024].bfloat16()
     bf16 = timed(lambda: ab @ bb, 3, 20)["median_s"]
-    flops = 2 * 2048**3
-    return {"read_GBps": 2**30 / read / 1e9, "gemm_fp32_GFLOPs": flops / fp32 / 1e9,
-            "gemm_bf16_GFLOPs": flops / bf16 / 1e9}
+    return {"read_GBps": 2**30 / read / 1e9, "gemm_fp32_GFLOPs": 2 * 2048**3 / fp32 / 1e9,
+            "gemm_bf16_GFLOPs": 2 * 1024**3 / bf16 / 1e9}
 
 
 def analytic(cfg: mode.MoDEConfig, batch: int) -> dict:
@@ -147,6 +147,13 @@ def run_case(preset: str, batch: int, methods: list[str], args, peaks: dict) -> 
         if method.startswith("compiled_") and batch > args.compile_max_batch:
             rows.append({"preset": preset, "batch": batch, "method": method,
                          "skipped": f"torch.compile only up to batch {args.compile_max_batch}"})
+            continue
+        torch_bf16 = method in ("compiled_bf16", "cached_torch_bf16")
+        if torch_bf16 and analytic(cfg, batch)["flops"] > args.torch_bf16_max_flops:
+            rows.append({"preset": preset, "batch": batch, "method": method,
+                         "skipped": f"torch bf16 GEMM measured {peaks['gemm_bf16_GFLOPs']:.1f} "
+                                    "GFLOP/s here: over --torch-bf16-max-flops"})
+            print(f"{preset:5s} B={batch:<4d} {method:20s} skipped (torch bf16 too slow here)")
             continue
         t0 = time.perf_counter()
         fast, net = build(method, model, dense)
@@ -263,6 +270,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--step-limit", type=float, default=2.5e11,
                    help="skip a (preset, batch) whose tokens x active params exceed this")
     p.add_argument("--compile-max-batch", type=int, default=8)
+    p.add_argument("--torch-bf16-max-flops", type=float, default=6e10,
+                   help="skip the PyTorch bf16 baselines above this many FLOPs per forward")
     p.add_argument("--compile-chunk-batch", type=int, default=1)
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "inference.json"))
     args = p.parse_args(argv)
@@ -273,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     peaks = machine_peaks()
-    print(json.dumps(peaks))
+    print(json.dumps(peaks), flush=True)
     rows = []
     for preset in args.presets.split(","):
         for batch in (int(b) for b in args.batches.split(",")):

@@ -12,9 +12,12 @@ from .kernels import build_info
 from .nn import MoDE, count_parameters
 from .route_table import NotCacheableError, RouteTable
 from .cache import CachedMoDE, compile_cached
+from .data import DemoDataset, NormStats, write_demos
+from .policy import CachedPolicy, MoDEPolicy, PolicyConfig
 
 __version__ = "0.1.0"
 
-__all__ = ["CachedMoDE", "EDM", "MoDE", "MoDEConfig", "NotCacheableError", "RouteTable",
+__all__ = ["CachedMoDE", "CachedPolicy", "DemoDataset", "MoDEPolicy", "NormStats", "PolicyConfig",
+           "write_demos", "EDM", "MoDE", "MoDEConfig", "NotCacheableError", "RouteTable",
            "__version__", "build_info", "compile_cached", "count_parameters", "get_sigmas",
            "sample"]

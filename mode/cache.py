@@ -102,7 +102,12 @@ def compile_cached(model: Any, steps: int = 10, schedule: str = "exponential",
                    backend: str = "native") -> CachedMoDE:
     """Precompute the experts of every denoising step and return a fast inference object.
 
-    Raises NotCacheableError (a ValueError) for token routing instead of silently falling back.
+    Given a MoDEPolicy, returns a CachedPolicy (same predict_action_chunk / select_action). Raises
+    NotCacheableError (a ValueError) for token routing instead of silently falling back.
     """
+    from .policy import CachedPolicy, MoDEPolicy
+    if isinstance(model, MoDEPolicy):
+        return CachedPolicy(model, steps=steps, schedule=schedule, sigma_min=sigma_min,
+                            sigma_max=sigma_max, dtype=dtype, backend=backend)
     return CachedMoDE(model, steps=steps, schedule=schedule, sigma_min=sigma_min,
                       sigma_max=sigma_max, dtype=dtype, backend=backend)

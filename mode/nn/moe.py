@@ -23,6 +23,8 @@ class MoELayer(nn.Module):
         self.experts = SwiGLUExperts(cfg.n_routed_experts, D, H, cfg.mlp_dropout)
         self.shared = SwiGLUExperts(1, D, H, cfg.mlp_dropout) if cfg.shared_expert else None
         self.router = Router(D, cfg.n_routed_experts, cfg.router_init_std) if cfg.has_router else None
+        # False when fine-tuning with frozen routers: training then routes like evaluation.
+        self.sample_routing = True
 
     def route(self, x: Tensor, noise_emb: Tensor,
               generator: torch.Generator | None = None) -> Routing | None:
@@ -31,7 +33,7 @@ class MoELayer(nn.Module):
             return None
         cfg = self.cfg
         B, T, _ = x.shape
-        sample = self.training
+        sample = self.training and self.sample_routing
         if cfg.routing == "token":
             probs = self.router(x)                                  # [B, T, E]
             ids, weights = select_experts(probs, cfg.routed_top_k, sample, generator)

@@ -1,0 +1,273 @@
+"""Training a MoDEPolicy on demonstrations: AdamW, warm-up/hold/cosine schedule, EMA, atomic
+checkpoints and exact resume.
+
+Checkpoints live in <out>/checkpoints/step_<n>/ (policy weights, EMA weights, normalisation,
+config as safetensors/JSON; optimizer, RNG and data-order state in train_state.pt, read back with
+torch.load(weights_only=True)). A checkpoint is written into step_<n>.tmp/ and renamed, then the
+`latest` pointer file is replaced atomically, so an interrupted write leaves the previous
+checkpoint in force. `resume=True` continues exactly where the latest checkpoint stopped: same
+data order, same noise draws, same dropout masks.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import torch
+from torch import nn
+
+from .data import DemoDataset
+from .policy import MoDEPolicy, collate
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 2000
+    batch_size: int = 64
+    lr: float = 1e-4
+    beta1: float = 0.9
+    beta2: float = 0.95
+    weight_decay: float = 0.05
+    """Applied to matrices and conv kernels only; biases, norm gains, positional and task
+    embeddings are exempt (decaying them only shrinks offsets and scales)."""
+    warmup_frac: float = 0.02
+    """Linear warm-up from 0.1x lr over this fraction of the steps, then hold_frac at lr, then
+    cosine to 0 (MODE_FACTS section 6)."""
+    hold_frac: float = 0.08
+    ema: bool = True
+    ema_max: float = 0.9999
+    grad_accum: int = 1
+    bf16: bool = False
+    """bf16 autocast for the forward pass (weights and optimizer stay fp32)."""
+    seed: int = 0
+    ckpt_every: int = 500
+    log_every: int = 50
+    num_workers: int = 0
+    freeze_routers: bool = False
+    """Fine-tuning: routers frozen and deterministic, load-balancing loss off (the paper)."""
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "grad_accum", "ckpt_every", "log_every"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name}={getattr(self, name)!r}: must be a "
+                                 "positive integer")
+        if not self.lr > 0:
+            raise ValueError(f"TrainConfig.lr={self.lr!r}: must be > 0")
+        if not 0 <= self.warmup_frac + self.hold_frac <= 1:
+            raise ValueError("TrainConfig.warmup_frac + hold_frac must be in [0, 1]")
+
+
+def lr_factor(step: int, total: int, warmup_frac: float, hold_frac: float) -> float:
+    """Multiplier of the base lr at optimizer step `step` (0-based)."""
+    warm, hold = int(warmup_frac * total), int(hold_frac * total)
+    if step < warm:
+        return 0.1 + 0.9 * step / max(warm, 1)
+    if step < warm + hold:
+        return 1.0
+    rest = max(total - warm - hold, 1)
+    return 0.5 * (1 + math.cos(math.pi * min(step - warm - hold, rest) / rest))
+
+
+class EMA:
+    """Exponential moving average of the trainable weights; decay warms up as
+    1 - (1 + step)^(-2/3), capped at `max_decay`."""
+
+    def __init__(self, model: nn.Module, max_decay: float = 0.9999):
+        self.max_decay = max_decay
+        self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+    def decay(self, step: int) -> float:
+        return min(1 - (1 + step) ** (-2 / 3), self.max_decay)
+
+    @torch.no_grad()
+    def update(self, model: nn.Module, step: int) -> None:
+        d = self.decay(step)
+        for k, v in model.state_dict().items():
+            if v.is_floating_point():
+                self.shadow[k].mul_(d).add_(v.detach(), alpha=1 - d)
+            else:
+                self.shadow[k].copy_(v)
+
+
+def param_groups(policy: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
+    decay, no_decay = [], []
+    for name, p in policy.named_parameters():
+        if not p.requires_grad:
+            continue
+        exempt = p.dim() < 2 or name.endswith(("pos_emb", "table.weight"))
+        (no_decay if exempt else decay).append(p)
+    return [{"params": decay, "weight_decay": weight_decay},
+            {"params": no_decay, "weight_decay": 0.0}]
+
+
+def freeze_routers(policy: MoDEPolicy) -> None:
+    """Fine-tuning as in the paper: routers frozen (and deterministic), no balance loss."""
+    for block in policy.model.blocks:
+        router = block.moe.router
+        if router is not None:
+            router.requires_grad_(False)
+        block.moe.sample_routing = False
+    policy.model.cfg.lb_weight = 0.0
+
+
+def batches(n: int, batch_size: int, seed: int, epoch: int, pos: int) -> Iterator[tuple[list[int], int, int]]:
+    """Deterministic shuffled batches from (epoch, pos): yields (indices, epoch', pos') where
+    (epoch', pos') is the state after the batch. Partial batches at an epoch end are dropped."""
+    if n < batch_size:
+        raise ValueError(f"the dataset has {n} windows, fewer than batch_size={batch_size}")
+    while True:
+        perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch))
+        while pos + batch_size <= n:
+            idx = perm[pos: pos + batch_size].tolist()
+            pos += batch_size
+            yield idx, epoch, pos
+        epoch, pos = epoch + 1, 0
+
+
+class Trainer:
+    def __init__(self, policy: MoDEPolicy, dataset: DemoDataset, config: TrainConfig,
+                 out_dir: str | Path, on_log: Callable[[dict[str, float]], None] | None = None):
+        self.policy, self.dataset, self.cfg = policy, dataset, config
+        self.out = Path(out_dir)
+        self.ckpt_dir = self.out / "checkpoints"
+        self.on_log = on_log
+        if config.freeze_routers:
+            freeze_routers(policy)
+        self.opt = torch.optim.AdamW(param_groups(policy, config.weight_decay), lr=config.lr,
+                                     betas=(config.beta1, config.beta2))
+        self.ema = EMA(policy, config.ema_max) if config.ema else None
+        self.gen = torch.Generator().manual_seed(config.seed)      # EDM sigma and noise draws
+        self.step = 0
+        self.epoch, self.pos = 0, 0
+        self.history: list[dict[str, float]] = []
+
+    # ---- checkpoints ---------------------------------------------------------------------
+    def save_checkpoint(self) -> Path:
+        from safetensors.torch import save_file
+        final = self.ckpt_dir / f"step_{self.step:08d}"
+        tmp = final.with_name(final.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        self.policy.save_pretrained(tmp)
+        if self.ema is not None:
+            save_file({k: v.contiguous() for k, v in self.ema.shadow.items()},
+                      str(tmp / "ema.safetensors"))
+        torch.save({"optimizer": self.opt.state_dict(), "step": self.step, "epoch": self.epoch,
+                    "pos": self.pos, "rng": torch.get_rng_state(), "gen": self.gen.get_state(),
+                    "history": self.history, "train_config": asdict(self.cfg)},
+                   tmp / "train_state.pt")
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+        pointer = self.ckpt_dir / "latest"
+        pointer_tmp = self.ckpt_dir / "latest.tmp"
+        pointer_tmp.write_text(final.name + "\n")
+        os.replace(pointer_tmp, pointer)
+        return final
+
+    def latest_checkpoint(self) -> Path | None:
+        pointer = self.ckpt_dir / "latest"
+        if not pointer.is_file():
+            return None
+        path = self.ckpt_dir / pointer.read_text().strip()
+        return path if path.is_dir() else None
+
+    def load_checkpoint(self, path: Path) -> None:
+        from safetensors.torch import load_file
+        weights = load_file(str(path / "model.safetensors"))
+        self.policy.load_state_dict(weights)
+        if self.ema is not None:
+            self.ema.shadow = load_file(str(path / "ema.safetensors"))
+        state = torch.load(path / "train_state.pt", weights_only=True)
+        self.opt.load_state_dict(state["optimizer"])
+        self.step, self.epoch, self.pos = state["step"], state["epoch"], state["pos"]
+        torch.set_rng_state(state["rng"])
+        self.gen.set_state(state["gen"])
+        self.history = list(state["history"])
+
+    # ---- the loop ------------------------------------------------------------------------
+    def fit(self, resume: bool = False, stop_at: int | None = None) -> list[dict[str, float]]:
+        """Train to cfg.steps (or stop early at `stop_at`, for tests of interruption)."""
+        cfg, policy = self.cfg, self.policy
+        if resume:
+            latest = self.latest_checkpoint()
+            if latest is not None:
+                self.load_checkpoint(latest)
+        end = min(cfg.steps, stop_at) if stop_at is not None else cfg.steps
+        stream = batches(len(self.dataset), cfg.batch_size, cfg.seed, self.epoch, self.pos)
+        bar = None
+        if cfg.progress:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=cfg.steps, initial=self.step, desc="train", dynamic_ncols=True)
+        policy.train()
+        t0, seen = time.perf_counter(), 0
+        while self.step < end:
+            factor = lr_factor(self.step, cfg.steps, cfg.warmup_frac, cfg.hold_frac)
+            for group in self.opt.param_groups:
+                group["lr"] = cfg.lr * factor
+            self.opt.zero_grad(set_to_none=True)
+            loss_sum, mse_sum, lb_sum = 0.0, 0.0, 0.0
+            for _ in range(cfg.grad_accum):
+                idx, self.epoch, self.pos = next(stream)
+                batch = collate([self.dataset[i] for i in idx], policy.config)
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                    loss, info = policy(batch, generator=self.gen)
+                (loss / cfg.grad_accum).backward()
+                loss_sum += float(loss) / cfg.grad_accum
+                mse_sum += float(info["mse"]) / cfg.grad_accum
+                lb_sum += float(info["lb_loss"]) / cfg.grad_accum
+                seen += len(idx)
+            if not math.isfinite(loss_sum):
+                raise FloatingPointError(f"non-finite loss {loss_sum} at step {self.step}")
+            self.opt.step()
+            if self.ema is not None:
+                self.ema.update(policy, self.step)
+            self.step += 1
+            record = {"step": self.step, "loss": loss_sum, "mse": mse_sum, "lb_loss": lb_sum,
+                      "lr": cfg.lr * factor}
+            self.history.append(record)
+            if bar is not None:
+                bar.update(1)
+                if self.step % cfg.log_every == 0 or self.step == end:
+                    rate = seen / max(time.perf_counter() - t0, 1e-9)
+                    bar.set_postfix(loss=f"{loss_sum:.4f}", lr=f"{record['lr']:.2e}",
+                                    samples_s=f"{rate:.0f}")
+            if self.on_log is not None and self.step % cfg.log_every == 0:
+                self.on_log(record)
+            if self.step % cfg.ckpt_every == 0 or self.step == cfg.steps:
+                self.save_checkpoint()
+        if bar is not None:
+            bar.close()
+        if self.step == cfg.steps:
+            self.export()
+        return self.history
+
+    def export(self) -> Path:
+        """<out>/policy: the policy with EMA weights (what evaluation should load)."""
+        weights = self.ema.shadow if self.ema is not None else None
+        self.policy.save_pretrained(self.out / "policy", state_dict=weights)
+        (self.out / "train_config.json").write_text(json.dumps(asdict(self.cfg), indent=2) + "\n")
+        return self.out / "policy"
+
+
+@torch.no_grad()
+def action_mse(policy: MoDEPolicy, dataset: DemoDataset, n: int = 256, seed: int = 0,
+               batch_size: int = 64) -> float:
+    """Masked MSE (environment units) between sampled chunks and the demonstrated ones."""
+    g = torch.Generator().manual_seed(seed)
+    idx = torch.randperm(len(dataset), generator=g)[:n].tolist()
+    total, count = 0.0, 0.0
+    for start in range(0, len(idx), batch_size):
+        batch = collate([dataset[i] for i in idx[start: start + batch_size]], policy.config)
+        noise = torch.randn(batch["action"].shape, generator=g)
+        pred = policy.predict_action_chunk(batch, noise=noise)
+        err = ((pred - batch["action"]) ** 2).mean(-1) * batch["action_mask"]
+        total += float(err.sum())
+        count += float(batch["action_mask"].sum())
+    return total / max(count, 1.0)

@@ -1,0 +1,82 @@
+import h5py
+import numpy as np
+import pytest
+import torch
+
+import mode
+from mode.data import DatasetError
+from policy_fixtures import make_file, synthetic_episodes
+
+
+def test_windows_padding_and_masks(tmp_path):
+    eps = [{"actions": np.arange(6, dtype=np.float32).reshape(3, 2),
+            "obs": {"state": np.arange(3, dtype=np.float32).reshape(3, 1)}, "instruction": "a"},
+           {"actions": np.ones((12, 2), np.float32), "obs": {"state": np.zeros((12, 1), np.float32)},
+            "instruction": "b"}]
+    mode.write_demos(tmp_path / "d.hdf5", eps)
+    ds = mode.DemoDataset(tmp_path / "d.hdf5", ["state"], chunk=5, goal_key="state")
+    assert len(ds) == 15
+    first = ds[0]
+    assert first["actions"].tolist() == [[0, 1], [2, 3], [4, 5], [4, 5], [4, 5]]
+    assert first["action_mask"].tolist() == [1, 1, 1, 0, 0]
+    last = ds[2]
+    assert last["actions"][0].tolist() == [4, 5] and last["action_mask"].tolist() == [1, 0, 0, 0, 0]
+    assert last["obs"]["state"].tolist() == [2.0] and last["goal_state"].tolist() == [2.0]
+    assert first["instruction"] == "a" and ds[3]["instruction"] == "b"
+    assert ds[3]["action_mask"].sum() == 5
+
+
+def test_libero_instruction_and_layout_are_read(tmp_path):
+    path = tmp_path / "libero.hdf5"
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["problem_info"] = '{"language_instruction": "put the bowl on the plate"}'
+        g = data.create_group("demo_0")
+        g.create_dataset("actions", data=np.zeros((4, 7), np.float32))
+        g.create_dataset("obs/joint_states", data=np.zeros((4, 7), np.float32))
+    ds = mode.DemoDataset(path, ["joint_states"], chunk=10)
+    assert ds[0]["instruction"] == "put the bowl on the plate" and len(ds) == 4
+
+
+def test_bad_files_give_clear_errors(tmp_path):
+    with pytest.raises(DatasetError, match="no such file"):
+        mode.DemoDataset(tmp_path / "missing.hdf5", ["state"])
+    (tmp_path / "junk.hdf5").write_bytes(b"not hdf5 at all")
+    with pytest.raises(DatasetError, match="not a readable HDF5"):
+        mode.DemoDataset(tmp_path / "junk.hdf5", ["state"])
+    with h5py.File(tmp_path / "empty.hdf5", "w") as f:
+        f.create_group("data")
+    with pytest.raises(DatasetError, match="no demonstrations"):
+        mode.DemoDataset(tmp_path / "empty.hdf5", ["state"])
+    path = make_file(tmp_path / "d.hdf5", n_per_task=1)
+    with pytest.raises(DatasetError, match="has no obs/rgb"):
+        mode.DemoDataset(path, ["rgb"])
+    with pytest.raises(DatasetError, match="NaN"):
+        mode.write_demos(tmp_path / "nan.hdf5", [{"actions": np.full((3, 2), np.nan), "obs": {}}])
+    with pytest.raises(DatasetError, match="has 2 steps"):
+        mode.write_demos(tmp_path / "bad.hdf5", [{"actions": np.zeros((3, 2)),
+                                                 "obs": {"state": np.zeros((2, 1))}}])
+    assert not (tmp_path / "bad.hdf5").exists()
+
+
+def test_normalisation_statistics_and_round_trip(tmp_path):
+    path = make_file(tmp_path / "d.hdf5", n_per_task=2)
+    ds = mode.DemoDataset(path, ["state"])
+    stats = mode.NormStats.compute(ds, ["state"])
+    eps = synthetic_episodes(n_per_task=2)
+    acts = np.concatenate([e["actions"] for e in eps])
+    states = np.concatenate([e["obs"]["state"] for e in eps])
+    np.testing.assert_allclose(stats.action_min, acts.min(0), rtol=1e-6)
+    np.testing.assert_allclose(stats.action_max, acts.max(0), rtol=1e-6)
+    np.testing.assert_allclose(stats.state_mean["state"], states.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(stats.state_std["state"], states.std(0), rtol=1e-4)
+    a = torch.from_numpy(acts)
+    n = stats.normalize_actions(a)
+    assert n.min() >= -1 - 1e-6 and n.max() <= 1 + 1e-6
+    torch.testing.assert_close(stats.unnormalize_actions(n), a, atol=1e-5, rtol=1e-5)
+    again = mode.NormStats.from_tensors(stats.to_tensors())
+    torch.testing.assert_close(again.state_std["state"], stats.state_std["state"])
+    with pytest.raises(KeyError, match="no normalisation statistics for state 'joints'"):
+        stats.normalize_state("joints", torch.zeros(1, 6))
+    with pytest.raises(ValueError, match="missing action.min"):
+        mode.NormStats.from_tensors({"state.state.mean": torch.zeros(6)})

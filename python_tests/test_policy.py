@@ -1,0 +1,178 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import mode
+from mode.nn.encoders import FiLMResNet, random_shift
+from mode.policy import CheckpointError, collate
+from policy_fixtures import TASKS, make_file, tiny_policy
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = make_file(tmp_path_factory.mktemp("data") / "demos.hdf5", n_per_task=6)
+    return mode.DemoDataset(path, ["state"], chunk=5)
+
+
+def obs_batch(dataset, idx):
+    """Observations (no actions) of dataset windows, with the state + task layout."""
+    config = mode.PolicyConfig.create("small", state_dim=6, action_dim=3, chunk=5)
+    batch = collate([dataset[i] for i in idx], config)
+    return {k: v for k, v in batch.items() if not k.startswith("action")}
+
+
+def test_policy_predicts_chunks_in_environment_units(dataset):
+    policy = tiny_policy(dataset)
+    obs = obs_batch(dataset, [0, 50, 100])
+    noise = torch.randn(3, 5, 3)
+    a = policy.predict_action_chunk(obs, noise=noise)
+    b = policy.predict_action_chunk(obs, noise=noise)
+    assert a.shape == (3, 5, 3) and torch.equal(a, b)
+    # Un-normalised: the network's [-1, 1] output maps to the demonstrated range.
+    raw = mode.sample(policy.model.eval(), policy.encode(obs), noise)
+    torch.testing.assert_close(a, policy.stats.unnormalize_actions(raw))
+
+
+def test_select_action_runs_the_chunk_then_replans(dataset):
+    policy = tiny_policy(dataset)
+    obs = obs_batch(dataset, [0])
+    torch.manual_seed(3)
+    chunk = policy.predict_action_chunk(obs)
+    torch.manual_seed(3)
+    policy.reset()
+    got = [policy.select_action(obs) for _ in range(5)]
+    torch.testing.assert_close(torch.stack(got, dim=1), chunk)
+    assert len(policy._queue) == 0
+    policy.select_action(obs)
+    assert len(policy._queue) == 4
+
+
+def test_save_and_load_give_bit_identical_actions(dataset, tmp_path):
+    policy = tiny_policy(dataset)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    policy.save_pretrained(tmp_path / "p")
+    loaded = mode.MoDEPolicy.from_pretrained(tmp_path / "p")
+    obs = obs_batch(dataset, [1, 2])
+    noise = torch.randn(2, 5, 3)
+    assert torch.equal(policy.predict_action_chunk(obs, noise), loaded.predict_action_chunk(obs, noise))
+    assert sorted(p.name for p in (tmp_path / "p").iterdir()) == \
+        ["config.json", "model.safetensors", "normalization.safetensors"]
+
+
+def test_bad_checkpoints_give_clear_errors(dataset, tmp_path):
+    policy = tiny_policy(dataset)
+    policy.save_pretrained(tmp_path / "p")
+    with pytest.raises(CheckpointError, match="missing config.json"):
+        mode.MoDEPolicy.from_pretrained(tmp_path / "nothing")
+    data = (tmp_path / "p" / "model.safetensors").read_bytes()
+    (tmp_path / "p" / "model.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="corrupt or truncated"):
+        mode.MoDEPolicy.from_pretrained(tmp_path / "p")
+    policy.save_pretrained(tmp_path / "p")
+    cfg = json.loads((tmp_path / "p" / "config.json").read_text())
+    cfg["model"]["embed_dim"] = 128
+    (tmp_path / "p" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="do not match the config"):
+        mode.MoDEPolicy.from_pretrained(tmp_path / "p")
+    cfg["format_version"] = 99
+    (tmp_path / "p" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="format_version 99"):
+        mode.MoDEPolicy.from_pretrained(tmp_path / "p")
+    (tmp_path / "p" / "config.json").write_text("{broken")
+    with pytest.raises(CheckpointError, match="invalid JSON"):
+        mode.MoDEPolicy.from_pretrained(tmp_path / "p")
+
+
+def test_observation_validation(dataset):
+    policy = tiny_policy(dataset)
+    obs = obs_batch(dataset, [0, 1])
+    cases = [
+        ({k: v for k, v in obs.items() if k != "observation.state"}, "missing keys \\['observation.state'\\]"),
+        ({**obs, "observation.images.wrist": torch.zeros(2, 3, 8, 8)}, "unknown keys"),
+        ({**obs, "observation.state": torch.zeros(2, 5)}, "observation.state: expected shape \\[B, 6\\]"),
+        ({**obs, "observation.state": torch.zeros(2, 6, dtype=torch.float64)}, "expected float32"),
+        ({**obs, "observation.state": torch.full((2, 6), float("nan"))}, "NaN"),
+        ({**obs, "task": ["open the drawer"]}, "1 instructions for a batch of 2"),
+        ({**obs, "task": "open the drawer"}, "list of instruction strings"),
+        ({**obs, "task": ["fly to the moon"] * 2}, "was not seen in training"),
+    ]
+    for bad, match in cases:
+        with pytest.raises(ValueError, match=match):
+            policy.predict_action_chunk(bad)
+    with pytest.raises(ValueError, match="action: contains NaN"):
+        policy({**obs, "action": torch.full((2, 5, 3), float("nan"))})
+    with pytest.raises(ValueError, match="needs normalisation statistics"):
+        mode.MoDEPolicy(policy.config, None)
+    stats = mode.NormStats(torch.zeros(3), torch.ones(3))
+    with pytest.raises(ValueError, match="lack state 'state'"):
+        mode.MoDEPolicy(policy.config, stats)
+
+
+def test_image_policy_with_film_resnet(tmp_path):
+    path = make_file(tmp_path / "img.hdf5", n_per_task=1, length=(6, 8), image_size=32)
+    ds = mode.DemoDataset(path, ["state", "corner_image"], chunk=5)
+    policy = tiny_policy(ds, cameras=["corner"], image_size=32)
+    assert policy.config.model.n_obs_tokens == 2 and policy.config.model.obs_dim == 512
+    batch = collate([ds[i] for i in range(4)], policy.config)
+    assert batch["observation.images.corner"].shape == (4, 3, 32, 32)
+    loss, _ = policy.train()(batch)
+    loss.backward()
+    assert policy.image_encoders["corner"].films[0].weight.grad.abs().sum() > 0
+    obs = {k: v for k, v in batch.items() if not k.startswith("action")}
+    assert policy.predict_action_chunk(obs).shape == (4, 5, 3)
+    with pytest.raises(ValueError, match="observation.images.corner: expected shape"):
+        policy.predict_action_chunk({**obs, "observation.images.corner": torch.zeros(4, 3, 16, 16)})
+
+
+@pytest.mark.parametrize("depth", [18, 50])
+def test_film_resnet_is_the_plain_resnet_at_init(depth):
+    net = FiLMResNet(depth, goal_dim=7).eval()
+    images = torch.rand(2, 3, 32, 32)
+    out = net(images, torch.randn(2, 7))
+    assert out.shape == (2, 512 if depth == 18 else 2048)
+    torch.testing.assert_close(out, net(images, None))
+    with torch.no_grad():
+        net.films[1].bias.normal_()
+    assert not torch.allclose(net(images, torch.randn(2, 7)), net(images, None))
+
+
+def test_random_shift_is_a_translation():
+    img = torch.arange(2 * 3 * 8 * 8, dtype=torch.float32).view(2, 3, 8, 8)
+    out = random_shift(img, pad=2, generator=torch.Generator().manual_seed(0))
+    assert out.shape == img.shape
+    padded = torch.nn.functional.pad(img, (2, 2, 2, 2), mode="replicate")
+    for b in range(2):
+        assert any(torch.equal(out[b], padded[b, :, dy:dy + 8, dx:dx + 8])
+                   for dy in range(5) for dx in range(5))
+    assert torch.equal(random_shift(img, pad=0), img)
+
+
+def test_compile_cached_policy_matches_the_policy(dataset):
+    policy = tiny_policy(dataset).eval()
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    fast = mode.compile_cached(policy)
+    obs = obs_batch(dataset, [3, 4, 5])
+    noise = torch.randn(3, 5, 3)
+    diff = (fast.predict_action_chunk(obs, noise) - policy.predict_action_chunk(obs, noise)).abs()
+    assert diff.max() <= 1e-4 * (1 + policy.stats.action_max.abs().max())
+    assert fast.select_action(obs).shape == (3, 3)
+
+
+def test_config_validation_names_the_field(dataset):
+    with pytest.raises(ValueError, match="PolicyConfig.goal="):
+        tiny_policy(dataset, goal="joystick")
+    with pytest.raises(ValueError, match="PolicyConfig.n_action_steps="):
+        tiny_policy(dataset, n_action_steps=7)
+    cfg = tiny_policy(dataset).config.to_dict()
+    cfg["model"]["obs_dim"] = 99
+    with pytest.raises(ValueError, match="model.obs_dim=99 does not match"):
+        mode.PolicyConfig.from_dict(cfg)
+    with pytest.raises(ValueError, match="unknown goal encoder"):
+        tiny_policy(dataset, goal_encoder="bert")
+    assert set(TASKS) == set(tiny_policy(dataset).config.task_vocab)
