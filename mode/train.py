@@ -219,7 +219,7 @@ class Trainer:
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                     loss, info = policy(batch, generator=self.gen)
                 (loss / cfg.grad_accum).backward()
-                loss_sum += float(loss) / cfg.grad_accum
+                loss_sum += float(loss.detach()) / cfg.grad_accum
                 mse_sum += float(info["mse"]) / cfg.grad_accum
                 lb_sum += float(info["lb_loss"]) / cfg.grad_accum
                 seen += len(idx)

@@ -1,0 +1,137 @@
+import math
+
+import pytest
+import torch
+
+import mode
+from mode.train import EMA, Trainer, TrainConfig, action_mse, batches, freeze_routers, lr_factor
+from policy_fixtures import make_file, tiny_policy
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = make_file(tmp_path_factory.mktemp("data") / "demos.hdf5", n_per_task=6)
+    return mode.DemoDataset(path, ["state"], chunk=5)
+
+
+def quick(**kw):
+    base = dict(steps=20, batch_size=16, lr=1e-3, ckpt_every=10, log_every=5, progress=False,
+                seed=3)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_lr_schedule_shape():
+    total = 1000
+    f = [lr_factor(s, total, 0.02, 0.08) for s in range(total)]
+    assert f[0] == pytest.approx(0.1) and f[19] < 1.0 and f[20] == 1.0 and f[99] == 1.0
+    assert f[100] == pytest.approx(1.0) and f[550] == pytest.approx(0.5, abs=0.01)
+    assert f[-1] < 1e-4
+    assert all(a >= b for a, b in zip(f[100:], f[101:]))
+
+
+def test_ema_decay_warm_up():
+    ema = EMA(torch.nn.Linear(2, 2), max_decay=0.9999)
+    assert ema.decay(0) == 0.0
+    assert ema.decay(7) == pytest.approx(1 - 8 ** (-2 / 3))
+    assert ema.decay(10**9) == 0.9999
+    model = torch.nn.Linear(1, 1, bias=False)
+    ema = EMA(model)
+    with torch.no_grad():
+        model.weight.fill_(2.0)
+    ema.update(model, 0)                          # decay 0: copies the weights
+    assert float(ema.shadow["weight"]) == 2.0
+
+
+def test_batches_are_deterministic_and_cover_each_epoch():
+    a = [b for b, _ in zip(batches(10, 3, 0, 0, 0), range(6))]
+    b = [b for b, _ in zip(batches(10, 3, 0, 0, 0), range(6))]
+    assert a == b
+    first_epoch = sorted(i for idx, e, _ in a[:3] for i in idx)
+    assert len(set(first_epoch)) == 9
+    resumed = next(batches(10, 3, 0, *a[3][1:]))
+    assert resumed == a[4]
+    with pytest.raises(ValueError, match="fewer than batch_size"):
+        next(batches(2, 3, 0, 0, 0))
+
+
+def test_resume_reproduces_the_uninterrupted_run(dataset, tmp_path):
+    torch.manual_seed(0)
+    full = Trainer(tiny_policy(dataset), dataset, quick(), tmp_path / "full").fit()
+    torch.manual_seed(0)
+    first = Trainer(tiny_policy(dataset), dataset, quick(), tmp_path / "split")
+    first.fit(stop_at=10)
+    torch.manual_seed(123)                        # a fresh process would not share RNG state
+    second = Trainer(tiny_policy(dataset), dataset, quick(), tmp_path / "split")
+    resumed = second.fit(resume=True)
+    assert [r["step"] for r in resumed] == list(range(1, 21))
+    for a, b in zip(full, resumed):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-5, abs=1e-7)
+    ema_full = mode.MoDEPolicy.from_pretrained(tmp_path / "full" / "policy").state_dict()
+    ema_split = mode.MoDEPolicy.from_pretrained(tmp_path / "split" / "policy").state_dict()
+    for k in ema_full:
+        torch.testing.assert_close(ema_full[k], ema_split[k], atol=1e-6, rtol=1e-5)
+
+
+def test_interrupted_checkpoint_write_keeps_the_previous_one(dataset, tmp_path, monkeypatch):
+    trainer = Trainer(tiny_policy(dataset), dataset, quick(), tmp_path / "run")
+    trainer.fit(stop_at=10)
+    good = trainer.latest_checkpoint()
+    assert good.name == "step_00000010"
+    real_save = torch.save
+
+    def dying_save(*args, **kwargs):
+        raise KeyboardInterrupt("killed while writing")
+
+    monkeypatch.setattr(torch, "save", dying_save)
+    with pytest.raises(KeyboardInterrupt):
+        trainer.fit()                              # dies writing the step-20 checkpoint
+    monkeypatch.setattr(torch, "save", real_save)
+    assert trainer.latest_checkpoint() == good
+    assert (tmp_path / "run" / "checkpoints" / "step_00000020.tmp").exists()
+    mode.MoDEPolicy.from_pretrained(good)          # still loadable
+    again = Trainer(tiny_policy(dataset), dataset, quick(), tmp_path / "run")
+    history = again.fit(resume=True)
+    assert history[-1]["step"] == 20 and again.latest_checkpoint().name == "step_00000020"
+
+
+def test_training_learns_the_demonstrations(dataset, tmp_path):
+    """Loss falls, and sampled chunks beat the best constant guess (the per-dimension mean)."""
+    torch.manual_seed(0)
+    policy = tiny_policy(dataset, steps=10)
+    cfg = TrainConfig(steps=300, batch_size=64, lr=2e-3, weight_decay=0.0, ckpt_every=300,
+                      progress=False, seed=0)
+    history = Trainer(policy, dataset, cfg, tmp_path / "run").fit()
+    first = sum(r["mse"] for r in history[:20]) / 20
+    last = sum(r["mse"] for r in history[-20:]) / 20
+    assert last < 0.5 * first
+    trained = mode.MoDEPolicy.from_pretrained(tmp_path / "run" / "policy")
+    acts = torch.cat([torch.as_tensor(a) for a in dataset.iter_arrays("actions")]).float()
+    chance = float(((acts - acts.mean(0)) ** 2).mean())
+    mse = action_mse(trained, dataset, n=256)
+    assert mse < 0.5 * chance, (mse, chance)
+
+
+def test_fine_tuning_freezes_routers(dataset, tmp_path):
+    policy = tiny_policy(dataset)
+    freeze_routers(policy)
+    assert policy.model.cfg.lb_weight == 0.0
+    router = policy.model.blocks[0].moe.router
+    before = [p.clone() for p in router.parameters()]
+    Trainer(policy, dataset, quick(steps=5, ckpt_every=5), tmp_path / "ft").fit()
+    assert all(torch.equal(a, b) for a, b in zip(before, router.parameters()))
+    policy.train()
+    batch_obs = torch.zeros(4, 5, 3)
+    c = torch.full((4,), -0.3)
+    cond = {"goal": torch.randn(4, 32), "obs": torch.randn(4, 1, 6)}
+    r1 = policy.model(batch_obs, c, cond).routing[0].ids
+    r2 = policy.model(batch_obs, c, cond).routing[0].ids
+    assert torch.equal(r1, r2)                     # deterministic routing in training
+
+
+def test_train_config_validation():
+    with pytest.raises(ValueError, match="TrainConfig.steps=0"):
+        TrainConfig(steps=0)
+    with pytest.raises(ValueError, match="TrainConfig.lr"):
+        TrainConfig(lr=-1.0)
+    assert math.isclose(TrainConfig().weight_decay, 0.05)
