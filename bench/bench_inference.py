@@ -26,6 +26,7 @@ import json
 import platform
 import resource
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -122,89 +123,113 @@ def build(method: str, model: mode.MoDE, dense: dict) -> tuple[object, mode.MoDE
                                dtype="float32" if method.endswith("fp32") else "bfloat16"), model
 
 
-def run_case(preset: str, batch: int, methods: list[str], args, peaks: dict) -> list[dict]:
+def setup(preset: str, batch: int):
     torch.manual_seed(0)
     cfg = mode.MoDEConfig.preset(preset)
     model = mode.MoDE(cfg).eval()
     with torch.no_grad():           # spread the routers so routes change along the schedule
         for block in model.blocks:
             block.moe.router.net[2].weight.mul_(50)
-    dense = {w: dense_twin(cfg, w).eval() for w in ("active", "total")
-             if any(m.startswith(f"dense_{w}") for m in methods)}
     g = torch.Generator().manual_seed(1)
     cond = {"goal": torch.randn(batch, cfg.goal_dim, generator=g),
             "obs": torch.randn(batch, cfg.n_obs_tokens, cfg.obs_dim, generator=g)}
     noise = torch.randn(batch, cfg.action_horizon, cfg.action_dim, generator=g)
-    sigma_step = float(get_sigmas("exponential", 10)[STEP])
+    return cfg, model, cond, noise
+
+
+def measure(preset: str, batch: int, method: str, args, peaks: dict) -> dict:
+    """One method on one case, in its own process (so memory and peak RSS are its own)."""
+    cfg, model, cond, noise = setup(preset, batch)
     size = batch * cfg.n_tokens * mode.count_parameters(model)["active"]
+    chunk_ok = size <= args.chunk_limit and (
+        not method.startswith("compiled_") or batch <= args.compile_chunk_batch)
+    dense = {w: dense_twin(cfg, w).eval() for w in ("active", "total")
+             if method.startswith(f"dense_{w}")}
+    sigma_step = float(get_sigmas("exponential", 10)[STEP])
+    t0 = time.perf_counter()
+    fast, net = build(method, model, dense)
+    row = {"preset": preset, "batch": batch, "method": method,
+           "build_s": time.perf_counter() - t0}
+    edm = mode.EDM.for_model(net)
+    x = noise * sigma_step
+    if fast is None:
+        s = torch.full((batch,), sigma_step)
+
+        def step():
+            with torch.inference_mode():
+                edm.denoise(net, x, s, cond)
+
+        def chunk():
+            return mode.sample(net, cond, noise)
+    else:
+        with torch.inference_mode():
+            ct = fast.denoiser.cond_tokens(cond)
+
+        def step():
+            with torch.inference_mode():
+                fast.denoiser(x, ct, STEP)
+
+        def chunk():
+            return fast.sample(cond, noise)
+    row["step"] = timed(step, args.repeats, args.budget)
+    if chunk_ok:
+        row["chunk"] = timed(chunk, max(3, args.repeats // 2), args.budget)
+        if not method.startswith("dense_") and method != "uncached_eager":
+            row["max_abs_err_vs_uncached"] = float((chunk() - mode.sample(model, cond, noise))
+                                                   .abs().max())
+    a = analytic(net.cfg, batch)
+    bytes_per = 2 if "bf16" in method else 4
+    t_step = row["step"]["median_s"]
+    peak = peaks["gemm_bf16_GFLOPs" if "bf16" in method and "native" not in method
+                 else "gemm_fp32_GFLOPs"]
+    row.update(flops_per_forward=a["flops"], weight_bytes_per_forward=a["weight_params"] * bytes_per,
+               GFLOPs=a["flops"] / t_step / 1e9, GBps=a["weight_params"] * bytes_per / t_step / 1e9,
+               fraction_of_gemm_peak=a["flops"] / t_step / 1e9 / peak,
+               fraction_of_read_bw=a["weight_params"] * bytes_per / t_step / 1e9 / peaks["read_GBps"])
+    if fast is not None and getattr(fast, "nbytes", 0):
+        row["compiled_bytes"] = fast.nbytes
+    row["rss_mb"], row["peak_rss_mb"] = rss_mb()
+    return row
+
+
+def run_case(preset: str, batch: int, methods: list[str], args, peaks: dict) -> list[dict]:
+    cfg = mode.MoDEConfig.preset(preset)
+    size = batch * cfg.n_tokens * mode.count_parameters(mode.MoDE(cfg))["active"]
     if size > args.step_limit:
         print(f"{preset} B={batch}: skipped (tokens x active params {size:.2g} > --step-limit)")
         return [{"preset": preset, "batch": batch, "skipped": "over --step-limit"}]
-    chunk_ok = size <= args.chunk_limit
-    reference = mode.sample(model, cond, noise) if chunk_ok else None
     rows = []
     for method in methods:
+        skip = None
         if method.startswith("compiled_") and batch > args.compile_max_batch:
-            rows.append({"preset": preset, "batch": batch, "method": method,
-                         "skipped": f"torch.compile only up to batch {args.compile_max_batch}"})
+            skip = f"torch.compile only up to batch {args.compile_max_batch}"
+        elif method in ("compiled_bf16", "cached_torch_bf16") and \
+                analytic(cfg, batch)["flops"] > args.torch_bf16_max_flops:
+            skip = (f"torch bf16 GEMM measured {peaks['gemm_bf16_GFLOPs']:.1f} GFLOP/s here: "
+                    "over --torch-bf16-max-flops")
+        if skip:
+            rows.append({"preset": preset, "batch": batch, "method": method, "skipped": skip})
+            print(f"{preset:5s} B={batch:<4d} {method:20s} skipped ({skip})", flush=True)
             continue
-        torch_bf16 = method in ("compiled_bf16", "cached_torch_bf16")
-        if torch_bf16 and analytic(cfg, batch)["flops"] > args.torch_bf16_max_flops:
-            rows.append({"preset": preset, "batch": batch, "method": method,
-                         "skipped": f"torch bf16 GEMM measured {peaks['gemm_bf16_GFLOPs']:.1f} "
-                                    "GFLOP/s here: over --torch-bf16-max-flops"})
-            print(f"{preset:5s} B={batch:<4d} {method:20s} skipped (torch bf16 too slow here)")
-            continue
-        t0 = time.perf_counter()
-        fast, net = build(method, model, dense)
-        build_s = time.perf_counter() - t0
-        row = {"preset": preset, "batch": batch, "method": method, "build_s": build_s}
-        edm = mode.EDM.for_model(net)
-        if fast is None:
-            x = noise * sigma_step
-            s = torch.full((batch,), sigma_step)
-
-            def step():
-                with torch.inference_mode():
-                    edm.denoise(net, x, s, cond)
-
-            def chunk():
-                return mode.sample(net, cond, noise)
+        cmd = [sys.executable, __file__, "--worker", f"{preset},{batch},{method}",
+               "--peaks", json.dumps(peaks)] + [f"--{k.replace('_', '-')}={v}" for k, v in (
+                   ("repeats", args.repeats), ("budget", args.budget),
+                   ("chunk_limit", args.chunk_limit), ("compile_chunk_batch",
+                                                       args.compile_chunk_batch))]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["?"]
+            row = {"preset": preset, "batch": batch, "method": method,
+                   "failed": f"exit {proc.returncode}: {tail[0]}"}
+            print(f"{preset:5s} B={batch:<4d} {method:20s} FAILED {row['failed']}", flush=True)
         else:
-            with torch.inference_mode():
-                ct = fast.denoiser.cond_tokens(cond)
-            x = noise * sigma_step
-
-            def step():
-                with torch.inference_mode():
-                    fast.denoiser(x, ct, STEP)
-
-            def chunk():
-                return fast.sample(cond, noise)
-        row["step"] = timed(step, args.repeats, args.budget)
-        if chunk_ok and (not method.startswith("compiled_") or batch <= args.compile_chunk_batch):
-            row["chunk"] = timed(chunk, max(3, args.repeats // 2), args.budget)
-            if reference is not None and not method.startswith("dense_"):
-                row["max_abs_err_vs_uncached"] = float((chunk() - reference).abs().max())
-        a = analytic(net.cfg, batch)
-        bytes_per = 2 if "bf16" in method else 4
-        t_step = row["step"]["median_s"]
-        row.update(flops_per_forward=a["flops"], weight_bytes_per_forward=a["weight_params"] * bytes_per,
-                   GFLOPs=a["flops"] / t_step / 1e9,
-                   GBps=a["weight_params"] * bytes_per / t_step / 1e9,
-                   fraction_of_gemm_peak=a["flops"] / t_step / 1e9 /
-                   peaks["gemm_bf16_GFLOPs" if "bf16" in method else "gemm_fp32_GFLOPs"],
-                   fraction_of_read_bw=a["weight_params"] * bytes_per / t_step / 1e9 / peaks["read_GBps"])
-        if fast is not None and getattr(fast, "nbytes", 0):
-            row["compiled_bytes"] = fast.nbytes
-        row["rss_mb"], row["peak_rss_mb"] = rss_mb()
+            row = json.loads(proc.stdout.strip().splitlines()[-1])
+            chunk_txt = f"{row['chunk']['median_s'] * 1e3:9.1f} ms/chunk" if "chunk" in row \
+                else " " * 18
+            print(f"{preset:5s} B={batch:<4d} {method:20s} {row['step']['median_s'] * 1e3:9.2f} "
+                  f"ms/step {chunk_txt} {row['GFLOPs']:6.1f} GFLOP/s  peak RSS "
+                  f"{row['peak_rss_mb']:.0f} MB", flush=True)
         rows.append(row)
-        chunk_txt = f"{row['chunk']['median_s'] * 1e3:9.1f} ms/chunk" if "chunk" in row else " " * 18
-        print(f"{preset:5s} B={batch:<4d} {method:20s} {t_step * 1e3:9.2f} ms/step {chunk_txt} "
-              f"{row['GFLOPs']:6.1f} GFLOP/s", flush=True)
-        del fast
-        if method.startswith("compiled_"):
-            torch._dynamo.reset()
     return rows
 
 
@@ -274,7 +299,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="skip the PyTorch bf16 baselines above this many FLOPs per forward")
     p.add_argument("--compile-chunk-batch", type=int, default=1)
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "inference.json"))
+    p.add_argument("--worker", help=argparse.SUPPRESS)
+    p.add_argument("--peaks", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.worker:
+        preset, batch, method = args.worker.split(",")
+        print(json.dumps(measure(preset, int(batch), method, args, json.loads(args.peaks))))
+        return 0
     methods = args.methods.split(",")
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:

@@ -20,6 +20,7 @@ void rms_norm(const float* x, int64_t rows, int64_t dim, const float* gain, cons
   for (int64_t r = 0; r < rows; ++r) {
     const float* xr = x + r * dim;
     float ms = 0.0f;
+#pragma omp simd reduction(+ : ms)
     for (int64_t d = 0; d < dim; ++d) ms += xr[d] * xr[d];
     const float inv = 1.0f / std::sqrt(std::max(ms / dim, eps * eps));
     float* yr = y + r * dim;
@@ -52,6 +53,7 @@ void causal_attention(const float* qkv, int64_t batch, int64_t tokens, int64_t h
       float mx = -INFINITY;
       for (int64_t j = 0; j <= i; ++j) {
         float s = 0.0f;
+#pragma omp simd reduction(+ : s)
         for (int64_t d = 0; d < hd; ++d) s += qn[i * hd + d] * kn[j * hd + d];
         p[j] = s * scale;
         mx = std::max(mx, p[j]);

@@ -195,6 +195,10 @@ void swiglu_epilogue(const float* acc, int64_t m, const float* bias, float weigh
   swiglu_epilogue_generic(acc, m, bias, weight, dst, ld);
 }
 
+// Rows per job: large batches are cut into row blocks so a thread's slice of the activations
+// stays in cache while it sweeps the weight panels (one block at batch 1).
+constexpr int64_t kBlockM = 120;
+
 int resolve_threads(int num_threads, int64_t work) {
   const int nt = num_threads > 0 ? num_threads : omp_get_max_threads();
   return static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(nt, work)));
@@ -279,20 +283,24 @@ void packed_linear(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w
                    const float* bias, float* y, int64_t ldy, int num_threads) {
   require(m >= 0, "packed_linear: negative row count");
   if (m == 0) return;
-  const int64_t N = w.rows();
-  const int nt = resolve_threads(num_threads, w.panels());
+  const int64_t N = w.rows(), panels = w.panels();
+  const int64_t mb = std::min(m, kBlockM), blocks = (m + kBlockM - 1) / kBlockM;
+  const int nt = resolve_threads(num_threads, blocks * panels);
   // Per-thread accumulators allocated here: nothing may throw inside the parallel region.
-  std::vector<float> accs(static_cast<size_t>(nt) * m * kPanel);
+  std::vector<float> accs(static_cast<size_t>(nt) * mb * kPanel);
 #pragma omp parallel num_threads(nt)
   {
-    float* acc = accs.data() + static_cast<size_t>(omp_get_thread_num()) * m * kPanel;
+    float* acc = accs.data() + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
+    // Jobs run row-block-major, so each thread keeps its rows of x in cache across panels.
 #pragma omp for schedule(static)
-    for (int64_t p = 0; p < w.panels(); ++p) {
-      panel_kernel(x, m, ldx, w, p, acc, false);
+    for (int64_t job = 0; job < blocks * panels; ++job) {
+      const int64_t p = job % panels, m0 = (job / panels) * kBlockM;
+      const int64_t mc = std::min(kBlockM, m - m0);
+      panel_kernel(x + m0 * ldx, mc, ldx, w, p, acc, false);
       const int64_t n0 = p * kPanel, nv = std::min<int64_t>(kPanel, N - n0);
-      for (int64_t r = 0; r < m; ++r)
+      for (int64_t r = 0; r < mc; ++r)
         for (int64_t j = 0; j < nv; ++j)
-          y[r * ldy + n0 + j] = acc[r * kPanel + j] + (bias ? bias[n0 + j] : 0.0f);
+          y[(m0 + r) * ldy + n0 + j] = acc[r * kPanel + j] + (bias ? bias[n0 + j] : 0.0f);
     }
   }
 }
@@ -342,27 +350,32 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   if (m == 0) return;
   const int64_t Hp = hidden_padded_, KH = k * Hp, up_panels = Hp / 8;
   const int64_t down_panels = down_[0].panels();
+  const int64_t mb = std::min(m, kBlockM), blocks = (m + kBlockM - 1) / kBlockM;
+  const int64_t up_jobs = blocks * k * up_panels, down_jobs = blocks * down_panels;
   std::vector<float> hidden(static_cast<size_t>(m) * KH);
-  const int nt = resolve_threads(num_threads, std::max(k * up_panels, down_panels));
-  std::vector<float> accs(static_cast<size_t>(nt) * m * kPanel);
+  const int nt = resolve_threads(num_threads, std::max(up_jobs, down_jobs));
+  std::vector<float> accs(static_cast<size_t>(nt) * mb * kPanel);
 #pragma omp parallel num_threads(nt)
   {
-    float* acc = accs.data() + static_cast<size_t>(omp_get_thread_num()) * m * kPanel;
+    float* acc = accs.data() + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
 #pragma omp for schedule(static)
-    for (int64_t job = 0; job < k * up_panels; ++job) {
-      const int64_t j = job / up_panels, p = job % up_panels, e = ids[j];
-      panel_kernel(x, m, dim_, up_[e], p, acc, false);
-      swiglu_epilogue(acc, m, up_bias_[e].data() + p * kPanel, weights[j],
-                      hidden.data() + j * Hp + p * 8, KH);
+    for (int64_t job = 0; job < up_jobs; ++job) {
+      const int64_t m0 = (job / (k * up_panels)) * kBlockM, mc = std::min(kBlockM, m - m0);
+      const int64_t j = (job / up_panels) % k, p = job % up_panels, e = ids[j];
+      panel_kernel(x + m0 * dim_, mc, dim_, up_[e], p, acc, false);
+      swiglu_epilogue(acc, mc, up_bias_[e].data() + p * kPanel, weights[j],
+                      hidden.data() + m0 * KH + j * Hp + p * 8, KH);
     }
     // (implicit barrier: every hidden unit is ready before the down-projection)
 #pragma omp for schedule(static)
-    for (int64_t q = 0; q < down_panels; ++q) {
+    for (int64_t job = 0; job < down_jobs; ++job) {
+      const int64_t m0 = (job / down_panels) * kBlockM, mc = std::min(kBlockM, m - m0);
+      const int64_t q = job % down_panels;
       for (int64_t j = 0; j < k; ++j)
-        panel_kernel(hidden.data() + j * Hp, m, KH, down_[ids[j]], q, acc, j > 0);
+        panel_kernel(hidden.data() + m0 * KH + j * Hp, mc, KH, down_[ids[j]], q, acc, j > 0);
       const int64_t n0 = q * kPanel, nv = std::min<int64_t>(kPanel, dim_ - n0);
-      for (int64_t r = 0; r < m; ++r)
-        for (int64_t c = 0; c < nv; ++c) out[r * dim_ + n0 + c] = acc[r * kPanel + c];
+      for (int64_t r = 0; r < mc; ++r)
+        for (int64_t c = 0; c < nv; ++c) out[(m0 + r) * dim_ + n0 + c] = acc[r * kPanel + c];
     }
   }
 }
