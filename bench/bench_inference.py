@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import resource
 import statistics
 import subprocess
 import sys
@@ -55,9 +54,15 @@ def timed(fn, repeats: int, budget_s: float) -> dict:
 
 
 def rss_mb() -> tuple[float, float]:
-    with open("/proc/self/statm") as f:
-        current = int(f.read().split()[1]) * resource.getpagesize() / 2**20
-    return current, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    """(current, peak) resident set of this process, from /proc (VmHWM is reset by exec, unlike
+    ru_maxrss, which a child inherits from the parent that forked it)."""
+    fields = {}
+    with open("/proc/self/status") as f:
+        for line in f:
+            key, _, value = line.partition(":")
+            fields[key] = value.strip()
+    kb = lambda k: float(fields[k].split()[0]) / 1024  # noqa: E731
+    return kb("VmRSS"), kb("VmHWM")
 
 
 def machine_peaks() -> dict:

@@ -52,7 +52,12 @@ std::vector<float> naive(const std::vector<float>& x, const std::vector<float>& 
   return out;
 }
 
-void run_case(const Case& c, int threads, std::mt19937& rng) {
+// Random activations and expert weights for a case, scaled to keep outputs O(1).
+struct Inputs {
+  std::vector<float> x, w_in, b_in, w_out;
+};
+
+Inputs random_inputs(const Case& c, std::mt19937& rng) {
   std::normal_distribution<float> n01(0.0f, 1.0f);
   auto fill = [&](size_t n, float scale) {
     std::vector<float> v(n);
@@ -60,10 +65,13 @@ void run_case(const Case& c, int threads, std::mt19937& rng) {
     return v;
   };
   const int64_t T = c.tokens, D = c.dim, H = c.hidden, E = c.experts;
-  auto x = fill(T * D, 1.0f);
-  auto w_in = fill(E * 2 * H * D, 1.0f / std::sqrt(float(D)));
-  auto b_in = fill(E * 2 * H, 0.1f);
-  auto w_out = fill(E * D * H, 1.0f / std::sqrt(float(H)));
+  return {fill(T * D, 1.0f), fill(E * 2 * H * D, 1.0f / std::sqrt(float(D))),
+          fill(E * 2 * H, 0.1f), fill(E * D * H, 1.0f / std::sqrt(float(H)))};
+}
+
+void run_case(const Case& c, int threads, std::mt19937& rng) {
+  const int64_t T = c.tokens, D = c.dim, H = c.hidden, E = c.experts;
+  auto [x, w_in, b_in, w_out] = random_inputs(c, rng);
   mode::ExpertBank bank{w_in.data(), b_in.data(), w_out.data(), E, D, H};
   std::vector<float> out(T * D, -1.0f);
   mode::swiglu_experts_ref(x.data(), T, bank, c.ids.data(), c.weights.data(),
@@ -102,17 +110,8 @@ float bf16_round(float f) {
 
 // Packed kernels (both ISAs, both weight types) against the naive loops above.
 void run_packed_case(const Case& c, mode::WeightType type, std::mt19937& rng) {
-  std::normal_distribution<float> n01(0.0f, 1.0f);
-  auto fill = [&](size_t n, float scale) {
-    std::vector<float> v(n);
-    for (auto& f : v) f = scale * n01(rng);
-    return v;
-  };
   const int64_t T = c.tokens, D = c.dim, H = c.hidden, E = c.experts;
-  auto x = fill(T * D, 1.0f);
-  auto w_in = fill(E * 2 * H * D, 1.0f / std::sqrt(float(D)));
-  auto b_in = fill(E * 2 * H, 0.1f);
-  auto w_out = fill(E * D * H, 1.0f / std::sqrt(float(H)));
+  auto [x, w_in, b_in, w_out] = random_inputs(c, rng);
   mode::PackedExperts packed(w_in.data(), b_in.data(), w_out.data(), E, D, H, type);
   if (type == mode::WeightType::kBF16) {
     for (auto& f : w_in) f = bf16_round(f);

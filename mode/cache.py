@@ -97,17 +97,22 @@ class CachedMoDE:
                 f"dtype={str(self.dtype).replace('torch.', '')}, backend={self.backend!r})")
 
 
-def compile_cached(model: Any, steps: int = 10, schedule: str = "exponential",
-                   sigma_min: float = 1e-3, sigma_max: float = 80.0, dtype: str = "float32",
-                   backend: str = "native") -> CachedMoDE:
+def compile_cached(model: Any, steps: int | None = None, schedule: str | None = None,
+                   sigma_min: float | None = None, sigma_max: float | None = None,
+                   dtype: str = "float32", backend: str = "native") -> Any:
     """Precompute the experts of every denoising step and return a fast inference object.
 
-    Given a MoDEPolicy, returns a CachedPolicy (same predict_action_chunk / select_action). Raises
+    For a MoDE model: a CachedMoDE (schedule defaults: 10 steps, exponential, sigma in
+    [1e-3, 80]). For a MoDEPolicy: a CachedPolicy with the same predict_action_chunk /
+    select_action, whose schedule defaults to the policy's own sampling settings. Raises
     NotCacheableError (a ValueError) for token routing instead of silently falling back.
     """
     from .policy import CachedPolicy, MoDEPolicy
     if isinstance(model, MoDEPolicy):
         return CachedPolicy(model, steps=steps, schedule=schedule, sigma_min=sigma_min,
                             sigma_max=sigma_max, dtype=dtype, backend=backend)
-    return CachedMoDE(model, steps=steps, schedule=schedule, sigma_min=sigma_min,
-                      sigma_max=sigma_max, dtype=dtype, backend=backend)
+    return CachedMoDE(model, steps=10 if steps is None else steps,
+                      schedule=schedule or "exponential",
+                      sigma_min=1e-3 if sigma_min is None else sigma_min,
+                      sigma_max=80.0 if sigma_max is None else sigma_max,
+                      dtype=dtype, backend=backend)

@@ -13,7 +13,7 @@ import os
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from torch import Tensor, nn
@@ -151,7 +151,27 @@ def _atomic_write(path: Path, write) -> None:
     os.replace(tmp, path)
 
 
-class MoDEPolicy(nn.Module):
+class ActionQueue:
+    """select_action over predicted chunks: executes n_action_steps actions, then replans."""
+
+    n_action_steps: int
+
+    def reset(self) -> None:
+        self._queue: deque[Tensor] = deque()
+
+    @torch.no_grad()
+    def select_action(self, obs: dict[str, Any]) -> Tensor:
+        """[B, action_dim]: the next action of the current chunk; replans when the queue empties."""
+        if not self._queue:
+            chunk = self.predict_action_chunk(obs)
+            self._queue.extend(chunk[:, : self.n_action_steps].unbind(dim=1))
+        return self._queue.popleft()
+
+    def predict_action_chunk(self, obs: dict[str, Any], noise: Tensor | None = None) -> Tensor:
+        raise NotImplementedError
+
+
+class MoDEPolicy(ActionQueue, nn.Module):
     """reset / select_action (action queue) / predict_action_chunk / forward -> (loss, info)."""
 
     def __init__(self, config: PolicyConfig, stats: NormStats):
@@ -175,7 +195,8 @@ class MoDEPolicy(nn.Module):
             else:
                 # Frozen and not part of the state dict: it is rebuilt from its own package.
                 object.__setattr__(self, "text_encoder", FrozenTextEncoder(config.goal_encoder))
-        self._queue: deque[Tensor] = deque()
+        self.n_action_steps = config.n_action_steps
+        self.reset()
 
     def _check_stats(self, stats: NormStats) -> None:
         cfg = self.config
@@ -271,6 +292,15 @@ class MoDEPolicy(nn.Module):
     @torch.no_grad()
     def predict_action_chunk(self, obs: dict[str, Any], noise: Tensor | None = None) -> Tensor:
         """[B, chunk, action_dim] actions in environment units; `noise` makes it deterministic."""
+        cfg = self.config
+        return self.predict_with(obs, noise, lambda cond, n: sample(
+            self.model, cond, n, steps=cfg.steps, schedule=cfg.schedule,
+            sigma_min=cfg.sigma_min, sigma_max=cfg.sigma_max, edm=self.edm))
+
+    @torch.no_grad()
+    def predict_with(self, obs: dict[str, Any], noise: Tensor | None,
+                     sampler: Callable[[dict[str, Tensor], Tensor], Tensor]) -> Tensor:
+        """Encode (in eval mode), sample normalised actions with `sampler`, un-normalise."""
         B = self.check_observation(obs)
         cfg = self.config
         if noise is None:
@@ -278,27 +308,10 @@ class MoDEPolicy(nn.Module):
         was_training = self.training
         self.eval()
         try:
-            cond = self.encode(obs)
-            out = self._sample(cond, noise)
+            out = sampler(self.encode(obs), noise)
         finally:
             self.train(was_training)
         return self.stats.unnormalize_actions(out)
-
-    def _sample(self, cond: dict[str, Tensor], noise: Tensor) -> Tensor:
-        cfg = self.config
-        return sample(self.model, cond, noise, steps=cfg.steps, schedule=cfg.schedule,
-                      sigma_min=cfg.sigma_min, sigma_max=cfg.sigma_max, edm=self.edm)
-
-    def reset(self) -> None:
-        self._queue.clear()
-
-    @torch.no_grad()
-    def select_action(self, obs: dict[str, Any]) -> Tensor:
-        """[B, action_dim]: the next action of the current chunk; replans when the queue empties."""
-        if not self._queue:
-            chunk = self.predict_action_chunk(obs)
-            self._queue.extend(chunk[:, : self.config.n_action_steps].unbind(dim=1))
-        return self._queue.popleft()
 
     # ---- persistence ---------------------------------------------------------------------
     def save_pretrained(self, directory: str | Path, state_dict: dict[str, Tensor] | None = None
@@ -355,36 +368,22 @@ class MoDEPolicy(nn.Module):
         return policy.eval()
 
 
-class CachedPolicy:
-    """compile_cached(policy): the policy's encoders with the cached denoiser."""
+class CachedPolicy(ActionQueue):
+    """compile_cached(policy): the policy's encoders with the cached denoiser; the schedule
+    defaults to the policy's own sampling settings."""
 
     def __init__(self, policy: MoDEPolicy, **kwargs: Any):
-        from .cache import compile_cached
+        from .cache import CachedMoDE
         cfg = policy.config
         kwargs = {"steps": cfg.steps, "schedule": cfg.schedule, "sigma_min": cfg.sigma_min,
-                  "sigma_max": cfg.sigma_max, **kwargs}
+                  "sigma_max": cfg.sigma_max, **{k: v for k, v in kwargs.items() if v is not None}}
         self.policy = policy
-        self.fast = compile_cached(policy.model, **kwargs)
-        self._queue: deque[Tensor] = deque()
+        self.fast = CachedMoDE(policy.model, **kwargs)
+        self.n_action_steps = cfg.n_action_steps
+        self.reset()
 
-    @torch.no_grad()
     def predict_action_chunk(self, obs: dict[str, Any], noise: Tensor | None = None) -> Tensor:
-        policy, cfg = self.policy, self.policy.config
-        B = policy.check_observation(obs)
-        if noise is None:
-            noise = torch.randn(B, cfg.model.action_horizon, cfg.action_dim)
-        policy.eval()
-        return policy.stats.unnormalize_actions(self.fast.sample(policy.encode(obs), noise))
-
-    def reset(self) -> None:
-        self._queue.clear()
-
-    @torch.no_grad()
-    def select_action(self, obs: dict[str, Any]) -> Tensor:
-        if not self._queue:
-            chunk = self.predict_action_chunk(obs)
-            self._queue.extend(chunk[:, : self.policy.config.n_action_steps].unbind(dim=1))
-        return self._queue.popleft()
+        return self.policy.predict_with(obs, noise, self.fast.sample)
 
 
 def collate(items: list[dict[str, Any]], config: PolicyConfig) -> dict[str, Any]:
