@@ -1,0 +1,53 @@
+"""Render bench/results/inference.json as the Markdown tables of bench/README.md.
+
+  python bench/report.py [bench/results/inference.json]
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def ms(timing: dict | None) -> str:
+    if not timing:
+        return ""
+    return f"{timing['median_s'] * 1e3:.1f} ({timing['p25_s'] * 1e3:.1f}-{timing['p75_s'] * 1e3:.1f})"
+
+
+def main(path: str) -> None:
+    result = json.loads(Path(path).read_text())
+    m = result["machine"]
+    print(f"Machine: {m['cpu'] or 'CPU'}, {m['threads']} threads, torch {m['torch']}, kernel ISA "
+          f"{m['kernel_isa']}; measured in the same run: read {m['read_GBps']:.1f} GB/s, fp32 GEMM "
+          f"{m['gemm_fp32_GFLOPs']:.1f} GFLOP/s, bf16 GEMM {m['gemm_bf16_GFLOPs']:.1f} GFLOP/s.\n")
+    for preset in sorted({r["preset"] for r in result["rows"]}, reverse=True):
+        print(f"### {preset} preset\n")
+        print("| batch | method | ms/step (p25-p75) | ms/chunk (p25-p75) | GFLOP/s | % fp32 GEMM peak "
+              "| max abs err vs uncached | peak RSS MB |")
+        print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+        for r in result["rows"]:
+            if r["preset"] != preset or "method" not in r:
+                continue
+            if "step" not in r:
+                print(f"| {r['batch']} | {r['method']} | {r.get('skipped') or r.get('failed')} "
+                      "| | | | | |")
+                continue
+            err = r.get("max_abs_err_vs_uncached")
+            pct = r["GFLOPs"] / m["gemm_fp32_GFLOPs"] * 100
+            print(f"| {r['batch']} | {r['method']} | {ms(r['step'])} | {ms(r.get('chunk'))} | "
+                  f"{r['GFLOPs']:.1f} | {pct:.0f}% | {'' if err is None else f'{err:.1e}'} | "
+                  f"{r['peak_rss_mb']:.0f} |")
+        print()
+    print("### Speed-ups (same run)\n")
+    print("| preset | batch | method | vs | per step | per chunk |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for r in result["ratios"]:
+        chunk = f"{r['speedup_chunk']:.2f}x" if "speedup_chunk" in r else ""
+        print(f"| {r['preset']} | {r['batch']} | {r['method']} | {r['vs']} | "
+              f"{r['speedup_step']:.2f}x | {chunk} |")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else str(Path(__file__).parent / "results" / "inference.json"))
