@@ -47,7 +47,9 @@ def select_experts(probs: Tensor, k: int, sample: bool,
     """
     flat = probs.reshape(-1, probs.shape[-1])
     if sample:
-        ids = torch.multinomial(flat.detach(), k, replacement=False, generator=generator)
+        # Draw where the generator lives (a CPU generator seeds CUDA training reproducibly).
+        src = flat.detach() if generator is None else flat.detach().to(generator.device)
+        ids = torch.multinomial(src, k, replacement=False, generator=generator).to(flat.device)
     else:
         ids = flat.topk(k, dim=-1).indices
     weights = flat.gather(-1, ids)
