@@ -304,7 +304,8 @@ class MoDEPolicy(ActionQueue, nn.Module):
         B = self.check_observation(obs)
         cfg = self.config
         if noise is None:
-            noise = torch.randn(B, cfg.model.action_horizon, cfg.action_dim)
+            noise = torch.randn(B, cfg.model.action_horizon, cfg.action_dim,
+                                device=self.model.head.weight.device)
         was_training = self.training
         self.eval()
         try:
