@@ -11,6 +11,7 @@ data order, same noise draws, same dropout masks.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -50,6 +51,10 @@ class TrainConfig:
     ckpt_every: int = 500
     log_every: int = 50
     num_workers: int = 0
+    val_every: int = 0
+    """Every this many steps (0 = never): action MSE of sampled chunks on the validation set,
+    with the EMA weights, and the rollout hook."""
+    val_windows: int = 256
     freeze_routers: bool = False
     """Fine-tuning: routers frozen and deterministic, load-balancing loss off (the paper)."""
     progress: bool = True
@@ -134,8 +139,13 @@ def batches(n: int, batch_size: int, seed: int, epoch: int, pos: int) -> Iterato
 
 class Trainer:
     def __init__(self, policy: MoDEPolicy, dataset: DemoDataset, config: TrainConfig,
-                 out_dir: str | Path, on_log: Callable[[dict[str, float]], None] | None = None):
+                 out_dir: str | Path, on_log: Callable[[dict[str, float]], None] | None = None,
+                 val_dataset: DemoDataset | None = None,
+                 rollout_hook: Callable[[MoDEPolicy, int], dict[str, float]] | None = None):
+        """`rollout_hook(eval_policy, step)` runs every val_every steps (e.g. simulator
+        rollouts) and returns figures merged into the history."""
         self.policy, self.dataset, self.cfg = policy, dataset, config
+        self.val_dataset, self.rollout_hook = val_dataset, rollout_hook
         self.out = Path(out_dir)
         self.ckpt_dir = self.out / "checkpoints"
         self.on_log = on_log
@@ -238,6 +248,8 @@ class Trainer:
                     rate = seen / max(time.perf_counter() - t0, 1e-9)
                     bar.set_postfix(loss=f"{loss_sum:.4f}", lr=f"{record['lr']:.2e}",
                                     samples_s=f"{rate:.0f}")
+            if cfg.val_every and self.step % cfg.val_every == 0:
+                record.update(self.validate())
             if self.on_log is not None and self.step % cfg.log_every == 0:
                 self.on_log(record)
             if self.step % cfg.ckpt_every == 0 or self.step == cfg.steps:
@@ -247,6 +259,25 @@ class Trainer:
         if self.step == cfg.steps:
             self.export()
         return self.history
+
+    def eval_policy(self) -> MoDEPolicy:
+        """A copy of the policy carrying the EMA weights (what evaluation should use)."""
+        policy = copy.deepcopy(self.policy)
+        if self.ema is not None:
+            policy.load_state_dict(self.ema.shadow)
+        return policy.eval()
+
+    def validate(self) -> dict[str, float]:
+        out: dict[str, float] = {}
+        if self.val_dataset is None and self.rollout_hook is None:
+            return out
+        policy = self.eval_policy()
+        if self.val_dataset is not None:
+            out["val_action_mse"] = action_mse(policy, self.val_dataset, self.cfg.val_windows)
+        if self.rollout_hook is not None:
+            out.update(self.rollout_hook(policy, self.step))
+        self.policy.train()
+        return out
 
     def export(self) -> Path:
         """<out>/policy: the policy with EMA weights (what evaluation should load)."""

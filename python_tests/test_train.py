@@ -135,3 +135,19 @@ def test_train_config_validation():
     with pytest.raises(ValueError, match="TrainConfig.lr"):
         TrainConfig(lr=-1.0)
     assert math.isclose(TrainConfig().weight_decay, 0.05)
+
+
+def test_periodic_validation_and_rollout_hook(dataset, tmp_path):
+    calls = []
+
+    def hook(policy, step):
+        assert not policy.training
+        calls.append(step)
+        return {"rollout_success": 0.5}
+
+    cfg = quick(steps=10, val_every=5, val_windows=16)
+    history = Trainer(tiny_policy(dataset), dataset, cfg, tmp_path / "v", val_dataset=dataset,
+                      rollout_hook=hook).fit()
+    assert calls == [5, 10]
+    assert "val_action_mse" in history[4] and history[4]["rollout_success"] == 0.5
+    assert "val_action_mse" not in history[3]
