@@ -1,7 +1,8 @@
 """mode: Mixture-of-Denoising-Experts (MoDE) diffusion policies.
 
-Public API: MoDEConfig, MoDE, EDM, sample, count_parameters, compile_cached, RouteTable,
-build_info.
+Public API: MoDEConfig, MoDE, EDM, sample, count_parameters (the denoiser); compile_cached,
+RouteTable (expert caching); MoDEPolicy, PolicyConfig, DemoDataset, NormStats, write_demos
+(policies and data); build_info.
 """
 
 import torch  # noqa: F401  (loads torch's libgomp first, so the extension shares it)

@@ -1,7 +1,11 @@
-"""Thin, checked wrappers around the native kernels of mode._C (one function per kernel).
+"""Thin, checked wrappers around the native kernels of mode._C, one per kernel:
+swiglu_experts_ref (the fp32 Eigen oracle), PackedLinear, PackedExperts and CachedBlock (packed
+weights, AVX2/FMA or generic micro-kernels chosen at run time), plus build and ISA queries.
 
 The wrappers take torch tensors, check device and dtype, and pass zero-copy numpy views to C++.
-The bindings re-check everything themselves, so a wrong call raises instead of crashing.
+The bindings re-check everything themselves, so a wrong call raises instead of crashing. The
+packed kernels are also torch.library custom ops (mode::packed_linear, mode::packed_experts,
+mode::cached_block_), used when torch.compile traces them.
 """
 
 from __future__ import annotations
