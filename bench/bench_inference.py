@@ -91,11 +91,19 @@ def analytic(cfg: mode.MoDEConfig, batch: int) -> dict:
     return {"flops": batch * T * per_token + attention + io, "weight_params": params}
 
 
-def counted_flops(model: mode.MoDE, cond: dict, x: torch.Tensor) -> int:
+def flops_check(preset: str) -> dict:
+    """Analytic FLOPs of one forward against torch.utils.flop_counter on the uncached model.
+
+    The counter also sees the routers (not run when cached) and counts attention over the full
+    T x T square, where the analytic count takes the causal triangle."""
     from torch.utils.flop_counter import FlopCounterMode
+    cfg, model, cond, noise = setup(preset, 1)
     with torch.inference_mode(), FlopCounterMode(display=False) as counter:
-        mode.EDM.for_model(model).denoise(model, x, torch.full((x.shape[0],), 0.5), cond)
-    return counter.get_total_flops()
+        mode.EDM.for_model(model).denoise(model, noise, torch.full((1,), 0.5), cond)
+    counted = counter.get_total_flops()
+    analytic_flops = analytic(cfg, 1)["flops"]
+    return {"preset": preset, "analytic": analytic_flops, "flop_counter": counted,
+            "ratio": counted / analytic_flops}
 
 
 def dense_twin(cfg: mode.MoDEConfig, which: str) -> mode.MoDE:
@@ -271,11 +279,13 @@ def plot(rows: list[dict], out_dir: Path) -> list[str]:
     files = []
     for preset in sorted({r["preset"] for r in rows}):
         fig, ax = plt.subplots(figsize=(7, 4.5))
-        for method in METHODS:
+        colors = plt.cm.tab20.colors
+        for i, method in enumerate(METHODS):
             pts = sorted((r["flops_per_forward"] / 1e9, r["step"]["median_s"] * 1e3) for r in rows
                          if r.get("preset") == preset and r.get("method") == method and "step" in r)
             if pts:
-                ax.plot(*zip(*pts), marker="o", label=method)
+                ax.plot(*zip(*pts), marker="osD^v<>"[i % 7], color=colors[(2 * i) % 20 + (i >= 10)],
+                        label=method)
         ax.set(xscale="log", yscale="log", xlabel="GFLOPs per forward (batch 1, 8, 64, 512)",
                ylabel="ms per forward (one denoising step)", title=f"MoDE inference, {preset} preset")
         ax.grid(True, which="both", alpha=0.3)
@@ -304,12 +314,16 @@ def main(argv: list[str] | None = None) -> int:
                    help="skip the PyTorch bf16 baselines above this many FLOPs per forward")
     p.add_argument("--compile-chunk-batch", type=int, default=1)
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "inference.json"))
+    p.add_argument("--flops-only", action="store_true", help="only the FLOP-count cross-check")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     p.add_argument("--peaks", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
         preset, batch, method = args.worker.split(",")
         print(json.dumps(measure(preset, int(batch), method, args, json.loads(args.peaks))))
+        return 0
+    if args.flops_only:
+        print(json.dumps([flops_check(preset) for preset in args.presets.split(",")], indent=2))
         return 0
     methods = args.methods.split(",")
     unknown = sorted(set(methods) - set(METHODS))
@@ -327,7 +341,8 @@ def main(argv: list[str] | None = None) -> int:
                           "threads": torch.get_num_threads(), "cpu": platform.processor(),
                           "build": mode.build_info(), "kernel_isa": mode.kernels.kernel_isa(),
                           **peaks},
-              "args": vars(args), "rows": rows, "ratios": ratios(rows)}
+              "args": vars(args), "rows": rows, "ratios": ratios(rows),
+              "flops_check": [flops_check(preset) for preset in args.presets.split(",")]}
     result["plots"] = plot(rows, out.parent)
     out.write_text(json.dumps(result, indent=2))
     for r in result["ratios"]:
