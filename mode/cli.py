@@ -57,6 +57,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         state_key=args.state_key or None, cameras=cameras, goal=args.goal,
         model_overrides={k: v for k, v in overrides.items() if k in model_keys}, **policy_fields)
     train_cfg = TrainConfig(**{k: v for k, v in overrides.items() if k in train_keys})
+    import torch
+    torch.manual_seed(train_cfg.seed)          # the same seed gives the same initial weights
     policy = mode.MoDEPolicy(config, stats)
     resolved = {"policy": config.to_dict(), "train": train_cfg.__dict__,
                 "data": args.data[0], "windows": len(dataset),
