@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from .cached_denoiser import CachedDenoiser, NativeCachedDenoiser, TorchCachedDenoiser
-from .diffusion import get_sigmas
+from .diffusion import ddim_steps, get_sigmas
 from .diffusion.sampling import check_noise
 from .nn import MoDE
 from .route_table import RouteTable, check_cacheable
@@ -84,12 +84,8 @@ class CachedMoDE:
         self.refresh()
         with torch.inference_mode():
             cond_tokens = self.denoiser.cond_tokens(cond)
-            x = noise * self.sigmas[0].item()
-            for i in range(self.table.steps):
-                d = self.denoiser(x, cond_tokens, i)
-                s, s_next = float(self.sigmas[i]), float(self.sigmas[i + 1])
-                x = d if s_next == 0.0 else (s_next / s) * x + (1 - s_next / s) * d
-        return x
+            return ddim_steps(lambda x, i: self.denoiser(x, cond_tokens, i),
+                              noise * self.sigmas[0].item(), self.sigmas)
 
     def __repr__(self) -> str:
         name, steps, lo, hi = self.schedule

@@ -24,6 +24,7 @@ from torch import Tensor, nn
 from . import kernels
 from .diffusion import EDM
 from .nn import MoDE
+from .nn.norm import rms_normalize as rms
 from .route_table import RouteTable
 
 
@@ -53,11 +54,6 @@ def fold_layers(model: MoDE, e: Tensor) -> list[LayerFolds]:
         qkv_bias = attn_shift @ block.attn.qkv.weight.T + block.attn.qkv.bias
         folds.append(LayerFolds(attn_gain.contiguous(), qkv_bias, mlp_gain.contiguous(), mlp_shift))
     return folds
-
-
-def rms(x: Tensor, eps: float) -> Tensor:
-    """x / max(rms(x), eps), without the gain."""
-    return x * x.pow(2).mean(dim=-1, keepdim=True).clamp_min(eps * eps).rsqrt()
 
 
 class CachedDenoiser(nn.Module):

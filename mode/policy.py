@@ -9,7 +9,6 @@ Actions leave the policy in the environment's units (un-normalised).
 from __future__ import annotations
 
 import json
-import os
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import Any, Callable
 import torch
 from torch import Tensor, nn
 
+from .atomic import atomic_write
 from .config import MoDEConfig
 from .data.normalize import NormStats
 from .diffusion import EDM, sample
@@ -143,12 +143,6 @@ class PolicyConfig:
         if unknown:
             raise ValueError(f"PolicyConfig: unknown field(s) {unknown}")
         return cls(**d)
-
-
-def _atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
 
 
 class ActionQueue:
@@ -324,11 +318,11 @@ class MoDEPolicy(ActionQueue, nn.Module):
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         weights = {k: v.detach().contiguous() for k, v in (state_dict or self.state_dict()).items()}
-        _atomic_write(directory / "model.safetensors",
+        atomic_write(directory / "model.safetensors",
                       lambda p: save_file(weights, str(p), metadata={"format": "pt"}))
-        _atomic_write(directory / "normalization.safetensors",
+        atomic_write(directory / "normalization.safetensors",
                       lambda p: save_file(self.stats.to_tensors(), str(p)))
-        _atomic_write(directory / "config.json",
+        atomic_write(directory / "config.json",
                       lambda p: p.write_text(json.dumps(self.config.to_dict(), indent=2) + "\n"))
 
     @classmethod

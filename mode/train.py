@@ -24,6 +24,7 @@ from typing import Any, Callable, Iterator
 import torch
 from torch import nn
 
+from .atomic import atomic_write
 from .data import DemoDataset
 from .policy import MoDEPolicy, collate
 
@@ -175,10 +176,7 @@ class Trainer:
                    tmp / "train_state.pt")
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
-        pointer = self.ckpt_dir / "latest"
-        pointer_tmp = self.ckpt_dir / "latest.tmp"
-        pointer_tmp.write_text(final.name + "\n")
-        os.replace(pointer_tmp, pointer)
+        atomic_write(self.ckpt_dir / "latest", lambda p: p.write_text(final.name + "\n"))
         return final
 
     def latest_checkpoint(self) -> Path | None:

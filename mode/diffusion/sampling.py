@@ -46,9 +46,16 @@ def ddim(denoiser: Callable[[Tensor, Tensor], Tensor], x: Tensor, sigmas: Tensor
     no noise is added, no clipping, no guidance.
     """
     B = x.shape[0]
+    return ddim_steps(lambda x, i: denoiser(x, torch.full((B,), float(sigmas[i]), dtype=x.dtype,
+                                                           device=x.device)), x, sigmas)
+
+
+def ddim_steps(denoise_step: Callable[[Tensor, int], Tensor], x: Tensor, sigmas: Tensor) -> Tensor:
+    """ddim with a denoiser addressed by step index, denoise_step(x, i) = D(x; sigmas[i]) (the
+    cached model, whose constants are per step)."""
     for i in range(len(sigmas) - 1):
         s, s_next = float(sigmas[i]), float(sigmas[i + 1])
-        d = denoiser(x, torch.full((B,), s, dtype=x.dtype, device=x.device))
+        d = denoise_step(x, i)
         if s_next == 0.0:
             x = d
         else:

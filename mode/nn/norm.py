@@ -6,6 +6,15 @@ import torch
 from torch import Tensor, nn
 
 
+def rms_normalize(x: Tensor, eps: float) -> Tensor:
+    """x / max(rms(x), eps) over the last dimension, without a gain.
+
+    max(rms, eps) = sqrt(max(ms, eps^2)): exact scale invariance for non-tiny inputs, and the
+    clamp sits before the sqrt so an all-zero token (e.g. a zero goal) has finite gradients.
+    """
+    return x * x.pow(2).mean(dim=-1, keepdim=True).clamp_min(eps * eps).rsqrt()
+
+
 class RMSNorm(nn.Module):
     def __init__(self, dim: int, eps: float = 1e-6):
         super().__init__()
@@ -13,7 +22,4 @@ class RMSNorm(nn.Module):
         self.weight = nn.Parameter(torch.ones(dim))
 
     def forward(self, x: Tensor) -> Tensor:
-        # max(rms, eps) = sqrt(max(ms, eps^2)): exact scale invariance for non-tiny inputs, and the
-        # clamp sits before the sqrt so an all-zero token (e.g. a zero goal) has finite gradients.
-        ms = x.pow(2).mean(dim=-1, keepdim=True)
-        return self.weight * (x * ms.clamp_min(self.eps * self.eps).rsqrt())
+        return self.weight * rms_normalize(x, self.eps)
