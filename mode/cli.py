@@ -1,18 +1,12 @@
-"""The `mode` command line: info, train, and (not built yet) collect, eval, bench, demo."""
+"""The `mode` command line: info, collect, train, eval, demo (bench runs from a checkout)."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Any
-
-PENDING = {
-    "collect": "Meta-World demonstration collection",
-    "eval": "simulation evaluation",
-    "demo": "the end-to-end demo (collect, train, evaluate)",
-}
-
 
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:
     """key=value pairs; values parsed as JSON when they parse (numbers, booleans), else strings."""
@@ -29,49 +23,77 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from dataclasses import fields
+    from mode.train import Trainer, prepare_run
 
-    import mode
-    from mode.train import Trainer, TrainConfig
-
-    overrides = parse_overrides(args.overrides)
-    train_keys = {f.name for f in fields(TrainConfig)}
-    policy_keys = {f.name for f in fields(mode.PolicyConfig)} - {"model", "state_dim",
-                                                                  "action_dim"}
-    model_keys = {f.name for f in fields(mode.MoDEConfig)}
-    unknown = sorted(set(overrides) - train_keys - policy_keys - model_keys)
-    if unknown:
-        raise SystemExit(f"mode train: unknown override(s) {unknown}")
     if len(args.data) != 1:
         raise SystemExit("mode train: dataset mixtures are not supported yet; pass one --data")
-    cameras = [c for c in args.cameras.split(",") if c]
-    obs_keys = ([args.state_key] if args.state_key else []) + [f"{c}_image" for c in cameras]
-    dataset = mode.DemoDataset(args.data[0], obs_keys, chunk=args.chunk,
-                               goal_key=args.state_key if args.goal == "state" else None)
-    stats = mode.NormStats.compute(dataset, [args.state_key] if args.state_key else [])
-    policy_fields = {k: v for k, v in overrides.items() if k in policy_keys}
-    policy_fields.setdefault("task_vocab", sorted(set(dataset.instructions.values())))
-    state_dim = dataset.obs_shapes[args.state_key][0] if args.state_key else 0
-    config = mode.PolicyConfig.create(
-        args.preset, state_dim=state_dim, action_dim=dataset.action_dim, chunk=args.chunk,
-        state_key=args.state_key or None, cameras=cameras, goal=args.goal,
-        model_overrides={k: v for k, v in overrides.items() if k in model_keys}, **policy_fields)
-    train_cfg = TrainConfig(**{k: v for k, v in overrides.items() if k in train_keys})
-    import torch
-    torch.manual_seed(train_cfg.seed)          # the same seed gives the same initial weights
-    policy = mode.MoDEPolicy(config, stats)
-    resolved = {"policy": config.to_dict(), "train": train_cfg.__dict__,
-                "data": args.data[0], "windows": len(dataset),
-                "parameters": mode.count_parameters(policy.model)}
-    print(json.dumps(resolved, indent=2))
-    from pathlib import Path
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "resolved_config.json").write_text(json.dumps(resolved, indent=2) + "\n")
-    history = Trainer(policy, dataset, train_cfg, out).fit(resume=args.resume)
+    try:
+        run = prepare_run(args.data[0], args.out, preset=args.preset, state_key=args.state_key,
+                          cameras=[c for c in args.cameras.split(",") if c], goal=args.goal,
+                          chunk=args.chunk, overrides=parse_overrides(args.overrides))
+    except (ValueError, OSError) as err:
+        raise SystemExit(f"mode train: {err}") from None
+    print(json.dumps(run.resolved, indent=2))
+    history = Trainer(run.policy, run.dataset, run.train_config, args.out).fit(resume=args.resume)
     print(f"trained {history[-1]['step'] if history else 0} steps; final loss "
-          f"{history[-1]['loss']:.4f}; policy (EMA weights) in {out / 'policy'}")
+          f"{history[-1]['loss']:.4f}; policy (EMA weights) in {args.out}/policy")
     return 0
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from mode.envs.collect import collect_metaworld
+
+    try:
+        summary = collect_metaworld(args.tasks, args.episodes, args.out,
+                                    cameras=[c for c in args.cameras.split(",") if c],
+                                    size=args.size, workers=args.workers)
+    except ValueError as err:
+        raise SystemExit(f"mode collect: {err}") from None
+    for task, r in summary["tasks"].items():
+        print(f"{task:<30} kept {r['kept']:>4} of {r['attempts']:>4} attempts "
+              f"(expert success {r['expert_success_rate']:.2f})")
+    print(f"{summary['episodes']} episodes in {summary['file']}; "
+          f"expert success rate {summary['expert_success_rate']:.3f}; "
+          f"{summary['wall_s']:.1f} s")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from mode.evaluate import evaluate, format_table
+
+    out = args.out or str(Path(args.policy) / "eval")
+    try:
+        info = evaluate(None if args.policy == "expert" else args.policy, args.benchmark,
+                        args.episodes_per_task, args.seeds, out=out, workers=args.workers,
+                        compiled=args.compiled, dtype=args.dtype, videos=args.videos,
+                        timeout_s=args.episode_timeout)
+    except ValueError as err:
+        raise SystemExit(f"mode eval: {err}") from None
+    print(format_table(info))
+    print(f"wrote {out}/eval_info.json" + (f" and {info['plot']}" if info.get("plot") else ""))
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from mode.demo import run_demo
+
+    run_demo(args.out, tasks=args.tasks, demos_per_task=args.demos_per_task,
+             train_minutes=args.train_minutes, eval_episodes=args.eval_episodes,
+             workers=args.workers, fresh=args.fresh)
+    return 0
+
+
+def positive(kind: type) -> Any:
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
+        if value <= 0:
+            raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+        return value
+    return parse
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,8 +112,36 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
     train.add_argument("overrides", nargs="*", help="key=value for TrainConfig, PolicyConfig or "
                                                     "MoDEConfig fields (steps=2000 embed_dim=128)")
-    for name, what in PENDING.items():
-        sub.add_parser(name, help=f"{what} (not built yet)")
+    collect = sub.add_parser("collect", help="record scripted-expert demonstrations")
+    collect.add_argument("benchmark", choices=["metaworld"])
+    collect.add_argument("--tasks", default="mt10", help="mt10 | mt50 | comma-separated names")
+    collect.add_argument("--episodes", type=positive(int), default=50,
+                         help="successful demonstrations per task")
+    collect.add_argument("--out", required=True, help="HDF5 file to write")
+    collect.add_argument("--cameras", default="", help="e.g. corner,gripperPOV (images)")
+    collect.add_argument("--size", type=positive(int), default=128, help="image side (pixels)")
+    collect.add_argument("--workers", type=int, default=2, help="simulator processes")
+    ev = sub.add_parser("eval", help="evaluate a saved policy in simulation")
+    ev.add_argument("--policy", required=True, help="save_pretrained folder, or 'expert'")
+    ev.add_argument("--benchmark", default="metaworld-mt10",
+                    help="metaworld-mt10 | metaworld-mt50 | comma-separated task names")
+    ev.add_argument("--episodes-per-task", type=positive(int), default=10)
+    ev.add_argument("--seeds", type=int, nargs="+", default=[0], help="evaluation seeds")
+    ev.add_argument("--compiled", action="store_true", help="run through mode.compile_cached")
+    ev.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    ev.add_argument("--videos", type=int, default=0, help="MP4 videos per task (first seed)")
+    ev.add_argument("--workers", type=int, default=2, help="simulator processes")
+    ev.add_argument("--episode-timeout", type=positive(float), default=600.0,
+                    help="seconds before a hanging episode counts as failed")
+    ev.add_argument("--out", default=None, help="output folder (default: <policy>/eval)")
+    demo = sub.add_parser("demo", help="collect, train briefly, evaluate, print results")
+    demo.add_argument("--out", default="mode-demo")
+    demo.add_argument("--tasks", default="mt10")
+    demo.add_argument("--demos-per-task", type=positive(int), default=25)
+    demo.add_argument("--train-minutes", type=positive(float), default=6.0)
+    demo.add_argument("--eval-episodes", type=positive(int), default=5)
+    demo.add_argument("--workers", type=int, default=2)
+    demo.add_argument("--fresh", action="store_true", help="recollect even if demos exist")
     sub.add_parser("bench", help="inference benchmarks (runs bench/bench_inference.py)")
     args = parser.parse_args(argv)
 
@@ -107,10 +157,14 @@ def main(argv: list[str] | None = None) -> int:
         print("mode bench: run `python bench/bench_inference.py` from a source checkout "
               "(see bench/README.md)", file=sys.stderr)
         return 2
-    print(f"mode {args.command}: {PENDING[args.command]} is not built yet in this version of "
-          f"mode-policy. Available now: `mode train`, `mode info`, and the Python API "
-          f"(see README.md).", file=sys.stderr)
-    return 2
+    if args.command in ("collect", "eval", "demo"):
+        try:
+            import metaworld  # noqa: F401
+        except ImportError:
+            print(f"mode {args.command}: needs the simulator extra: pip install "
+                  "\"mode-policy[sim]\" (metaworld, mujoco, gymnasium)", file=sys.stderr)
+            return 2
+    return {"collect": cmd_collect, "eval": cmd_eval, "demo": cmd_demo}[args.command](args)
 
 
 if __name__ == "__main__":

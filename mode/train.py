@@ -300,3 +300,57 @@ def action_mse(policy: MoDEPolicy, dataset: DemoDataset, n: int = 256, seed: int
         total += float(err.sum())
         count += float(batch["action_mask"].sum())
     return total / max(count, 1.0)
+
+
+@dataclass
+class PreparedRun:
+    policy: MoDEPolicy
+    dataset: DemoDataset
+    train_config: TrainConfig
+    resolved: dict[str, Any]
+
+
+def prepare_run(data: str | Path, out: str | Path, preset: str = "small",
+                state_key: str | None = "state", cameras: list[str] | None = None,
+                goal: str = "task", chunk: int = 10, overrides: dict[str, Any] | None = None
+                ) -> PreparedRun:
+    """Dataset, normalisation statistics, policy and TrainConfig for a run directory.
+
+    `overrides` maps field names of TrainConfig, PolicyConfig or MoDEConfig to values; an unknown
+    name raises. The resolved configuration is written to <out>/resolved_config.json."""
+    from dataclasses import fields
+
+    from .config import MoDEConfig
+    from .data import NormStats
+    from .nn import count_parameters
+    from .policy import PolicyConfig
+
+    overrides = dict(overrides or {})
+    cameras = list(cameras or [])
+    state_key = state_key or None
+    train_keys = {f.name for f in fields(TrainConfig)}
+    policy_keys = {f.name for f in fields(PolicyConfig)} - {"model", "state_dim", "action_dim"}
+    model_keys = {f.name for f in fields(MoDEConfig)}
+    unknown = sorted(set(overrides) - train_keys - policy_keys - model_keys)
+    if unknown:
+        raise ValueError(f"unknown override(s) {unknown}")
+    obs_keys = ([state_key] if state_key else []) + [f"{c}_image" for c in cameras]
+    dataset = DemoDataset(data, obs_keys, chunk=chunk,
+                          goal_key=state_key if goal == "state" else None)
+    stats = NormStats.compute(dataset, [state_key] if state_key else [])
+    policy_fields = {k: v for k, v in overrides.items() if k in policy_keys}
+    policy_fields.setdefault("task_vocab", sorted(set(dataset.instructions.values())))
+    state_dim = dataset.obs_shapes[state_key][0] if state_key else 0
+    config = PolicyConfig.create(
+        preset, state_dim=state_dim, action_dim=dataset.action_dim, chunk=chunk,
+        state_key=state_key, cameras=cameras, goal=goal,
+        model_overrides={k: v for k, v in overrides.items() if k in model_keys}, **policy_fields)
+    train_cfg = TrainConfig(**{k: v for k, v in overrides.items() if k in train_keys})
+    torch.manual_seed(train_cfg.seed)          # the same seed gives the same initial weights
+    policy = MoDEPolicy(config, stats)
+    resolved = {"policy": config.to_dict(), "train": asdict(train_cfg), "data": str(data),
+                "windows": len(dataset), "parameters": count_parameters(policy.model)}
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "resolved_config.json").write_text(json.dumps(resolved, indent=2) + "\n")
+    return PreparedRun(policy, dataset, train_cfg, resolved)

@@ -1,0 +1,262 @@
+"""Evaluation in simulation: parallel rollouts on held-out layouts, eval_info.json, plots, videos.
+
+For each evaluation seed s, task and episode k the layout is drawn from
+eval_seed(s, task, k) = 10^9 + s * 10^6 + task index * 10^3 + k, disjoint from every collection
+seed (< 5 * 10^7, mode.envs.collect). The sampler's noise is seeded from the same number, so a
+rollout is reproducible. Success is averaged per task and over tasks for each seed; the spread is
+the standard deviation over seeds. An episode whose simulator raises, crashes or hangs past
+`timeout_s` is recorded as a failure with its error, and the evaluation goes on.
+
+eval_info.json (format "mode-eval/1"):
+  {"format", "policy", "agent", "compiled", "dtype", "tasks", "seeds", "episodes_per_task",
+   "episodes": [{"task", "seed", "episode", "layout_seed", "success", "length", "wall_s",
+                 "step_ms_mean", "replans", "replan_ms_median", "error", "video"}],
+   "per_task": {task: {"success_mean", "success_std", "per_seed", "mean_length", "episodes"}},
+   "per_seed": {seed: success over tasks},
+   "aggregate": {"success_mean", "success_std", "episodes", "failed_with_error", "wall_s",
+                 "step_ms_mean", "replan_ms_median", "replan_ms_p95"},
+   "machine": {...}}
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .envs.metaworld import MT50, MetaWorldTask, ScriptedExpert, policy_obs, resolve_tasks
+from .envs.runner import EpisodePool
+
+FORMAT = "mode-eval/1"
+EVAL_SEED_BASE = 1_000_000_000
+MAX_EPISODES_PER_TASK = 1000
+
+
+def eval_seed(seed: int, task: str, episode: int) -> int:
+    if not 0 <= episode < MAX_EPISODES_PER_TASK:
+        raise ValueError(f"episode {episode}: at most {MAX_EPISODES_PER_TASK} per task and seed")
+    if not 0 <= seed < 1000:
+        raise ValueError(f"evaluation seed {seed}: must be in [0, 1000)")
+    return EVAL_SEED_BASE + seed * 1_000_000 + MT50.index(task) * 1000 + episode
+
+
+def rollout(env: MetaWorldTask, agent: Any, layout_seed: int, video: str | None = None,
+            video_camera: str = "corner", video_size: int = 224) -> dict[str, Any]:
+    """One episode of `agent` (reset / select_action) from the layout of `layout_seed`."""
+    import torch
+    torch.manual_seed(layout_seed)                    # the sampler's noise: reproducible
+    obs = env.reset(layout_seed)
+    agent.reset()
+    frames = [env.render(video_camera, video_size)] if video else []
+    step_s: list[float] = []
+    replan_s: list[float] = []
+    success = done = False
+    t0 = time.perf_counter()
+    while not done:
+        queue = getattr(agent, "_queue", None)
+        replans = queue is not None and len(queue) == 0
+        t = time.perf_counter()
+        action = agent.select_action(policy_obs(obs, env.instruction))
+        dt = time.perf_counter() - t
+        step_s.append(dt)
+        if replans:
+            replan_s.append(dt)
+        obs, success, done = env.step(np.asarray(action, dtype=np.float64).reshape(-1))
+        if video:
+            frames.append(env.render(video_camera, video_size))
+    out = {"success": success, "length": env.t, "wall_s": time.perf_counter() - t0,
+           "step_ms_mean": 1e3 * float(np.mean(step_s)), "replans": len(replan_s),
+           "replan_ms": [1e3 * s for s in replan_s],
+           "replan_ms_median": 1e3 * float(np.median(replan_s)) if replan_s else None,
+           "video": None}
+    if video:
+        out["video"] = write_video(video, frames)
+    return out
+
+
+def write_video(path: str, frames: list[np.ndarray], fps: int = 30) -> str | None:
+    try:
+        import imageio.v2 as imageio
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        imageio.mimwrite(path, frames, fps=fps, macro_block_size=1)
+        return path
+    except Exception as err:                    # no ffmpeg: the rollout still counts
+        return f"not written: {type(err).__name__}: {err}"
+
+
+def make_agent_episode(policy: str | None, compiled: bool = False, dtype: str = "float32",
+                       video_camera: str = "corner", video_size: int = 224
+                       ) -> Callable[[dict], dict]:
+    """Episode factory for EpisodePool. policy=None drives Meta-World's scripted expert."""
+    agent = None
+    cameras: tuple[str, ...] = ()
+    size = 128
+    if policy is not None:
+        from .cache import compile_cached
+        from .policy import MoDEPolicy
+        agent = MoDEPolicy.from_pretrained(policy)
+        cfg = agent.config
+        if cfg.goal != "task":
+            raise ValueError(f"{policy}: a goal-state policy needs goal states; Meta-World "
+                             "evaluation runs instruction-conditioned policies (goal='task')")
+        if cfg.state_key is not None and cfg.state_dim != 39:
+            raise ValueError(f"{policy}: state_dim {cfg.state_dim}, Meta-World states are 39-d")
+        cameras, size = tuple(cfg.cameras), cfg.image_size
+        if compiled:
+            agent = compile_cached(agent, dtype=dtype)
+    envs: dict[str, MetaWorldTask] = {}
+
+    def episode(job: dict) -> dict:
+        task = job["task"]
+        if task not in envs:
+            envs[task] = MetaWorldTask(task, cameras, size)
+        return rollout(envs[task], agent if agent is not None else ScriptedExpert(task),
+                       job["layout_seed"], job.get("video"), video_camera, video_size)
+
+    return episode
+
+
+def machine_info() -> dict[str, Any]:
+    import torch
+    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+            "torch": torch.__version__, "python": platform.python_version()}
+
+
+def summarize(episodes: list[dict], tasks: list[str], seeds: list[int]) -> dict[str, Any]:
+    per_task: dict[str, Any] = {}
+    by_seed = {s: [] for s in seeds}
+    for task in tasks:
+        mine = [e for e in episodes if e["task"] == task]
+        rates = {s: float(np.mean([e["success"] for e in mine if e["seed"] == s])) for s in seeds}
+        for s, r in rates.items():
+            by_seed[s].append(r)
+        per_task[task] = {"success_mean": float(np.mean(list(rates.values()))),
+                          "success_std": float(np.std(list(rates.values()))),
+                          "per_seed": {str(s): r for s, r in rates.items()},
+                          "mean_length": float(np.mean([e["length"] for e in mine])),
+                          "episodes": len(mine)}
+    per_seed = {str(s): float(np.mean(r)) for s, r in by_seed.items()}
+    replans = [ms for e in episodes for ms in e.get("replan_ms", [])]
+    steps = [e["step_ms_mean"] for e in episodes if e.get("step_ms_mean") is not None]
+    aggregate = {
+        "success_mean": float(np.mean(list(per_seed.values()))),
+        "success_std": float(np.std(list(per_seed.values()))),
+        "episodes": len(episodes),
+        "failed_with_error": sum(e["error"] is not None for e in episodes),
+        "step_ms_mean": float(np.mean(steps)) if steps else None,
+        "replan_ms_median": float(np.median(replans)) if replans else None,
+        "replan_ms_p95": float(np.percentile(replans, 95)) if replans else None,
+    }
+    return {"per_task": per_task, "per_seed": per_seed, "aggregate": aggregate}
+
+
+def evaluate(policy: str | None, tasks: str | list[str] = "mt10", episodes_per_task: int = 10,
+             seeds: list[int] | tuple[int, ...] = (0,), out: str | Path | None = None,
+             workers: int = 2, compiled: bool = False, dtype: str = "float32", videos: int = 0,
+             timeout_s: float = 600.0, progress: bool = True) -> dict[str, Any]:
+    """Roll out `policy` (a saved policy directory; None = the scripted expert) and return the
+    eval_info dict (also written to out/eval_info.json with out/success.png when `out` is set)."""
+    names = resolve_tasks(tasks)
+    seeds = [int(s) for s in seeds]
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds {seeds}: give one or more distinct evaluation seeds")
+    if episodes_per_task < 1:
+        raise ValueError(f"episodes_per_task={episodes_per_task}: must be >= 1")
+    if policy is not None and not Path(policy).is_dir():
+        raise ValueError(f"--policy {policy}: no such directory (a save_pretrained folder)")
+    out = Path(out) if out is not None else None
+    cores = os.cpu_count() or 1
+    pool = EpisodePool("mode.evaluate:make_agent_episode",
+                       {"policy": None if policy is None else str(policy), "compiled": compiled,
+                        "dtype": dtype}, workers=workers, timeout_s=timeout_s,
+                       threads_per_worker=max(1, cores // max(workers, 1)))
+    for s in seeds:
+        for task in names:
+            for k in range(episodes_per_task):
+                job = {"task": task, "seed": s, "episode": k,
+                       "layout_seed": eval_seed(s, task, k)}
+                if out is not None and s == seeds[0] and k < videos:
+                    job["video"] = str(out / "videos" / f"{task}_seed{s}_ep{k}.mp4")
+                pool.submit(job)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=len(pool.jobs), desc="eval", dynamic_ncols=True)
+    t0 = time.perf_counter()
+    episodes = []
+    with pool:
+        for _, job, result, error in pool.results():
+            record = {k: job[k] for k in ("task", "seed", "episode", "layout_seed")}
+            if result is None:
+                record.update(success=False, length=0, wall_s=None, step_ms_mean=None,
+                              replans=0, replan_ms=[], replan_ms_median=None, video=None)
+            else:
+                record.update(result)
+            record["error"] = error
+            episodes.append(record)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(success=f"{np.mean([e['success'] for e in episodes]):.2f}")
+    if bar is not None:
+        bar.close()
+    episodes.sort(key=lambda e: (e["seed"], names.index(e["task"]), e["episode"]))
+    info = {"format": FORMAT, "policy": None if policy is None else str(policy),
+            "agent": "scripted-expert" if policy is None else "policy", "compiled": compiled,
+            "dtype": dtype if compiled else "float32", "tasks": names, "seeds": seeds,
+            "episodes_per_task": episodes_per_task, **summarize(episodes, names, seeds),
+            "machine": machine_info()}
+    info["aggregate"]["wall_s"] = time.perf_counter() - t0
+    for e in episodes:
+        e.pop("replan_ms", None)
+    info["episodes"] = episodes
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "eval_info.json").write_text(json.dumps(info, indent=2) + "\n")
+        info["plot"] = plot_success(info, out / "success.png")
+    return info
+
+
+def plot_success(info: dict[str, Any], path: Path) -> str | None:
+    """Bar chart of per-task success (mean over seeds, spread as error bars)."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    tasks = info["tasks"]
+    means = [info["per_task"][t]["success_mean"] for t in tasks]
+    stds = [info["per_task"][t]["success_std"] for t in tasks]
+    fig, ax = plt.subplots(figsize=(max(6, 0.45 * len(tasks) + 2), 4))
+    ax.bar(range(len(tasks)), means, yerr=stds, color="#4C72B0", capsize=3)
+    ax.set_xticks(range(len(tasks)), [t.removesuffix("-v3") for t in tasks], rotation=60,
+                  ha="right", fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate")
+    agg = info["aggregate"]
+    ax.set_title(f"{info['agent']}: mean {agg['success_mean']:.2f} +- {agg['success_std']:.2f} "
+                 f"over seeds {info['seeds']}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def format_table(info: dict[str, Any]) -> str:
+    rows = [f"{'task':<30} {'success':>8} {'+-':>6} {'length':>7}"]
+    for task in info["tasks"]:
+        t = info["per_task"][task]
+        rows.append(f"{task:<30} {t['success_mean']:>8.2f} {t['success_std']:>6.2f} "
+                    f"{t['mean_length']:>7.1f}")
+    a = info["aggregate"]
+    rows.append(f"{'mean':<30} {a['success_mean']:>8.2f} {a['success_std']:>6.2f}")
+    lat = (f"; replan latency median {a['replan_ms_median']:.1f} ms, p95 "
+           f"{a['replan_ms_p95']:.1f} ms" if a["replan_ms_median"] is not None else "")
+    rows.append(f"{a['episodes']} episodes ({a['failed_with_error']} with errors) in "
+                f"{a['wall_s']:.1f} s; mean step latency {a['step_ms_mean'] or 0:.2f} ms{lat}")
+    return "\n".join(rows)

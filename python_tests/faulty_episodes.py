@@ -1,0 +1,25 @@
+"""Episode factories for the EpisodePool fault tests (imported by spawned workers by name)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+
+def make_faulty(delay: float = 0.0):
+    def episode(job: dict) -> dict:
+        kind = job["kind"]
+        if kind == "raise":
+            raise RuntimeError("simulator exploded")
+        if kind == "crash":
+            os.kill(os.getpid(), signal.SIGSEGV)
+        if kind == "hang":
+            time.sleep(3600)
+        time.sleep(delay)
+        return {"value": job["value"] * 2, "pid": os.getpid()}
+    return episode
+
+
+def make_broken():
+    raise FileNotFoundError("no policy here")

@@ -1,0 +1,100 @@
+"""The evaluation harness on a saved policy: eval_info.json schema, compiled rollouts in worker
+processes, videos and plots; the CLI's collect/eval commands and their argument checks."""
+
+from __future__ import annotations
+
+import json
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest  # noqa: E402
+
+pytest.importorskip("metaworld")
+
+import mode  # noqa: E402
+from mode.cli import main  # noqa: E402
+from mode.envs.collect import collect_metaworld  # noqa: E402
+from mode.envs.runner import WorkerStartError  # noqa: E402
+from mode.evaluate import FORMAT, evaluate  # noqa: E402
+
+TINY = dict(embed_dim=32, n_layers=2, n_heads=4, attn_dropout=0.0, resid_dropout=0.0,
+            mlp_dropout=0.0)
+
+
+@pytest.fixture(scope="module")
+def reach_data(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demos") / "reach.hdf5"
+    collect_metaworld("reach", 2, path, workers=0, progress=False)
+    return path
+
+
+def save_policy(data, directory, goal="task"):
+    ds = mode.DemoDataset(data, ["state"], chunk=5, goal_key="state" if goal == "state" else None)
+    cfg = mode.PolicyConfig.create("small", state_dim=39, action_dim=4, chunk=5, goal=goal,
+                                   task_vocab=sorted(set(ds.instructions.values())), task_dim=16,
+                                   model_overrides=TINY)
+    mode.MoDEPolicy(cfg, mode.NormStats.compute(ds, ["state"])).save_pretrained(directory)
+    return directory
+
+
+def test_eval_info_schema_with_compiled_policy_in_workers(reach_data, tmp_path):
+    policy = save_policy(reach_data, tmp_path / "policy")
+    out = tmp_path / "eval"
+    info = evaluate(str(policy), "reach", 2, seeds=[0, 1], out=out, workers=1, compiled=True,
+                    videos=1, progress=False)
+    saved = json.loads((out / "eval_info.json").read_text())
+    assert saved["format"] == FORMAT and saved["compiled"] is True
+    assert saved["tasks"] == ["reach-v3"] and saved["seeds"] == [0, 1]
+    assert len(saved["episodes"]) == 4
+    for e in saved["episodes"]:
+        assert set(e) >= {"task", "seed", "episode", "layout_seed", "success", "length",
+                          "wall_s", "step_ms_mean", "replans", "replan_ms_median", "error",
+                          "video"}
+        assert e["error"] is None and isinstance(e["success"], bool)
+        assert 1 <= e["length"] <= 500
+        assert e["replans"] == -(-e["length"] // 5)     # one chunk of 5 per 5 steps
+    assert len({e["layout_seed"] for e in saved["episodes"]}) == 4
+    task = saved["per_task"]["reach-v3"]
+    assert set(task["per_seed"]) == {"0", "1"} and 0 <= task["success_mean"] <= 1
+    agg = saved["aggregate"]
+    assert agg["episodes"] == 4 and agg["replan_ms_median"] > 0 and agg["wall_s"] > 0
+    videos = [e["video"] for e in saved["episodes"] if e["video"]]
+    assert len(videos) == 1 and os.path.getsize(videos[0]) > 1000
+    assert (out / "success.png").is_file() and info["plot"] == str(out / "success.png")
+
+
+def test_goal_state_policies_are_refused_with_the_reason(reach_data, tmp_path):
+    policy = save_policy(reach_data, tmp_path / "policy", goal="state")
+    with pytest.raises(WorkerStartError, match="goal-state policy"):
+        evaluate(str(policy), "reach", 1, workers=1, progress=False)
+    with pytest.raises(ValueError, match="no such directory"):
+        evaluate(str(tmp_path / "nothing"), "reach", 1, progress=False)
+
+
+def test_cli_collect_and_eval(tmp_path, capsys):
+    data = tmp_path / "d.hdf5"
+    assert main(["collect", "metaworld", "--tasks", "drawer-close", "--episodes", "1",
+                 "--out", str(data), "--workers", "0"]) == 0
+    assert "expert success rate 1.000" in capsys.readouterr().out
+    assert mode.DemoDataset(data, ["state"]).action_dim == 4
+    out = tmp_path / "ev"
+    assert main(["eval", "--policy", "expert", "--benchmark", "drawer-close",
+                 "--episodes-per-task", "2", "--workers", "0", "--out", str(out)]) == 0
+    assert "drawer-close-v3" in capsys.readouterr().out
+    assert json.loads((out / "eval_info.json").read_text())["aggregate"]["success_mean"] == 1.0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["collect", "metaworld", "--episodes", "0", "--out", "x.hdf5"], "must be > 0"),
+    (["collect", "metaworld", "--tasks", "nope", "--out", "x.hdf5"], "unknown Meta-World task"),
+    (["eval", "--policy", "expert", "--episodes-per-task", "many"], "is not an integer"),
+    (["eval", "--policy", "expert", "--seeds", "1", "1"], "distinct"),
+    (["eval", "--policy", "/no/such/dir"], "no such directory"),
+])
+def test_cli_rejects_bad_arguments(argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    text = str(exit_info.value.code) + capsys.readouterr().err
+    assert exit_info.value.code != 0 and message in text

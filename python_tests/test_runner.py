@@ -1,0 +1,59 @@
+"""EpisodePool: crashes, exceptions and hangs become failed jobs; the other jobs still run."""
+
+from __future__ import annotations
+
+import pytest
+
+from mode.envs.runner import EpisodePool, WorkerStartError
+
+
+def run_all(pool):
+    with pool:
+        return {idx: (result, error) for idx, _, result, error in pool.results()}
+
+
+def test_faults_are_recorded_and_the_run_goes_on():
+    pool = EpisodePool("faulty_episodes:make_faulty", workers=2, timeout_s=4.0)
+    kinds = ["ok", "raise", "ok", "crash", "ok", "hang", "ok", "ok"]
+    for i, kind in enumerate(kinds):
+        pool.submit({"kind": kind, "value": i})
+    out = run_all(pool)
+    assert sorted(out) == list(range(len(kinds)))
+    for i, kind in enumerate(kinds):
+        result, error = out[i]
+        if kind == "ok":
+            assert error is None and result["value"] == 2 * i
+        else:
+            assert result is None
+    assert "RuntimeError: simulator exploded" in out[1][1]
+    assert "worker crashed" in out[3][1]
+    assert "timeout" in out[5][1]
+    # the crashed and the hung workers were replaced: later jobs ran in new processes
+    assert len({out[i][0]["pid"] for i, k in enumerate(kinds) if k == "ok"}) >= 2
+
+
+def test_jobs_submitted_while_iterating_run():
+    pool = EpisodePool("faulty_episodes:make_faulty", workers=1)
+    pool.submit({"kind": "ok", "value": 1})
+    seen = []
+    with pool:
+        for idx, job, result, error in pool.results():
+            seen.append(result["value"])
+            if job["value"] < 4:
+                pool.submit({"kind": "ok", "value": job["value"] + 1})
+    assert seen == [2, 4, 6, 8]
+
+
+def test_in_process_mode_records_exceptions():
+    pool = EpisodePool("faulty_episodes:make_faulty", workers=0)
+    pool.submit({"kind": "raise", "value": 0})
+    pool.submit({"kind": "ok", "value": 5})
+    out = run_all(pool)
+    assert out[0][1].startswith("RuntimeError") and out[1][0]["value"] == 10
+
+
+def test_a_factory_that_cannot_start_is_fatal_with_its_reason():
+    pool = EpisodePool("faulty_episodes:make_broken", workers=1)
+    pool.submit({"kind": "ok", "value": 0})
+    with pytest.raises(WorkerStartError, match="no policy here"):
+        run_all(pool)
