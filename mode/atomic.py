@@ -8,9 +8,22 @@ from pathlib import Path
 from typing import Callable
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: str | Path, write: Callable[[Path], None]) -> None:
-    """Call write(tmp_path), then rename tmp_path to path."""
+    """Call write(tmp_path), flush it to disk, give it the usual permissions (some writers
+    create 0600 files), then rename it to path."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     write(tmp)
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.chmod(tmp, 0o666 & ~_umask())
     os.replace(tmp, path)

@@ -8,7 +8,8 @@ the standard deviation over seeds. An episode whose simulator raises, crashes or
 `timeout_s` is recorded as a failure with its error, and the evaluation goes on.
 
 eval_info.json (format "mode-eval/1"):
-  {"format", "policy", "agent", "compiled", "dtype", "tasks", "seeds", "episodes_per_task",
+  {"format", "benchmark", "policy", "agent", "compiled", "dtype", "tasks", "seeds",
+   "episodes_per_task",
    "episodes": [{"task", "seed", "episode", "layout_seed", "success", "length", "wall_s",
                  "step_ms_mean", "replans", "replan_ms_median", "error", "video"}],
    "per_task": {task: {"success_mean", "success_std", "per_seed", "mean_length", "episodes"}},
@@ -29,7 +30,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .envs.metaworld import MT50, MetaWorldTask, ScriptedExpert, policy_obs, resolve_tasks
+from .envs.metaworld import MT50, MetaWorldTask, ScriptedExpert, resolve_tasks
 from .envs.runner import EpisodePool
 
 FORMAT = "mode-eval/1"
@@ -45,9 +46,12 @@ def eval_seed(seed: int, task: str, episode: int) -> int:
     return EVAL_SEED_BASE + seed * 1_000_000 + MT50.index(task) * 1000 + episode
 
 
-def rollout(env: MetaWorldTask, agent: Any, layout_seed: int, video: str | None = None,
+def rollout(env: Any, agent: Any, layout_seed: int, video: str | None = None,
             video_camera: str = "corner", video_size: int = 224) -> dict[str, Any]:
-    """One episode of `agent` (reset / select_action) from the layout of `layout_seed`."""
+    """One episode of `agent` (reset / select_action) from the layout of `layout_seed`.
+
+    `env`: reset(seed) -> obs, step(action) -> (obs, success, done), policy_obs(obs), render(camera,
+    size), t (steps taken): MetaWorldTask or envs.libero.LiberoTask."""
     import torch
     torch.manual_seed(layout_seed)                    # the sampler's noise: reproducible
     obs = env.reset(layout_seed)
@@ -61,7 +65,7 @@ def rollout(env: MetaWorldTask, agent: Any, layout_seed: int, video: str | None 
         queue = getattr(agent, "_queue", None)
         replans = queue is not None and len(queue) == 0
         t = time.perf_counter()
-        action = agent.select_action(policy_obs(obs, env.instruction))
+        action = agent.select_action(env.policy_obs(obs))
         dt = time.perf_counter() - t
         step_s.append(dt)
         if replans:
@@ -89,6 +93,21 @@ def write_video(path: str, frames: list[np.ndarray], fps: int = 30) -> str | Non
         return f"not written: {type(err).__name__}: {err}"
 
 
+def load_agent(policy: str, compiled: bool, dtype: str) -> Any:
+    """A saved instruction-conditioned policy, optionally through compile_cached."""
+    from .cache import compile_cached
+    from .policy import MoDEPolicy
+    agent = MoDEPolicy.from_pretrained(policy)
+    if agent.config.goal != "task":
+        raise ValueError(f"{policy}: a goal-state policy needs goal states; simulation "
+                         "evaluation runs instruction-conditioned policies (goal='task')")
+    return compile_cached(agent, dtype=dtype) if compiled else agent
+
+
+def policy_config(agent: Any) -> Any:
+    return getattr(agent, "policy", agent).config
+
+
 def make_agent_episode(policy: str | None, compiled: bool = False, dtype: str = "float32",
                        video_camera: str = "corner", video_size: int = 224
                        ) -> Callable[[dict], dict]:
@@ -97,18 +116,11 @@ def make_agent_episode(policy: str | None, compiled: bool = False, dtype: str = 
     cameras: tuple[str, ...] = ()
     size = 128
     if policy is not None:
-        from .cache import compile_cached
-        from .policy import MoDEPolicy
-        agent = MoDEPolicy.from_pretrained(policy)
-        cfg = agent.config
-        if cfg.goal != "task":
-            raise ValueError(f"{policy}: a goal-state policy needs goal states; Meta-World "
-                             "evaluation runs instruction-conditioned policies (goal='task')")
+        agent = load_agent(policy, compiled, dtype)
+        cfg = policy_config(agent)
         if cfg.state_key is not None and cfg.state_dim != 39:
             raise ValueError(f"{policy}: state_dim {cfg.state_dim}, Meta-World states are 39-d")
         cameras, size = tuple(cfg.cameras), cfg.image_size
-        if compiled:
-            agent = compile_cached(agent, dtype=dtype)
     envs: dict[str, MetaWorldTask] = {}
 
     def episode(job: dict) -> dict:
@@ -159,22 +171,13 @@ def evaluate(policy: str | None, tasks: str | list[str] = "mt10", episodes_per_t
              seeds: list[int] | tuple[int, ...] = (0,), out: str | Path | None = None,
              workers: int = 2, compiled: bool = False, dtype: str = "float32", videos: int = 0,
              timeout_s: float = 600.0, progress: bool = True) -> dict[str, Any]:
-    """Roll out `policy` (a saved policy directory; None = the scripted expert) and return the
-    eval_info dict (also written to out/eval_info.json with out/success.png when `out` is set)."""
+    """Roll out `policy` (a saved policy directory; None = the scripted expert) on Meta-World and
+    return the eval_info dict (also written to out/eval_info.json with out/success.png when
+    `out` is set)."""
     names = resolve_tasks(tasks)
-    seeds = [int(s) for s in seeds]
-    if not seeds or len(set(seeds)) != len(seeds):
-        raise ValueError(f"seeds {seeds}: give one or more distinct evaluation seeds")
-    if episodes_per_task < 1:
-        raise ValueError(f"episodes_per_task={episodes_per_task}: must be >= 1")
-    if policy is not None and not Path(policy).is_dir():
-        raise ValueError(f"--policy {policy}: no such directory (a save_pretrained folder)")
+    seeds = check_seeds(seeds, episodes_per_task, policy)
     out = Path(out) if out is not None else None
-    cores = os.cpu_count() or 1
-    pool = EpisodePool("mode.evaluate:make_agent_episode",
-                       {"policy": None if policy is None else str(policy), "compiled": compiled,
-                        "dtype": dtype}, workers=workers, timeout_s=timeout_s,
-                       threads_per_worker=max(1, cores // max(workers, 1)))
+    jobs = []
     for s in seeds:
         for task in names:
             for k in range(episodes_per_task):
@@ -182,11 +185,43 @@ def evaluate(policy: str | None, tasks: str | list[str] = "mt10", episodes_per_t
                        "layout_seed": eval_seed(s, task, k)}
                 if out is not None and s == seeds[0] and k < videos:
                     job["video"] = str(out / "videos" / f"{task}_seed{s}_ep{k}.mp4")
-                pool.submit(job)
+                jobs.append(job)
+    return run_evaluation("mode.evaluate:make_agent_episode",
+                          {"policy": None if policy is None else str(policy),
+                           "compiled": compiled, "dtype": dtype},
+                          jobs, names, seeds, out, workers, timeout_s, progress,
+                          {"benchmark": "metaworld", "policy": None if policy is None else
+                           str(policy), "agent": "scripted-expert" if policy is None else
+                           "policy", "compiled": compiled,
+                           "dtype": dtype if compiled else "float32",
+                           "episodes_per_task": episodes_per_task})
+
+
+def check_seeds(seeds: Any, episodes_per_task: int, policy: str | None) -> list[int]:
+    seeds = [int(s) for s in seeds]
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds {seeds}: give one or more distinct evaluation seeds")
+    if episodes_per_task < 1:
+        raise ValueError(f"episodes_per_task={episodes_per_task}: must be >= 1")
+    if policy is not None and not Path(policy).is_dir():
+        raise ValueError(f"--policy {policy}: no such directory (a save_pretrained folder)")
+    return seeds
+
+
+def run_evaluation(factory: str, factory_args: dict[str, Any], jobs: list[dict],
+                   tasks: list[str], seeds: list[int], out: Path | None, workers: int,
+                   timeout_s: float, progress: bool, meta: dict[str, Any]) -> dict[str, Any]:
+    """Run episode jobs ({"task", "seed", "episode", "layout_seed"[, "video"]}) in an
+    EpisodePool, record failures with their errors, summarise, and write eval_info.json."""
+    cores = os.cpu_count() or 1
+    pool = EpisodePool(factory, factory_args, workers=workers, timeout_s=timeout_s,
+                       threads_per_worker=max(1, cores // max(workers, 1)))
+    for job in jobs:
+        pool.submit(job)
     bar = None
     if progress:
         from tqdm.auto import tqdm
-        bar = tqdm(total=len(pool.jobs), desc="eval", dynamic_ncols=True)
+        bar = tqdm(total=len(jobs), desc="eval", dynamic_ncols=True)
     t0 = time.perf_counter()
     episodes = []
     with pool:
@@ -204,12 +239,9 @@ def evaluate(policy: str | None, tasks: str | list[str] = "mt10", episodes_per_t
                 bar.set_postfix(success=f"{np.mean([e['success'] for e in episodes]):.2f}")
     if bar is not None:
         bar.close()
-    episodes.sort(key=lambda e: (e["seed"], names.index(e["task"]), e["episode"]))
-    info = {"format": FORMAT, "policy": None if policy is None else str(policy),
-            "agent": "scripted-expert" if policy is None else "policy", "compiled": compiled,
-            "dtype": dtype if compiled else "float32", "tasks": names, "seeds": seeds,
-            "episodes_per_task": episodes_per_task, **summarize(episodes, names, seeds),
-            "machine": machine_info()}
+    episodes.sort(key=lambda e: (e["seed"], tasks.index(e["task"]), e["episode"]))
+    info = {"format": FORMAT, **meta, "tasks": tasks, "seeds": seeds,
+            **summarize(episodes, tasks, seeds), "machine": machine_info()}
     info["aggregate"]["wall_s"] = time.perf_counter() - t0
     for e in episodes:
         e.pop("replan_ms", None)

@@ -166,14 +166,21 @@ class Trainer:
         final = self.ckpt_dir / f"step_{self.step:08d}"
         tmp = final.with_name(final.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
-        self.policy.save_pretrained(tmp)
-        if self.ema is not None:
-            save_file({k: v.contiguous() for k, v in self.ema.shadow.items()},
-                      str(tmp / "ema.safetensors"))
-        torch.save({"optimizer": self.opt.state_dict(), "step": self.step, "epoch": self.epoch,
-                    "pos": self.pos, "rng": torch.get_rng_state(), "gen": self.gen.get_state(),
-                    "history": self.history, "train_config": asdict(self.cfg)},
-                   tmp / "train_state.pt")
+        try:
+            self.policy.save_pretrained(tmp)
+            if self.ema is not None:
+                save_file({k: v.contiguous() for k, v in self.ema.shadow.items()},
+                          str(tmp / "ema.safetensors"))
+            torch.save({"optimizer": self.opt.state_dict(), "step": self.step,
+                        "epoch": self.epoch, "pos": self.pos, "rng": torch.get_rng_state(),
+                        "gen": self.gen.get_state(), "history": self.history,
+                        "train_config": asdict(self.cfg)}, tmp / "train_state.pt")
+        except OSError as err:               # a full disk, a quota: keep the previous one
+            shutil.rmtree(tmp, ignore_errors=True)
+            previous = self.latest_checkpoint()
+            raise OSError(err.errno, f"checkpoint step {self.step} not written to {final} "
+                          f"({err.strerror or err}); the previous checkpoint "
+                          f"{previous.name if previous else '(none)'} is still in force") from err
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
         atomic_write(self.ckpt_dir / "latest", lambda p: p.write_text(final.name + "\n"))

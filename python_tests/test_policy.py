@@ -176,3 +176,24 @@ def test_config_validation_names_the_field(dataset):
     with pytest.raises(ValueError, match="unknown goal encoder"):
         tiny_policy(dataset, goal_encoder="bert")
     assert set(TASKS) == set(tiny_policy(dataset).config.task_vocab)
+
+
+def test_the_committed_version_1_policy_still_loads_and_acts_the_same():
+    """python_tests/fixtures/policy_v1 was written by format version 1; it must keep loading
+    and produce the actions recorded with it (regenerate only on a deliberate format change)."""
+    from pathlib import Path
+
+    from safetensors.torch import load_file
+    here = Path(__file__).parent / "fixtures" / "policy_v1"
+    policy = mode.MoDEPolicy.from_pretrained(here)
+    expected = load_file(str(here / "expected_actions.safetensors"))
+    g = torch.Generator().manual_seed(1)
+    obs = {"observation.state": torch.randn(2, 6, generator=g),
+           "task": ["open the drawer", "push the red block"]}
+    noise = torch.randn(2, 5, 3, generator=g)
+    torch.testing.assert_close(noise, expected["noise"], rtol=0, atol=0)
+    torch.testing.assert_close(policy.predict_action_chunk(obs, noise=noise), expected["actions"],
+                               rtol=1e-5, atol=1e-5)
+    fast = mode.compile_cached(policy)
+    torch.testing.assert_close(fast.predict_action_chunk(obs, noise=noise), expected["actions"],
+                               rtol=1e-4, atol=1e-4)

@@ -95,6 +95,33 @@ def test_interrupted_checkpoint_write_keeps_the_previous_one(dataset, tmp_path, 
     assert history[-1]["step"] == 20 and again.latest_checkpoint().name == "step_00000020"
 
 
+def test_full_disk_during_a_checkpoint_keeps_the_previous_one(dataset, tmp_path, monkeypatch):
+    import errno
+
+    import safetensors.torch
+    trainer = Trainer(tiny_policy(dataset), dataset, quick(), tmp_path / "run")
+    trainer.fit(stop_at=10)
+    good = trainer.latest_checkpoint()
+    real = safetensors.torch.save_file
+
+    def disk_full(tensors, filename, metadata=None):
+        with open(filename, "wb") as f:             # a partial file, then the disk is full
+            f.write(b"\0" * 100)
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(safetensors.torch, "save_file", disk_full)
+    with pytest.raises(OSError, match="step 20 not written.*No space left.*step_00000010 is "
+                                      "still in force") as err:
+        trainer.fit()
+    assert err.value.errno == errno.ENOSPC
+    monkeypatch.setattr(safetensors.torch, "save_file", real)
+    assert trainer.latest_checkpoint() == good
+    assert not (tmp_path / "run" / "checkpoints" / "step_00000020.tmp").exists()
+    mode.MoDEPolicy.from_pretrained(good)
+    again = Trainer(tiny_policy(dataset), dataset, quick(), tmp_path / "run")
+    assert again.fit(resume=True)[-1]["step"] == 20
+
+
 def test_training_learns_the_demonstrations(dataset, tmp_path):
     """Loss falls, and sampled chunks beat the best constant guess (the per-dimension mean)."""
     torch.manual_seed(0)

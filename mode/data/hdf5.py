@@ -6,6 +6,9 @@ Layout (what LIBERO and robomimic files carry):
   data/demo_<i>/obs/<key>    [T, ...] per observation key (states, images [T, H, W, 3] uint8)
   data/demo_<i>              attrs: num_samples, instruction (ours; LIBERO keeps the instruction
                              in data.attrs["problem_info"]["language_instruction"]), seed, task
+Observation keys given to the reader may combine stored arrays: "joint_states+gripper_states"
+concatenates them along the last axis (LIBERO stores the robot state in parts), and a camera key
+"<camera>_image" reads LIBERO's "<camera>_rgb" when the file has no "<camera>_image".
 The reader never loads a whole file: each item reads its slices through h5py, so files larger
 than RAM work, and each DataLoader worker opens its own handle.
 """
@@ -91,6 +94,28 @@ def instruction_of(f: h5py.File, demo: str) -> str:
     return ""
 
 
+def stored_keys(obs: h5py.Group, key: str) -> list[str]:
+    """The stored arrays behind an observation key (see the module docstring), or []."""
+    parts = key.split("+")
+    names = []
+    for part in parts:
+        if part in obs:
+            names.append(part)
+        elif part.endswith("_image") and part[: -len("_image")] + "_rgb" in obs:
+            names.append(part[: -len("_image")] + "_rgb")
+        else:
+            return []
+    return names
+
+
+def read_obs(obs: h5py.Group, key: str, index: Any) -> np.ndarray:
+    """obs[key][index] for a plain or combined key; combined keys come back as float32."""
+    names = stored_keys(obs, key)
+    if len(names) == 1:
+        return np.asarray(obs[names[0]][index])
+    return np.concatenate([np.asarray(obs[n][index], dtype=np.float32) for n in names], axis=-1)
+
+
 class DemoDataset(Dataset):
     """Windows of one observation step (history 1) and a chunk of the next `chunk` actions.
 
@@ -119,12 +144,14 @@ class DemoDataset(Dataset):
                         raise DatasetError(f"{self.path}: {name} has no actions")
                     T = g["actions"].shape[0]
                     for key in self.obs_keys + ([goal_key] if goal_key else []):
-                        if key not in g.get("obs", {}):
+                        stored = stored_keys(g["obs"], key) if "obs" in g else []
+                        if not stored:
                             have = sorted(g["obs"]) if "obs" in g else []
                             raise DatasetError(f"{self.path}: {name} has no obs/{key}; it has {have}")
-                        if g["obs"][key].shape[0] != T:
-                            raise DatasetError(f"{self.path}: {name}/obs/{key} length "
-                                               f"{g['obs'][key].shape[0]} != actions length {T}")
+                        for n in stored:
+                            if g["obs"][n].shape[0] != T:
+                                raise DatasetError(f"{self.path}: {name}/obs/{n} length "
+                                                   f"{g['obs'][n].shape[0]} != actions length {T}")
                     if T == 0:
                         continue
                     self.lengths[name] = T
@@ -132,7 +159,7 @@ class DemoDataset(Dataset):
                     self.index.extend((name, t) for t in range(T))
                 first = f["data"][next(iter(self.lengths))] if self.lengths else None
                 self.action_dim = first["actions"].shape[1] if first is not None else 0
-                self.obs_shapes = {k: tuple(first["obs"][k].shape[1:]) for k in self.obs_keys} \
+                self.obs_shapes = {k: read_obs(first["obs"], k, 0).shape for k in self.obs_keys} \
                     if first is not None else {}
         except OSError as err:
             raise DatasetError(f"{self.path}: not a readable HDF5 file ({err})") from None
@@ -163,11 +190,11 @@ class DemoDataset(Dataset):
         if not np.isfinite(actions).all():
             raise DatasetError(f"{self.path}: {name} has NaN or inf actions near step {t}")
         item = {"actions": torch.from_numpy(actions), "action_mask": torch.from_numpy(mask),
-                "obs": {k: torch.from_numpy(np.asarray(g["obs"][k][t])) for k in self.obs_keys},
+                "obs": {k: torch.from_numpy(read_obs(g["obs"], k, t)) for k in self.obs_keys},
                 "instruction": self.instructions[name]}
         if self.goal_key:
-            item["goal_state"] = torch.from_numpy(np.asarray(g["obs"][self.goal_key][T - 1],
-                                                             dtype=np.float32))
+            item["goal_state"] = torch.from_numpy(
+                read_obs(g["obs"], self.goal_key, T - 1).astype(np.float32))
         return item
 
     def iter_arrays(self, key: str) -> Iterable[np.ndarray]:
@@ -175,4 +202,5 @@ class DemoDataset(Dataset):
         f = self._h5()
         for name in self.lengths:
             g = f["data"][name]
-            yield np.asarray(g["actions"] if key == "actions" else g["obs"][key], dtype=np.float64)
+            yield np.asarray(g["actions"] if key == "actions" else read_obs(g["obs"], key, ()),
+                             dtype=np.float64)

@@ -162,6 +162,9 @@ class MetaWorldTask:
         success = bool(info["success"])
         return self.observe(state), success, success or truncated or self.t >= self.max_steps
 
+    def policy_obs(self, obs: dict[str, np.ndarray]) -> dict[str, Any]:
+        return policy_obs(obs, self.instruction)
+
     def observe(self, state: np.ndarray) -> dict[str, np.ndarray]:
         obs = {"state": np.asarray(state, dtype=np.float32)}
         for cam in self.cameras:
