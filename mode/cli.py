@@ -30,7 +30,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     try:
         run = prepare_run(args.data[0], args.out, preset=args.preset, state_key=args.state_key,
                           cameras=[c for c in args.cameras.split(",") if c], goal=args.goal,
-                          chunk=args.chunk, overrides=parse_overrides(args.overrides))
+                          chunk=args.chunk, overrides=parse_overrides(args.overrides),
+                          architecture=args.arch)
     except (ValueError, OSError) as err:
         raise SystemExit(f"mode train: {err}") from None
     print(json.dumps(run.resolved, indent=2))
@@ -118,13 +119,16 @@ def main(argv: list[str] | None = None) -> int:
                        help="robomimic/LIBERO-layout HDF5 file")
     train.add_argument("--out", required=True, help="run directory (checkpoints, policy/)")
     train.add_argument("--preset", default="small", choices=["small", "paper"])
+    train.add_argument("--arch", default="mode", choices=["mode", "dp-cnn", "dp-t"],
+                       help="denoiser: MoDE or the paper's baselines (Diffusion Policy CNN / "
+                            "transformer)")
     train.add_argument("--state-key", default="state", help="obs key of the state ('' for none)")
     train.add_argument("--cameras", default="", help="comma-separated camera names")
     train.add_argument("--goal", default="task", choices=["task", "state"])
     train.add_argument("--chunk", type=int, default=10)
     train.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
     train.add_argument("overrides", nargs="*", help="key=value for TrainConfig, PolicyConfig or "
-                                                    "MoDEConfig fields (steps=2000 embed_dim=128)")
+                                                    "denoiser config fields (steps=2000 embed_dim=128)")
     collect = sub.add_parser("collect", help="record scripted-expert demonstrations")
     collect.add_argument("benchmark", choices=["metaworld"])
     collect.add_argument("--tasks", default="mt10", help="mt10 | mt50 | comma-separated names")

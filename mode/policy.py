@@ -18,11 +18,11 @@ import torch
 from torch import Tensor, nn
 
 from .atomic import atomic_write
-from .config import MoDEConfig
 from .data.normalize import NormStats
 from .diffusion import EDM, sample
 from .language import FrozenTextEncoder, TaskTable
-from .nn import MoDE
+from .nn.denoisers import DenoiserConfig, architecture_of, build_denoiser, config_from_dict
+from .nn.denoisers import preset as denoiser_preset
 from .nn.encoders import FiLMResNet, random_shift
 
 FORMAT_VERSION = 1
@@ -35,13 +35,14 @@ class CheckpointError(ValueError):
 
 @dataclass
 class PolicyConfig:
-    """What the policy observes and how it samples; `model` is the denoiser's MoDEConfig.
+    """What the policy observes and how it samples; `model` is the denoiser's config (MoDEConfig,
+    or DPCNNConfig / DPTConfig for the paper's baselines).
 
     Built with PolicyConfig.create, which derives the denoiser's token layout (goal_dim, obs_dim,
     n_obs_tokens, action sizes) from the observation spec.
     """
 
-    model: MoDEConfig
+    model: DenoiserConfig
     state_dim: int
     action_dim: int
     state_key: str | None = "state"
@@ -67,7 +68,7 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         if isinstance(self.model, dict):
-            self.model = MoDEConfig.from_dict(self.model)
+            self.model = config_from_dict(self.model)
 
         def fail(name: str, why: str) -> None:
             raise ValueError(f"PolicyConfig.{name}={getattr(self, name)!r}: {why}")
@@ -91,6 +92,10 @@ class PolicyConfig:
                                  f"observation spec ({value}); build it with PolicyConfig.create")
         if self.format_version != FORMAT_VERSION:
             fail("format_version", f"this mode reads version {FORMAT_VERSION}")
+
+    @property
+    def architecture(self) -> str:
+        return architecture_of(self.model)
 
     @property
     def image_feature_dim(self) -> int:
@@ -117,17 +122,18 @@ class PolicyConfig:
     @classmethod
     def create(cls, preset: str = "small", *, state_dim: int, action_dim: int,
                chunk: int = 10, model_overrides: dict[str, Any] | None = None,
-               **fields_: Any) -> "PolicyConfig":
-        """A policy config whose denoiser comes from a MoDEConfig preset plus overrides."""
+               architecture: str = "mode", **fields_: Any) -> "PolicyConfig":
+        """A policy config whose denoiser comes from a preset ("small", "paper") of
+        `architecture` ("mode", "dp-cnn", "dp-t") plus overrides."""
         probe = cls.__new__(cls)                  # derive sizes before validation
         probe.__dict__.update(state_dim=state_dim, action_dim=action_dim,
                               **{f: fields_.get(f, d) for f, d in (
                                   ("state_key", "state"), ("cameras", []), ("resnet_depth", 18),
                                   ("goal", "task"), ("goal_encoder", "task-table"),
                                   ("task_dim", 512))})
-        model = MoDEConfig.preset(preset, action_dim=action_dim, action_horizon=chunk,
-                                  goal_dim=probe.goal_dim, obs_dim=probe.obs_dim,
-                                  n_obs_tokens=probe.n_obs_tokens, **(model_overrides or {}))
+        model = denoiser_preset(architecture, preset, action_dim=action_dim, action_horizon=chunk,
+                                goal_dim=probe.goal_dim, obs_dim=probe.obs_dim,
+                                n_obs_tokens=probe.n_obs_tokens, **(model_overrides or {}))
         fields_.setdefault("n_action_steps", chunk)
         return cls(model=model, state_dim=state_dim, action_dim=action_dim, **fields_)
 
@@ -175,7 +181,7 @@ class MoDEPolicy(ActionQueue, nn.Module):
         self.config = config
         self.stats = stats
         self._check_stats(stats)
-        self.model = MoDE(config.model)
+        self.model = build_denoiser(config.model)
         self.edm = EDM.for_model(self.model)
         self.image_encoders = nn.ModuleDict(
             {cam: FiLMResNet(config.resnet_depth, config.goal_dim) for cam in config.cameras})
@@ -299,7 +305,7 @@ class MoDEPolicy(ActionQueue, nn.Module):
         cfg = self.config
         if noise is None:
             noise = torch.randn(B, cfg.model.action_horizon, cfg.action_dim,
-                                device=self.model.head.weight.device)
+                                device=next(self.model.parameters()).device)
         was_training = self.training
         self.eval()
         try:

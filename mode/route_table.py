@@ -22,6 +22,11 @@ class NotCacheableError(ValueError):
 
 
 def check_cacheable(model: MoDE) -> None:
+    arch = getattr(getattr(model, "cfg", None), "architecture", None)
+    if arch in ("dp-cnn", "dp-t"):
+        raise NotCacheableError(
+            f"{type(model).__name__} ({arch}) has no noise-routed experts: nothing can be "
+            "precomputed per denoising step; expert caching applies to MoDE (routing='noise')")
     if not isinstance(model, MoDE):
         raise TypeError(f"expected a mode.MoDE, got {type(model).__name__}")
     if model.cfg.routing != "noise":

@@ -116,6 +116,8 @@ def param_groups(policy: nn.Module, weight_decay: float) -> list[dict[str, Any]]
 
 def freeze_routers(policy: MoDEPolicy) -> None:
     """Fine-tuning as in the paper: routers frozen (and deterministic), no balance loss."""
+    if policy.config.architecture != "mode":
+        raise ValueError(f"freeze_routers: a {policy.config.architecture} policy has no routers")
     for block in policy.model.blocks:
         router = block.moe.router
         if router is not None:
@@ -319,16 +321,16 @@ class PreparedRun:
 
 def prepare_run(data: str | Path, out: str | Path, preset: str = "small",
                 state_key: str | None = "state", cameras: list[str] | None = None,
-                goal: str = "task", chunk: int = 10, overrides: dict[str, Any] | None = None
-                ) -> PreparedRun:
+                goal: str = "task", chunk: int = 10, overrides: dict[str, Any] | None = None,
+                architecture: str = "mode") -> PreparedRun:
     """Dataset, normalisation statistics, policy and TrainConfig for a run directory.
 
-    `overrides` maps field names of TrainConfig, PolicyConfig or MoDEConfig to values; an unknown
-    name raises. The resolved configuration is written to <out>/resolved_config.json."""
+    `overrides` maps field names of TrainConfig, PolicyConfig or the architecture's denoiser
+    config (MoDEConfig, DPCNNConfig, DPTConfig) to values; an unknown name raises. The resolved configuration is written to <out>/resolved_config.json."""
     from dataclasses import fields
 
-    from .config import MoDEConfig
     from .data import NormStats
+    from .nn.denoisers import preset as denoiser_preset
     from .nn import count_parameters
     from .policy import PolicyConfig
 
@@ -337,7 +339,7 @@ def prepare_run(data: str | Path, out: str | Path, preset: str = "small",
     state_key = state_key or None
     train_keys = {f.name for f in fields(TrainConfig)}
     policy_keys = {f.name for f in fields(PolicyConfig)} - {"model", "state_dim", "action_dim"}
-    model_keys = {f.name for f in fields(MoDEConfig)}
+    model_keys = {f.name for f in fields(denoiser_preset(architecture, preset))} - {"architecture"}
     unknown = sorted(set(overrides) - train_keys - policy_keys - model_keys)
     if unknown:
         raise ValueError(f"unknown override(s) {unknown}")
@@ -350,7 +352,7 @@ def prepare_run(data: str | Path, out: str | Path, preset: str = "small",
     state_dim = dataset.obs_shapes[state_key][0] if state_key else 0
     config = PolicyConfig.create(
         preset, state_dim=state_dim, action_dim=dataset.action_dim, chunk=chunk,
-        state_key=state_key, cameras=cameras, goal=goal,
+        state_key=state_key, cameras=cameras, goal=goal, architecture=architecture,
         model_overrides={k: v for k, v in overrides.items() if k in model_keys}, **policy_fields)
     train_cfg = TrainConfig(**{k: v for k, v in overrides.items() if k in train_keys})
     torch.manual_seed(train_cfg.seed)          # the same seed gives the same initial weights

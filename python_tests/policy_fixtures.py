@@ -44,6 +44,8 @@ def tiny_policy(dataset, **fields):
     stats = mode.NormStats.compute(dataset, ["state"])
     overrides = dict(embed_dim=64, n_layers=2, n_heads=4, attn_dropout=0.0, resid_dropout=0.0,
                      mlp_dropout=0.0)
+    if fields.pop("replace_model_overrides", False):      # another architecture's fields
+        overrides = {}
     overrides.update(fields.pop("model_overrides", {}))
     cfg = mode.PolicyConfig.create("small", state_dim=6, action_dim=3, chunk=5,
                                    task_vocab=sorted(set(dataset.instructions.values())),
