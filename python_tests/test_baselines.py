@@ -139,3 +139,16 @@ def test_baseline_policies_round_trip_and_refuse_caching(dataset, tmp_path, arch
                        loaded.predict_action_chunk(obs, noise=noise))
     with pytest.raises(mode.NotCacheableError, match="no noise-routed experts"):
         mode.compile_cached(loaded)
+
+
+def test_mode_train_with_a_baseline_architecture(dataset, tmp_path, capsys):
+    from mode.cli import main
+    out = tmp_path / "run"
+    assert main(["train", "--data", dataset.path, "--out", str(out), "--arch", "dp-t",
+                 "--chunk", "5", "steps=3", "batch_size=4", "embed_dim=32", "n_layers=1",
+                 "n_heads=4", "progress=false", "ckpt_every=3"]) == 0
+    policy = mode.MoDEPolicy.from_pretrained(out / "policy")
+    assert policy.config.architecture == "dp-t" and policy.config.model.n_layers == 1
+    with pytest.raises(SystemExit, match="unknown override"):      # a MoDE-only field
+        main(["train", "--data", dataset.path, "--out", str(out), "--arch", "dp-cnn",
+              "n_experts=4"])
