@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                           architecture=args.arch)
     except (ValueError, OSError) as err:
         raise SystemExit(f"mode train: {err}") from None
-    print(json.dumps(run.resolved, indent=2))
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps(run.resolved, indent=2))
     history = Trainer(run.policy, run.dataset, run.train_config, args.out).fit(resume=args.resume)
     print(f"trained {history[-1]['step'] if history else 0} steps; final loss "
           f"{history[-1]['loss']:.4f}; policy (EMA weights) in {args.out}/policy")

@@ -274,9 +274,12 @@ class MoDEPolicy(ActionQueue, nn.Module):
         return {"goal": goal, "obs": torch.stack(tokens, dim=1)}
 
     # ---- training and inference ----------------------------------------------------------
-    def forward(self, batch: dict[str, Any], generator: torch.Generator | None = None
-                ) -> tuple[Tensor, dict[str, Tensor]]:
-        """batch: observation keys + "action" [B, chunk, A] (+ "action_mask" [B, chunk])."""
+    def forward(self, batch: dict[str, Any], generator: Any = None,
+                mask_total: Tensor | float | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+        """batch: observation keys + "action" [B, chunk, A] (+ "action_mask" [B, chunk]).
+
+        `generator`: a torch.Generator or a mode.draws.BatchDraws (a data-parallel shard);
+        `mask_total`: real action steps over all shards (see EDM.loss)."""
         B = self.check_observation(batch)
         actions = batch.get("action")
         shape = (B, self.config.model.action_horizon, self.config.action_dim)
@@ -287,7 +290,8 @@ class MoDEPolicy(ActionQueue, nn.Module):
             raise ValueError("action: contains NaN or inf")
         cond = self.encode(batch)
         return self.edm.loss(self.model, self.stats.normalize_actions(actions), cond,
-                             mask=batch.get("action_mask"), generator=generator)
+                             mask=batch.get("action_mask"), generator=generator,
+                             mask_total=mask_total)
 
     @torch.no_grad()
     def predict_action_chunk(self, obs: dict[str, Any], noise: Tensor | None = None) -> Tensor:

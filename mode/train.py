@@ -26,6 +26,8 @@ from torch import nn
 
 from .atomic import atomic_write
 from .data import DemoDataset
+from .distributed import DataParallel
+from .draws import BatchDraws
 from .policy import MoDEPolicy, collate
 
 
@@ -157,6 +159,14 @@ class Trainer:
         self.opt = torch.optim.AdamW(param_groups(policy, config.weight_decay), lr=config.lr,
                                      betas=(config.beta1, config.beta2))
         self.ema = EMA(policy, config.ema_max) if config.ema else None
+        self.dp = DataParallel()
+        self.dp.shard(config.batch_size)             # fail early on an indivisible batch
+        self.net = self.dp.wrap(policy)
+        if self.dp.active:
+            from .nn.moe import MoELayer
+            for module in policy.modules():
+                if isinstance(module, MoELayer):
+                    module.reduce_fraction = self.dp.mean
         self.gen = torch.Generator().manual_seed(config.seed)      # EDM sigma and noise draws
         self.step = 0
         self.epoch, self.pos = 0, 0
@@ -219,9 +229,10 @@ class Trainer:
         end = min(cfg.steps, stop_at) if stop_at is not None else cfg.steps
         stream = batches(len(self.dataset), cfg.batch_size, cfg.seed, self.epoch, self.pos)
         bar = None
-        if cfg.progress:
+        if cfg.progress and self.dp.is_main:
             from tqdm.auto import tqdm
             bar = tqdm(total=cfg.steps, initial=self.step, desc="train", dynamic_ncols=True)
+        lo, hi = self.dp.shard(cfg.batch_size)
         policy.train()
         t0, seen = time.perf_counter(), 0
         while self.step < end:
@@ -232,13 +243,18 @@ class Trainer:
             loss_sum, mse_sum, lb_sum = 0.0, 0.0, 0.0
             for _ in range(cfg.grad_accum):
                 idx, self.epoch, self.pos = next(stream)
-                batch = collate([self.dataset[i] for i in idx], policy.config)
+                batch = collate([self.dataset[i] for i in idx[lo:hi]], policy.config)
+                # Normalise by the global count of real steps / world: DDP averages gradients.
+                total = self.dp.sum(batch["action_mask"].sum()) / self.dp.world
+                draws = BatchDraws(self.gen, cfg.batch_size, lo, hi)
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                    loss, info = policy(batch, generator=self.gen)
+                    loss, info = self.net(batch, generator=draws, mask_total=total)
                 (loss / cfg.grad_accum).backward()
-                loss_sum += float(loss.detach()) / cfg.grad_accum
-                mse_sum += float(info["mse"]) / cfg.grad_accum
-                lb_sum += float(info["lb_loss"]) / cfg.grad_accum
+                figures = self.dp.mean(torch.stack([loss.detach().float(), info["mse"].float(),
+                                                    info["lb_loss"].float()]))
+                loss_sum += float(figures[0]) / cfg.grad_accum
+                mse_sum += float(figures[1]) / cfg.grad_accum
+                lb_sum += float(figures[2]) / cfg.grad_accum
                 seen += len(idx)
             if not math.isfinite(loss_sum):
                 raise FloatingPointError(f"non-finite loss {loss_sum} at step {self.step}")
@@ -255,16 +271,19 @@ class Trainer:
                     rate = seen / max(time.perf_counter() - t0, 1e-9)
                     bar.set_postfix(loss=f"{loss_sum:.4f}", lr=f"{record['lr']:.2e}",
                                     samples_s=f"{rate:.0f}")
-            if cfg.val_every and self.step % cfg.val_every == 0:
+            if cfg.val_every and self.step % cfg.val_every == 0 and self.dp.is_main:
                 record.update(self.validate())
             if self.on_log is not None and self.step % cfg.log_every == 0:
                 self.on_log(record)
             if self.step % cfg.ckpt_every == 0 or self.step == cfg.steps:
-                self.save_checkpoint()
+                if self.dp.is_main:
+                    self.save_checkpoint()
+                self.dp.barrier()
         if bar is not None:
             bar.close()
-        if self.step == cfg.steps:
+        if self.step == cfg.steps and self.dp.is_main:
             self.export()
+        self.dp.barrier()
         return self.history
 
     def eval_policy(self) -> MoDEPolicy:
@@ -290,7 +309,9 @@ class Trainer:
         """<out>/policy: the policy with EMA weights (what evaluation should load)."""
         weights = self.ema.shadow if self.ema is not None else None
         self.policy.save_pretrained(self.out / "policy", state_dict=weights)
-        (self.out / "train_config.json").write_text(json.dumps(asdict(self.cfg), indent=2) + "\n")
+        (self.out / "train_config.json").write_text(json.dumps(
+            {**asdict(self.cfg), "world_size": self.dp.world}, indent=2) + "\n")
+        (self.out / "history.json").write_text(json.dumps(self.history) + "\n")
         return self.out / "policy"
 
 
@@ -361,5 +382,7 @@ def prepare_run(data: str | Path, out: str | Path, preset: str = "small",
                 "windows": len(dataset), "parameters": count_parameters(policy.model)}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "resolved_config.json").write_text(json.dumps(resolved, indent=2) + "\n")
+    if int(os.environ.get("RANK", "0")) == 0:          # one writer under torchrun
+        atomic_write(out / "resolved_config.json",
+                     lambda p: p.write_text(json.dumps(resolved, indent=2) + "\n"))
     return PreparedRun(policy, dataset, train_cfg, resolved)

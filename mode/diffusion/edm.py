@@ -8,6 +8,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from ..draws import BatchDraws, as_draws
+
 DENSITIES = ("loglogistic", "lognormal", "loguniform")
 
 
@@ -61,11 +63,11 @@ class EDM:
         out = model(c_in * x, c_noise.view(-1), cond, generator=generator)
         return c_skip * x + c_out * out.out.to(x.dtype), out
 
-    def sample_sigma(self, n: int, generator: torch.Generator | None = None,
+    def sample_sigma(self, n: int, generator: "torch.Generator | BatchDraws | None" = None,
                      device: torch.device | str | None = None) -> Tensor:
         """n training sigmas [n] (float32) from the truncated density."""
         lo, hi = math.log(self.sigma_min), math.log(self.sigma_max)
-        u = torch.rand(n, generator=generator, dtype=torch.float64)
+        u = as_draws(generator, n).rand(n, dtype=torch.float64).cpu()
         if self.density == "loguniform":
             log_sigma = lo + (hi - lo) * u
         else:
@@ -83,21 +85,25 @@ class EDM:
         return sigma if device is None else sigma.to(device)
 
     def loss(self, model: Any, actions: Tensor, cond: dict[str, Tensor],
-             mask: Tensor | None = None, generator: torch.Generator | None = None
-             ) -> tuple[Tensor, dict[str, Tensor]]:
+             mask: Tensor | None = None,
+             generator: "torch.Generator | BatchDraws | None" = None,
+             mask_total: Tensor | float | None = None) -> tuple[Tensor, dict[str, Tensor]]:
         """Denoising loss on clean action chunks [B, chunk, A].
 
         x = a + sigma n; the network regresses (a - c_skip x) / c_out with plain MSE (EDM's
         weighting 1/c_out^2 on ||D - a||^2). `mask` [B, chunk] (1 = real action, 0 = padding)
         excludes padded steps. Returns (mse + lb_weight * lb_loss, {"mse", "lb_loss", "sigma"}).
+        `generator` may be a mode.draws.BatchDraws (one data-parallel shard); `mask_total`, the
+        number of real steps over all shards, makes the shards' losses sum to the global mean.
         """
         B = actions.shape[0]
-        sigma = self.sample_sigma(B, generator, actions.device).to(actions.dtype)
-        noise = torch.randn(actions.shape, generator=generator, dtype=actions.dtype).to(actions.device)
+        draws = as_draws(generator, B)
+        sigma = self.sample_sigma(B, draws, actions.device).to(actions.dtype)
+        noise = draws.randn(*actions.shape, dtype=actions.dtype).to(actions.device)
         x = actions + sigma.view(-1, 1, 1) * noise
         c_skip, c_out, c_in, c_noise = (c.view(-1, 1, 1) for c in self.scalings(sigma))
         target = (actions - c_skip * x) / c_out
-        out = model(c_in * x, c_noise.view(-1), cond, generator=generator)
+        out = model(c_in * x, c_noise.view(-1), cond, generator=draws)
         err = (out.out.float() - target.float()).pow(2).mean(dim=-1)   # [B, chunk]
         if mask is None:
             mse = err.mean()
@@ -105,7 +111,8 @@ class EDM:
             if mask.shape != err.shape:
                 raise ValueError(f"mask: expected shape {list(err.shape)}, got {list(mask.shape)}")
             m = mask.to(err.dtype)
-            mse = (err * m).sum() / m.sum().clamp_min(1.0)
+            total = m.sum() if mask_total is None else torch.as_tensor(mask_total).to(err)
+            mse = (err * m).sum() / total.clamp_min(1.0)
         lb_weight = getattr(getattr(model, "cfg", None), "lb_weight", 0.0)
         loss = mse + lb_weight * out.lb_loss
         return loss, {"mse": mse.detach(), "lb_loss": out.lb_loss.detach(), "sigma": sigma}

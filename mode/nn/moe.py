@@ -25,6 +25,8 @@ class MoELayer(nn.Module):
         self.router = Router(D, cfg.n_routed_experts, cfg.router_init_std) if cfg.has_router else None
         # False when fine-tuning with frozen routers: training then routes like evaluation.
         self.sample_routing = True
+        # Set by data-parallel training: averages the load-balancing fractions over shards.
+        self.reduce_fraction = None
 
     def route(self, x: Tensor, noise_emb: Tensor,
               generator: torch.Generator | None = None) -> Routing | None:
@@ -60,7 +62,7 @@ class MoELayer(nn.Module):
         else:
             k = routing.ids.shape[-1]
             ids, weights = routing.ids.reshape(B * T, k), routing.weights.reshape(B * T, k)
-            lb = load_balancing_loss(routing, self.cfg.lb_probs)
+            lb = load_balancing_loss(routing, self.cfg.lb_probs, self.reduce_fraction)
         y = self.experts(flat, ids, weights)
         if self.shared is not None:
             y = y + self.shared.expert(0, flat)

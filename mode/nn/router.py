@@ -6,11 +6,13 @@ function of sigma and can be precomputed for a sampling schedule (expert caching
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from ..draws import BatchDraws, as_draws
 
 
 class Routing(NamedTuple):
@@ -39,17 +41,22 @@ class Router(nn.Module):
 
 
 def select_experts(probs: Tensor, k: int, sample: bool,
-                   generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
-    """probs [..., E] -> (ids [..., k], renormalised weights [..., k]).
+                   generator: "torch.Generator | BatchDraws | None" = None
+                   ) -> tuple[Tensor, Tensor]:
+    """probs [B, ..., E] -> (ids [B, ..., k], renormalised weights [B, ..., k]).
 
-    sample=True: k draws without replacement from probs (training); False: deterministic top-k.
-    The weights are gathered from probs, so gradients reach the router through them.
+    sample=True: k draws without replacement from probs (training), by the Gumbel-top-k trick:
+    the top k of log p + Gumbel noise are distributed exactly as k sequential draws without
+    replacement, and the uniforms are drawn per sample (mode.draws), so data-parallel shards draw
+    what one process would. sample=False: deterministic top-k. The weights are gathered from
+    probs, so gradients reach the router through them.
     """
     flat = probs.reshape(-1, probs.shape[-1])
     if sample:
-        # Draw where the generator lives (a CPU generator seeds CUDA training reproducibly).
-        src = flat.detach() if generator is None else flat.detach().to(generator.device)
-        ids = torch.multinomial(src, k, replacement=False, generator=generator).to(flat.device)
+        u = as_draws(generator, probs.shape[0]).rand(*probs.shape, dtype=torch.float32)
+        u = u.to(flat.device).reshape(flat.shape).clamp(1e-12, 1 - 1e-7)
+        keys = flat.detach().clamp_min(1e-30).log() - (-u.log()).log()
+        ids = keys.topk(k, dim=-1).indices
     else:
         ids = flat.topk(k, dim=-1).indices
     weights = flat.gather(-1, ids)
@@ -58,18 +65,23 @@ def select_experts(probs: Tensor, k: int, sample: bool,
     return ids.reshape(shape), weights.reshape(shape)
 
 
-def load_balancing_loss(routing: Routing, mode: str = "softmax") -> Tensor:
+def load_balancing_loss(routing: Routing, mode: str = "softmax",
+                        reduce_fraction: "Callable[[Tensor], Tensor] | None" = None) -> Tensor:
     """Switch-Transformer balance loss LB = E * sum_i f_i P_i over all tokens of the batch.
 
     f_i: fraction of tokens whose selected experts include i (as in the paper's formula, so it sums
     to k and LB = k at perfectly uniform routing); P_i: the mean full-softmax probability of
     expert i (mode="softmax", the paper and the literature) or the mean renormalised selected weight
-    (mode="topk", the authors' code). Only P_i carries gradient.
+    (mode="topk", the authors' code). Only P_i carries gradient. `reduce_fraction` averages f
+    over data-parallel shards (equal shard sizes), so each shard's E sum f_i P_i has the
+    gradient share of the global loss.
     """
     E = routing.probs.shape[-1]
     ids = routing.ids.reshape(-1, routing.ids.shape[-1])
     hits = torch.zeros(ids.shape[0], E, device=ids.device).scatter_(1, ids, 1.0)
     f = hits.mean(dim=0)
+    if reduce_fraction is not None:
+        f = reduce_fraction(f)
     if mode == "softmax":
         p = routing.probs.reshape(-1, E).mean(dim=0)
     elif mode == "topk":

@@ -1,0 +1,72 @@
+"""Data-parallel training under torchrun: rank, world size, and the collectives the trainer needs.
+
+`torchrun --nproc_per_node N $(which mode) train ...` (CPU: gloo; CUDA: NCCL, one GPU per
+process). Each step's global batch (TrainConfig.batch_size, divisible by the world size) is cut
+into equal shards; sigma, noise and expert draws are made per sample of the global batch
+(mode.draws), the masked loss is normalised by the global number of real steps and the
+load-balancing fractions are averaged over shards, so N processes compute the gradient one
+process would at the same global batch (exactly, up to float reduction order, with dropout off:
+dropout masks come from each process's own RNG).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+
+
+class DataParallel:
+    def __init__(self) -> None:
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        if self.world > 1 and not dist.is_initialized():
+            cuda = torch.cuda.is_available()
+            if cuda:
+                torch.cuda.set_device(self.local_rank)
+            dist.init_process_group(backend="nccl" if cuda else "gloo")
+
+    @property
+    def active(self) -> bool:
+        return self.world > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    def shard(self, global_batch: int) -> tuple[int, int]:
+        if global_batch % self.world:
+            raise ValueError(f"batch_size={global_batch} is not divisible by the {self.world} "
+                             "data-parallel processes")
+        size = global_batch // self.world
+        return self.rank * size, (self.rank + 1) * size
+
+    def mean(self, t: Tensor) -> Tensor:
+        if not self.active:
+            return t
+        t = t.detach().clone()
+        dist.all_reduce(t)
+        return t / self.world
+
+    def sum(self, t: Tensor) -> Tensor:
+        if not self.active:
+            return t
+        t = t.detach().clone()
+        dist.all_reduce(t)
+        return t
+
+    def barrier(self) -> None:
+        if self.active:
+            dist.barrier()
+
+    def wrap(self, module: nn.Module) -> Any:
+        """DDP over the policy (unused experts in a step get no gradient: find_unused)."""
+        if not self.active:
+            return module
+        from torch.nn.parallel import DistributedDataParallel
+        ids = [self.local_rank] if torch.cuda.is_available() else None
+        return DistributedDataParallel(module, device_ids=ids, find_unused_parameters=True)
