@@ -23,16 +23,28 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
     return out
 
 
+def parse_data(spec: str) -> tuple[str, float]:
+    """"FILE" or "FILE:WEIGHT" (a mixture member's sampling weight)."""
+    path, sep, weight = spec.rpartition(":")
+    if sep and path:
+        try:
+            value = float(weight)
+        except ValueError:
+            return spec, 1.0                       # a ':' that is part of the path
+        if not value > 0:
+            raise SystemExit(f"mode train: --data {spec}: the weight must be > 0")
+        return path, value
+    return spec, 1.0
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from mode.train import Trainer, prepare_run
 
-    if len(args.data) != 1:
-        raise SystemExit("mode train: dataset mixtures are not supported yet; pass one --data")
     try:
-        run = prepare_run(args.data[0], args.out, preset=args.preset, state_key=args.state_key,
+        run = prepare_run([parse_data(d) for d in args.data], args.out, preset=args.preset, state_key=args.state_key,
                           cameras=[c for c in args.cameras.split(",") if c], goal=args.goal,
                           chunk=args.chunk, overrides=parse_overrides(args.overrides),
-                          architecture=args.arch)
+                          architecture=args.arch, init_from=args.init, member=args.member)
     except (ValueError, OSError) as err:
         raise SystemExit(f"mode train: {err}") from None
     if int(os.environ.get("RANK", "0")) == 0:
@@ -118,7 +130,12 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("info", help="print the native build and the installed version")
     train = sub.add_parser("train", help="train a MoDE policy on HDF5 demonstrations")
     train.add_argument("--data", action="append", required=True,
-                       help="robomimic/LIBERO-layout HDF5 file")
+                       help="robomimic/LIBERO-layout HDF5 file, FILE:WEIGHT for a mixture "
+                            "member (repeat --data)")
+    train.add_argument("--init", default=None,
+                       help="fine-tune: start from this saved policy (its config and stats)")
+    train.add_argument("--member", type=int, default=None,
+                       help="with --init of a mixture policy: the member the data trains as")
     train.add_argument("--out", required=True, help="run directory (checkpoints, policy/)")
     train.add_argument("--preset", default="small", choices=["small", "paper"])
     train.add_argument("--arch", default="mode", choices=["mode", "dp-cnn", "dp-t"],

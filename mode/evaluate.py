@@ -127,10 +127,23 @@ def make_agent_episode(policy: str | None, compiled: bool = False, dtype: str = 
         task = job["task"]
         if task not in envs:
             envs[task] = MetaWorldTask(task, cameras, size)
-        return rollout(envs[task], agent if agent is not None else ScriptedExpert(task),
-                       job["layout_seed"], job.get("video"), video_camera, video_size)
+        out = rollout(envs[task], agent if agent is not None else ScriptedExpert(task),
+                      job["layout_seed"], job.get("video"), video_camera, video_size)
+        return {**out, "worker_pid": os.getpid(), "worker_rss_mb": rss_mb()}
 
     return episode
+
+
+def rss_mb() -> float | None:
+    """Resident set of this process in MiB (Linux /proc; None elsewhere)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return float(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
 
 
 def machine_info() -> dict[str, Any]:

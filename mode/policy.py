@@ -200,12 +200,12 @@ class MoDEPolicy(ActionQueue, nn.Module):
 
     def _check_stats(self, stats: NormStats) -> None:
         cfg = self.config
-        if tuple(stats.action_min.shape) != (cfg.action_dim,):
+        if stats.action_min.shape[-1] != cfg.action_dim:
             raise ValueError(f"normalisation statistics are for {tuple(stats.action_min.shape)} "
                              f"actions, the policy has action_dim={cfg.action_dim}")
         if cfg.state_key is not None:
             mean = stats.state_mean.get(cfg.state_key)
-            if mean is None or tuple(mean.shape) != (cfg.state_dim,):
+            if mean is None or mean.shape[-1] != cfg.state_dim:
                 raise ValueError(f"normalisation statistics lack state {cfg.state_key!r} of size "
                                  f"{cfg.state_dim}")
 
@@ -219,7 +219,7 @@ class MoDEPolicy(ActionQueue, nn.Module):
             [(f"observation.images.{c}", (3, cfg.image_size, cfg.image_size)) for c in cfg.cameras]
         goal_key = "task" if cfg.goal == "task" else "observation.goal"
         missing = [k for k, _ in need if k not in obs] + ([goal_key] if goal_key not in obs else [])
-        allowed = {k for k, _ in need} | {goal_key, "action", "action_mask"}
+        allowed = {k for k, _ in need} | {goal_key, "action", "action_mask", "dataset_id"}
         unknown = sorted(k for k in obs if k not in allowed and k.startswith(("observation", "task")))
         if missing or unknown:
             raise ValueError(f"observation: missing keys {missing}, unknown keys {unknown}")
@@ -228,7 +228,10 @@ class MoDEPolicy(ActionQueue, nn.Module):
             t = obs[key]
             if not isinstance(t, Tensor):
                 raise ValueError(f"{key}: expected a torch.Tensor, got {type(t).__name__}")
-            if t.dim() != len(shape) + 1 or tuple(t.shape[1:]) != shape:
+            # A mixture member's smaller state is zero-padded to the common size in encode.
+            short = self.stats.is_mixture and len(shape) == 1 and t.dim() == 2 and \
+                0 < t.shape[1] <= shape[0]
+            if not short and (t.dim() != len(shape) + 1 or tuple(t.shape[1:]) != shape):
                 raise ValueError(f"{key}: expected shape [B, {', '.join(map(str, shape))}], got "
                                  f"{list(t.shape)}")
             if key.startswith("observation.images."):
@@ -248,12 +251,32 @@ class MoDEPolicy(ActionQueue, nn.Module):
             if B is not None and len(tasks) != B:
                 raise ValueError(f"task: {len(tasks)} instructions for a batch of {B}")
             B = len(tasks) if B is None else B
+        if self.stats.is_mixture:
+            if "dataset_id" not in obs:
+                raise ValueError(f"dataset_id: this policy was trained on a mixture of "
+                                 f"{self.stats.n_members} datasets; name the dataset of each "
+                                 "sample (an int or [B] ints)")
+            ids = torch.as_tensor(obs["dataset_id"])
+            if ids.dim() > 1 or (ids.dim() == 1 and len(ids) != B) or ids.is_floating_point():
+                raise ValueError(f"dataset_id: expected an int or [{B}] ints, got {obs['dataset_id']!r}")
+            if ids.min() < 0 or ids.max() >= self.stats.n_members:
+                raise ValueError(f"dataset_id {ids.tolist()}: outside the "
+                                 f"{self.stats.n_members} datasets")
         return B
+
+    def _member(self, obs: dict[str, Any]) -> Tensor | None:
+        return torch.as_tensor(obs["dataset_id"]) if self.stats.is_mixture else None
+
+    def _state(self, obs: dict[str, Any], key: str) -> Tensor:
+        x = obs[key]
+        if x.shape[-1] < self.config.state_dim:
+            x = torch.nn.functional.pad(x, (0, self.config.state_dim - x.shape[-1]))
+        return self.stats.normalize_state(self.config.state_key, x, self._member(obs))
 
     def goal_embedding(self, obs: dict[str, Any]) -> Tensor:
         cfg = self.config
         if cfg.goal == "state":
-            return self.stats.normalize_state(cfg.state_key, obs["observation.goal"])
+            return self._state(obs, "observation.goal")
         encoder = self.task_table if self.task_table is not None else self.text_encoder
         return encoder(list(obs["task"])).float()
 
@@ -269,7 +292,7 @@ class MoDEPolicy(ActionQueue, nn.Module):
                 img = random_shift(img, cfg.shift_pad)
             tokens.append(encoder(img, goal))
         if cfg.state_key:
-            state = self.stats.normalize_state(cfg.state_key, obs["observation.state"])
+            state = self._state(obs, "observation.state")
             tokens.append(state if self.state_proj is None else self.state_proj(state))
         return {"goal": goal, "obs": torch.stack(tokens, dim=1)}
 
@@ -289,9 +312,11 @@ class MoDEPolicy(ActionQueue, nn.Module):
         if not torch.isfinite(actions).all():
             raise ValueError("action: contains NaN or inf")
         cond = self.encode(batch)
-        return self.edm.loss(self.model, self.stats.normalize_actions(actions), cond,
+        member = self._member(batch)
+        return self.edm.loss(self.model, self.stats.normalize_actions(actions, member), cond,
                              mask=batch.get("action_mask"), generator=generator,
-                             mask_total=mask_total)
+                             mask_total=mask_total,
+                             dim_mask=self.stats.action_dim_mask(member, B))
 
     @torch.no_grad()
     def predict_action_chunk(self, obs: dict[str, Any], noise: Tensor | None = None) -> Tensor:
@@ -316,7 +341,11 @@ class MoDEPolicy(ActionQueue, nn.Module):
             out = sampler(self.encode(obs), noise)
         finally:
             self.train(was_training)
-        return self.stats.unnormalize_actions(out)
+        member = self._member(obs)
+        actions = self.stats.unnormalize_actions(out, member)
+        if member is not None and bool((member == member.reshape(-1)[0]).all()):
+            actions = actions[..., : int(self.stats.action_dims[member.reshape(-1)[0]])]
+        return actions
 
     # ---- persistence ---------------------------------------------------------------------
     def save_pretrained(self, directory: str | Path, state_dict: dict[str, Tensor] | None = None
@@ -401,6 +430,8 @@ def collate(items: list[dict[str, Any]], config: PolicyConfig) -> dict[str, Any]
     for cam in config.cameras:
         batch[f"observation.images.{cam}"] = torch.stack(
             [it["obs"][f"{cam}_image"].permute(2, 0, 1) for it in items])
+    if "dataset_id" in items[0]:
+        batch["dataset_id"] = torch.tensor([it["dataset_id"] for it in items])
     if config.goal == "task":
         batch["task"] = [it["instruction"] for it in items]
     else:

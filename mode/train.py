@@ -26,6 +26,7 @@ from torch import nn
 
 from .atomic import atomic_write
 from .data import DemoDataset
+from .data.mixture import MixtureDataset
 from .distributed import DataParallel
 from .draws import BatchDraws
 from .policy import MoDEPolicy, collate
@@ -61,6 +62,9 @@ class TrainConfig:
     freeze_routers: bool = False
     """Fine-tuning: routers frozen and deterministic, load-balancing loss off (the paper)."""
     progress: bool = True
+    tensorboard: bool = False
+    """Write loss, lr and validation figures to <out>/tensorboard (needs `pip install
+    tensorboard`; refused with that hint when it is missing)."""
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "grad_accum", "ckpt_every", "log_every"):
@@ -143,7 +147,8 @@ def batches(n: int, batch_size: int, seed: int, epoch: int, pos: int) -> Iterato
 
 
 class Trainer:
-    def __init__(self, policy: MoDEPolicy, dataset: DemoDataset, config: TrainConfig,
+    def __init__(self, policy: MoDEPolicy, dataset: "DemoDataset | MixtureDataset",
+                 config: TrainConfig,
                  out_dir: str | Path, on_log: Callable[[dict[str, float]], None] | None = None,
                  val_dataset: DemoDataset | None = None,
                  rollout_hook: Callable[[MoDEPolicy, int], dict[str, float]] | None = None):
@@ -162,6 +167,14 @@ class Trainer:
         self.dp = DataParallel()
         self.dp.shard(config.batch_size)             # fail early on an indivisible batch
         self.net = self.dp.wrap(policy)
+        self.writer = None
+        if config.tensorboard and self.dp.is_main:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError as err:
+                raise ImportError("TrainConfig.tensorboard=True needs the tensorboard package "
+                                  f"(pip install tensorboard): {err}") from None
+            self.writer = SummaryWriter(str(self.out / "tensorboard"))
         if self.dp.active:
             from .nn.moe import MoELayer
             for module in policy.modules():
@@ -227,7 +240,9 @@ class Trainer:
             if latest is not None:
                 self.load_checkpoint(latest)
         end = min(cfg.steps, stop_at) if stop_at is not None else cfg.steps
-        stream = batches(len(self.dataset), cfg.batch_size, cfg.seed, self.epoch, self.pos)
+        weighted = hasattr(self.dataset, "batch_indices")         # a MixtureDataset
+        stream = None if weighted else batches(len(self.dataset), cfg.batch_size, cfg.seed,
+                                               self.epoch, self.pos)
         bar = None
         if cfg.progress and self.dp.is_main:
             from tqdm.auto import tqdm
@@ -241,8 +256,12 @@ class Trainer:
                 group["lr"] = cfg.lr * factor
             self.opt.zero_grad(set_to_none=True)
             loss_sum, mse_sum, lb_sum = 0.0, 0.0, 0.0
-            for _ in range(cfg.grad_accum):
-                idx, self.epoch, self.pos = next(stream)
+            for micro in range(cfg.grad_accum):
+                if weighted:        # a function of (seed, step): resumes exactly
+                    idx = self.dataset.batch_indices(cfg.batch_size, cfg.seed,
+                                                     self.step * cfg.grad_accum + micro)
+                else:
+                    idx, self.epoch, self.pos = next(stream)
                 batch = collate([self.dataset[i] for i in idx[lo:hi]], policy.config)
                 # Normalise by the global count of real steps / world: DDP averages gradients.
                 total = self.dp.sum(batch["action_mask"].sum()) / self.dp.world
@@ -273,14 +292,21 @@ class Trainer:
                                     samples_s=f"{rate:.0f}")
             if cfg.val_every and self.step % cfg.val_every == 0 and self.dp.is_main:
                 record.update(self.validate())
-            if self.on_log is not None and self.step % cfg.log_every == 0:
-                self.on_log(record)
+            if self.step % cfg.log_every == 0:
+                if self.on_log is not None:
+                    self.on_log(record)
+                if self.writer is not None:
+                    for key, value in record.items():
+                        if key != "step":
+                            self.writer.add_scalar(f"train/{key}", value, self.step)
             if self.step % cfg.ckpt_every == 0 or self.step == cfg.steps:
                 if self.dp.is_main:
                     self.save_checkpoint()
                 self.dp.barrier()
         if bar is not None:
             bar.close()
+        if self.writer is not None:
+            self.writer.flush()
         if self.step == cfg.steps and self.dp.is_main:
             self.export()
         self.dp.barrier()
@@ -340,14 +366,20 @@ class PreparedRun:
     resolved: dict[str, Any]
 
 
-def prepare_run(data: str | Path, out: str | Path, preset: str = "small",
+def prepare_run(data: "str | Path | list", out: str | Path, preset: str = "small",
                 state_key: str | None = "state", cameras: list[str] | None = None,
                 goal: str = "task", chunk: int = 10, overrides: dict[str, Any] | None = None,
-                architecture: str = "mode") -> PreparedRun:
+                architecture: str = "mode", init_from: str | Path | None = None,
+                member: int | None = None) -> PreparedRun:
     """Dataset, normalisation statistics, policy and TrainConfig for a run directory.
 
-    `overrides` maps field names of TrainConfig, PolicyConfig or the architecture's denoiser
-    config (MoDEConfig, DPCNNConfig, DPTConfig) to values; an unknown name raises. The resolved configuration is written to <out>/resolved_config.json."""
+    `data`: one HDF5 path, or a list of paths / (path, weight) pairs for a dataset mixture
+    (per-member statistics, padded sizes, sampling by weight; see mode.data.mixture).
+    `init_from`: a saved policy to start from (fine-tuning) instead of a new one; its config and
+    normalisation statistics are kept, and for a mixture policy `member` names the member the
+    data trains as. `overrides` maps field names of TrainConfig, PolicyConfig or the
+    architecture's denoiser config (MoDEConfig, DPCNNConfig, DPTConfig) to values; an unknown
+    name raises. The resolved configuration is written to <out>/resolved_config.json."""
     from dataclasses import fields
 
     from .data import NormStats
@@ -358,27 +390,63 @@ def prepare_run(data: str | Path, out: str | Path, preset: str = "small",
     overrides = dict(overrides or {})
     cameras = list(cameras or [])
     state_key = state_key or None
+    specs = [(d, 1.0) if not isinstance(d, (tuple, list)) else (d[0], float(d[1]))
+             for d in (data if isinstance(data, list) else [data])]
     train_keys = {f.name for f in fields(TrainConfig)}
     policy_keys = {f.name for f in fields(PolicyConfig)} - {"model", "state_dim", "action_dim"}
     model_keys = {f.name for f in fields(denoiser_preset(architecture, preset))} - {"architecture"}
-    unknown = sorted(set(overrides) - train_keys - policy_keys - model_keys)
+    allowed = train_keys if init_from is not None else train_keys | policy_keys | model_keys
+    unknown = sorted(set(overrides) - allowed)
     if unknown:
-        raise ValueError(f"unknown override(s) {unknown}")
-    obs_keys = ([state_key] if state_key else []) + [f"{c}_image" for c in cameras]
-    dataset = DemoDataset(data, obs_keys, chunk=chunk,
-                          goal_key=state_key if goal == "state" else None)
-    stats = NormStats.compute(dataset, [state_key] if state_key else [])
-    policy_fields = {k: v for k, v in overrides.items() if k in policy_keys}
-    policy_fields.setdefault("task_vocab", sorted(set(dataset.instructions.values())))
-    state_dim = dataset.obs_shapes[state_key][0] if state_key else 0
-    config = PolicyConfig.create(
-        preset, state_dim=state_dim, action_dim=dataset.action_dim, chunk=chunk,
-        state_key=state_key, cameras=cameras, goal=goal, architecture=architecture,
-        model_overrides={k: v for k, v in overrides.items() if k in model_keys}, **policy_fields)
+        raise ValueError(f"unknown override(s) {unknown}" + (
+            " (a fine-tuning run keeps the saved policy's config; only TrainConfig fields)"
+            if init_from is not None else ""))
     train_cfg = TrainConfig(**{k: v for k, v in overrides.items() if k in train_keys})
     torch.manual_seed(train_cfg.seed)          # the same seed gives the same initial weights
-    policy = MoDEPolicy(config, stats)
-    resolved = {"policy": config.to_dict(), "train": asdict(train_cfg), "data": str(data),
+    if init_from is not None:
+        policy = MoDEPolicy.from_pretrained(init_from)
+        config, stats = policy.config, policy.stats
+        obs_keys = ([config.state_key] if config.state_key else []) + \
+            [f"{c}_image" for c in config.cameras]
+        members = [DemoDataset(p, obs_keys, chunk=config.model.action_horizon,
+                               goal_key=config.state_key if config.goal == "state" else None)
+                   for p, _ in specs]
+        if stats.is_mixture:
+            if member is None or len(members) != 1:
+                raise ValueError(f"{init_from} was trained on a mixture of {stats.n_members} "
+                                 "datasets: fine-tune on one --data with --member K")
+            pad = {"actions": config.action_dim}
+            if config.state_key:
+                pad[config.state_key] = config.state_dim
+            dataset = MixtureDataset(members, ids=[member], pad_to=pad)
+        elif len(members) == 1:
+            dataset = members[0]
+        else:
+            raise ValueError(f"{init_from} was trained on one dataset; fine-tune it on one")
+        policy.train()
+    else:
+        obs_keys = ([state_key] if state_key else []) + [f"{c}_image" for c in cameras]
+        members = [DemoDataset(p, obs_keys, chunk=chunk,
+                               goal_key=state_key if goal == "state" else None)
+                   for p, _ in specs]
+        if len(members) == 1:
+            dataset = members[0]
+            stats = NormStats.compute(dataset, [state_key] if state_key else [])
+        else:
+            dataset = MixtureDataset(members, [w for _, w in specs])
+            stats = dataset.stats([state_key] if state_key else [])
+        policy_fields = {k: v for k, v in overrides.items() if k in policy_keys}
+        policy_fields.setdefault("task_vocab", sorted(set(dataset.instructions.values())))
+        state_dim = dataset.obs_shapes[state_key][0] if state_key else 0
+        config = PolicyConfig.create(
+            preset, state_dim=state_dim, action_dim=dataset.action_dim, chunk=chunk,
+            state_key=state_key, cameras=cameras, goal=goal, architecture=architecture,
+            model_overrides={k: v for k, v in overrides.items() if k in model_keys},
+            **policy_fields)
+        policy = MoDEPolicy(config, stats)
+    resolved = {"policy": config.to_dict(), "train": asdict(train_cfg),
+                "data": [{"path": str(p), "weight": w} for p, w in specs],
+                "init_from": None if init_from is None else str(init_from), "member": member,
                 "windows": len(dataset), "parameters": count_parameters(policy.model)}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

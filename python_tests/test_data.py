@@ -80,3 +80,47 @@ def test_normalisation_statistics_and_round_trip(tmp_path):
         stats.normalize_state("joints", torch.zeros(1, 6))
     with pytest.raises(ValueError, match="missing action.min"):
         mode.NormStats.from_tensors({"state.state.mean": torch.zeros(6)})
+
+
+def test_reading_is_bounded_in_memory_for_a_large_image_file(tmp_path):
+    """A ~300 MB image dataset is read window by window: the reader's peak resident memory grows
+    by a small fraction of the file (so files larger than RAM work)."""
+    import subprocess
+    import sys
+
+    import h5py
+    import numpy as np
+    path = tmp_path / "big.hdf5"
+    T, size = 1000, 128
+    with h5py.File(path, "w") as f:
+        for i in range(6):
+            g = f.create_group(f"data/demo_{i}")
+            g.create_dataset("actions", data=np.zeros((T, 4), np.float32))
+            g.create_dataset("obs/state", data=np.zeros((T, 8), np.float32))
+            frames = g.create_dataset("obs/corner_image", (T, size, size, 3), np.uint8,
+                                      chunks=(1, size, size, 3))
+            for start in range(0, T, 100):
+                frames[start:start + 100] = np.random.default_rng(start).integers(
+                    0, 255, (100, size, size, 3), dtype=np.uint8)
+    file_mb = path.stat().st_size / 2 ** 20
+    assert file_mb > 250
+    script = f"""
+import mode
+def hwm():
+    for line in open('/proc/self/status'):
+        if line.startswith('VmHWM:'):
+            return float(line.split()[1]) / 1024
+ds = mode.DemoDataset({str(path)!r}, ["state", "corner_image"], chunk=10)
+ds[0]
+before = hwm()
+total = 0
+for i in range(0, len(ds), 3):
+    total += int(ds[i]["obs"]["corner_image"][0, 0, 0])
+mode.NormStats.compute(ds, ["state"])
+print(hwm() - before)
+"""
+    out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    growth = float(out.stdout.strip().splitlines()[-1])
+    assert growth < 0.15 * file_mb, (growth, file_mb)

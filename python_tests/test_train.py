@@ -178,3 +178,21 @@ def test_periodic_validation_and_rollout_hook(dataset, tmp_path):
     assert calls == [5, 10]
     assert "val_action_mse" in history[4] and history[4]["rollout_success"] == 0.5
     assert "val_action_mse" not in history[3]
+
+
+def test_tensorboard_logging_or_a_clear_hint(dataset, tmp_path):
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        with pytest.raises(ImportError, match="pip install tensorboard"):
+            Trainer(tiny_policy(dataset), dataset, quick(tensorboard=True), tmp_path / "run")
+        return
+    trainer = Trainer(tiny_policy(dataset), dataset, quick(steps=10, tensorboard=True),
+                      tmp_path / "run")
+    trainer.fit()
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    events = EventAccumulator(str(tmp_path / "run" / "tensorboard"))
+    events.Reload()
+    losses = events.Scalars("train/loss")
+    assert [e.step for e in losses] == [5, 10]
+    assert losses[-1].value == pytest.approx(trainer.history[-1]["loss"], rel=1e-5)

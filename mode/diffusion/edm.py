@@ -87,7 +87,8 @@ class EDM:
     def loss(self, model: Any, actions: Tensor, cond: dict[str, Tensor],
              mask: Tensor | None = None,
              generator: "torch.Generator | BatchDraws | None" = None,
-             mask_total: Tensor | float | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+             mask_total: Tensor | float | None = None, dim_mask: Tensor | None = None
+             ) -> tuple[Tensor, dict[str, Tensor]]:
         """Denoising loss on clean action chunks [B, chunk, A].
 
         x = a + sigma n; the network regresses (a - c_skip x) / c_out with plain MSE (EDM's
@@ -95,6 +96,8 @@ class EDM:
         excludes padded steps. Returns (mse + lb_weight * lb_loss, {"mse", "lb_loss", "sigma"}).
         `generator` may be a mode.draws.BatchDraws (one data-parallel shard); `mask_total`, the
         number of real steps over all shards, makes the shards' losses sum to the global mean.
+        `dim_mask` [B, A] (dataset mixtures) averages each step's error over real action
+        dimensions only.
         """
         B = actions.shape[0]
         draws = as_draws(generator, B)
@@ -104,7 +107,12 @@ class EDM:
         c_skip, c_out, c_in, c_noise = (c.view(-1, 1, 1) for c in self.scalings(sigma))
         target = (actions - c_skip * x) / c_out
         out = model(c_in * x, c_noise.view(-1), cond, generator=draws)
-        err = (out.out.float() - target.float()).pow(2).mean(dim=-1)   # [B, chunk]
+        sq = (out.out.float() - target.float()).pow(2)                 # [B, chunk, A]
+        if dim_mask is None:
+            err = sq.mean(dim=-1)                                       # [B, chunk]
+        else:
+            dm = dim_mask.to(sq).unsqueeze(1)
+            err = (sq * dm).sum(-1) / dm.sum(-1).clamp_min(1.0)
         if mask is None:
             mse = err.mean()
         else:
