@@ -8,6 +8,7 @@ Every method runs in the same process and run, on the same model weights, input 
   cached_torch_bf16     (iv)   (ii) in bf16, eager
   native_fp32           (v)    compile_cached (native packed kernels, fp32 weights)
   native_bf16           (vi)   compile_cached (native, bf16 weights)
+  native_int8           (vi-b) compile_cached (native, int8 weights with per-row scales)
   dense_active_*        (vii)  a dense transformer with MoDE's active parameters (eager / native)
   dense_total_*         (viii) a dense transformer with MoDE's total parameters (eager / native)
 Two timings per method: a full 10-step sampling with the real route table (a different expert
@@ -36,7 +37,7 @@ import mode
 from mode.diffusion import get_sigmas
 
 METHODS = ["uncached_eager", "cached_torch_fp32", "compiled_fp32", "compiled_bf16",
-           "cached_torch_bf16", "native_fp32", "native_bf16", "dense_active_eager",
+           "cached_torch_bf16", "native_fp32", "native_bf16", "native_int8", "dense_active_eager",
            "dense_active_native", "dense_total_eager", "dense_total_native"]
 STEP = 5  # the repeated single step (a mid-schedule noise level)
 
@@ -132,8 +133,8 @@ def build(method: str, model: mode.MoDE, dense: dict) -> tuple[object, mode.MoDE
     if method.startswith("compiled_"):
         return compiled(model, "float32" if method.endswith("fp32") else "bfloat16"), model
     backend = "torch" if method.startswith("cached_torch") else "native"
-    return mode.compile_cached(model, backend=backend,
-                               dtype="float32" if method.endswith("fp32") else "bfloat16"), model
+    dtype = {"fp32": "float32", "bf16": "bfloat16", "int8": "int8"}[method.rsplit("_", 1)[1]]
+    return mode.compile_cached(model, backend=backend, dtype=dtype), model
 
 
 def setup(preset: str, batch: int):
@@ -191,7 +192,7 @@ def measure(preset: str, batch: int, method: str, args, peaks: dict) -> dict:
             row["max_abs_err_vs_uncached"] = float((chunk() - mode.sample(model, cond, noise))
                                                    .abs().max())
     a = analytic(net.cfg, batch)
-    bytes_per = 2 if "bf16" in method else 4
+    bytes_per = 2 if "bf16" in method else 1 if "int8" in method else 4
     t_step = row["step"]["median_s"]
     peak = peaks["gemm_bf16_GFLOPs" if "bf16" in method and "native" not in method
                  else "gemm_fp32_GFLOPs"]
@@ -252,7 +253,8 @@ def ratios(rows: list[dict]) -> list[dict]:
     pairs = [("native_bf16", "compiled_bf16"), ("native_bf16", "cached_torch_fp32"),
              ("native_fp32", "compiled_fp32"), ("native_fp32", "cached_torch_fp32"),
              ("native_fp32", "uncached_eager"), ("native_bf16", "native_fp32"),
-             ("native_fp32", "dense_active_native"), ("native_fp32", "dense_total_native")]
+             ("native_fp32", "dense_active_native"), ("native_fp32", "dense_total_native"),
+             ("native_int8", "compiled_bf16"), ("native_int8", "native_fp32")]
     keyed = {(r["preset"], r["batch"], r["method"]): r for r in rows if "step" in r}
     rows = [r for r in rows if "method" in r]
     for preset, batch in sorted({(r["preset"], r["batch"]) for r in rows}):

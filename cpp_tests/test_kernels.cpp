@@ -108,7 +108,18 @@ float bf16_round(float f) {
   return f;
 }
 
-// Packed kernels (both ISAs, both weight types) against the naive loops above.
+// Per-row symmetric int8 as the packer stores it: q = round(w * 127 / max|row|), w' = q * s.
+void int8_round_rows(std::vector<float>& w, int64_t rows, int64_t cols) {
+  for (int64_t r = 0; r < rows; ++r) {
+    float amax = 0.0f;
+    for (int64_t c = 0; c < cols; ++c) amax = std::fmax(amax, std::fabs(w[r * cols + c]));
+    const float inv = amax > 0.0f ? 127.0f / amax : 0.0f, s = amax / 127.0f;
+    for (int64_t c = 0; c < cols; ++c)
+      w[r * cols + c] = std::fmax(-127.0f, std::fmin(127.0f, std::nearbyint(w[r * cols + c] * inv))) * s;
+  }
+}
+
+// Packed kernels (both ISAs, every weight type) against the naive loops above.
 void run_packed_case(const Case& c, mode::WeightType type, std::mt19937& rng) {
   const int64_t T = c.tokens, D = c.dim, H = c.hidden, E = c.experts;
   auto [x, w_in, b_in, w_out] = random_inputs(c, rng);
@@ -116,6 +127,10 @@ void run_packed_case(const Case& c, mode::WeightType type, std::mt19937& rng) {
   if (type == mode::WeightType::kBF16) {
     for (auto& f : w_in) f = bf16_round(f);
     for (auto& f : w_out) f = bf16_round(f);
+  }
+  if (type == mode::WeightType::kI8) {
+    int8_round_rows(w_in, E * 2 * H, D);
+    int8_round_rows(w_out, E * D, H);
   }
   auto ref = naive(x, w_in, b_in, w_out, c);
   for (const char* isa : {"auto", "generic"}) {
@@ -176,7 +191,8 @@ int main() {
     for (int threads : {1, 2, 3}) run_case(c, threads, rng);
 
   for (const auto& c : cases)
-    for (auto type : {mode::WeightType::kF32, mode::WeightType::kBF16}) run_packed_case(c, type, rng);
+    for (auto type : {mode::WeightType::kF32, mode::WeightType::kBF16, mode::WeightType::kI8})
+      run_packed_case(c, type, rng);
   for (auto mnk : {std::array<int64_t, 3>{1, 16, 8}, {14, 33, 300}, {7, 5, 1}, {40, 70, 513}})
     run_packed_linear(mnk[0], mnk[1], mnk[2], rng);
   expect_throw([] { mode::parse_weight_type("float16"); }, "unknown weight type must throw");

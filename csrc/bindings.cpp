@@ -280,7 +280,7 @@ PYBIND11_MODULE(_C, m) {
   py::class_<PackedLinear>(m, "PackedLinear")
       .def(py::init<const py::array&, const std::string&>(), py::arg("weight"),
            py::arg("dtype") = "float32",
-           "Pack a Linear weight [N, K] (fp32) once, stored as 'float32' or 'bfloat16'.")
+           "Pack a Linear weight [N, K] (fp32) once, stored as 'float32', 'bfloat16' or 'int8' (per-row scales).")
       .def("forward", &PackedLinear::forward, py::arg("x"), py::arg("bias") = py::none(),
            py::arg("num_threads") = 0, "x [M, K] float32 (+ bias [N]) -> [M, N] float32.")
       .def_property_readonly("shape", [](const PackedLinear& p) {

@@ -20,15 +20,16 @@ from .nn import MoDE
 from .route_table import RouteTable, check_cacheable
 
 BACKENDS = ("native", "torch")
-DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "int8": torch.int8}
 
 
 class CachedMoDE:
     """A MoDE model compiled for one sampling schedule; `.sample(cond, noise)` equals
     `mode.sample(model.eval(), cond, noise, ...)` with the same schedule.
 
-    backend "native": each block is one mode._C call on weights packed once (fp32 or bf16
-    storage, fp32 activations and accumulation) with the folds baked in; "torch": the same folded
+    backend "native": each block is one mode._C call on weights packed once (fp32, bf16 or int8
+    storage with per-row scales; fp32 activations and accumulation) with the folds baked in;
+    int8 is native only. "torch": the same folded
     computation in PyTorch eager on weight views (the paper's cached fused MLP in PyTorch), in
     the chosen dtype; its `denoiser` is an nn.Module that torch.compile can freeze.
     """
@@ -41,6 +42,9 @@ class CachedMoDE:
             raise ValueError(f"dtype={dtype!r}: must be one of {sorted(DTYPES)}")
         if backend not in BACKENDS:
             raise ValueError(f"backend={backend!r}: must be one of {BACKENDS}")
+        if dtype == "int8" and backend != "native":
+            raise ValueError("dtype='int8' (int8 weights, fp32 activations) runs on the native "
+                             "backend only")
         if next(model.parameters()).device.type != "cpu":
             raise ValueError("compile_cached targets the CPU; move the model with .cpu() first")
         self.model = model

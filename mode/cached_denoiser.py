@@ -165,12 +165,12 @@ class TorchCachedDenoiser(CachedDenoiser):
 
 
 class NativeCachedDenoiser(CachedDenoiser):
-    """Each block is one mode._C call on weights packed once (fp32 or bf16 storage); activations
-    and accumulation stay fp32."""
+    """Each block is one mode._C call on weights packed once (fp32, bf16 or int8 storage);
+    activations and accumulation stay fp32."""
 
     def __init__(self, model: MoDE, table: RouteTable, dtype: torch.dtype):
         super().__init__(model, table, torch.float32)
-        name = {torch.float32: "float32", torch.bfloat16: "bfloat16"}[dtype]
+        name = {torch.float32: "float32", torch.bfloat16: "bfloat16", torch.int8: "int8"}[dtype]
         bank = lambda b: (b.w_in, b.b_in, b.w_out)  # noqa: E731
         self.native = []
         for l, (block, f) in enumerate(zip(model.blocks, self.folds)):

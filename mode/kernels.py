@@ -122,8 +122,9 @@ def _rows(x: Tensor, name: str) -> np.ndarray:
 
 
 class PackedLinear(_Handled):
-    """y = x W^T + bias with W [N, K] packed once in panels of 16 rows ("float32" or "bfloat16";
-    bf16 weights are widened in registers, activations and accumulation stay fp32)."""
+    """y = x W^T + bias with W [N, K] packed once in panels of 16 rows ("float32", "bfloat16",
+    or "int8" with per-row scales; narrow weights are widened in registers, activations and
+    accumulation stay fp32)."""
 
     def __init__(self, weight: Tensor, dtype: str = "float32"):
         self._impl = _C.PackedLinear(_cpu_view(weight.detach().contiguous(), "weight",

@@ -140,6 +140,23 @@ def test_bfloat16_is_close(backend):
     assert err < 0.05 * ref.abs().max()
 
 
+def test_int8_weights_are_close_and_native_only():
+    """int8 weights with per-row scales (activations fp32): action error over a full 10-step
+    sampling of the small preset (2 layers), measured ~1e-2 of the action scale."""
+    cfg = mode.MoDEConfig.preset("small", n_layers=2, action_dim=4, goal_dim=16, obs_dim=8,
+                                 n_obs_tokens=1)
+    model = trained_like(mode.MoDE(cfg))
+    cond = random_cond(cfg, 4)
+    noise = torch.randn(4, cfg.action_horizon, cfg.action_dim)
+    ref = mode.sample(model, cond, noise)
+    fast = mode.compile_cached(model, dtype="int8")
+    err = (fast.sample(cond, noise) - ref).abs().max()
+    assert err < 0.05 * ref.abs().max()
+    assert fast.nbytes < 0.35 * mode.compile_cached(model).nbytes
+    with pytest.raises(ValueError, match="native backend only"):
+        mode.compile_cached(model, dtype="int8", backend="torch")
+
+
 def test_generic_kernels_give_the_same_sampling():
     """The fallback for CPUs without AVX2 runs the same packed layout."""
     from mode import kernels
@@ -175,10 +192,12 @@ def test_native_block_rejects_bad_calls():
 def test_compiled_memory_is_close_to_the_expert_weights():
     cfg = mode.MoDEConfig.preset("small", n_layers=2)
     model = mode.MoDE(cfg).eval()
-    for dtype, size in (("float32", 4), ("bfloat16", 2)):
+    for dtype, size in (("float32", 4), ("bfloat16", 2), ("int8", 1)):
         fast = mode.compile_cached(model, dtype=dtype)
         expert_bytes = sum(b.moe.experts.w_in.numel() + b.moe.experts.w_out.numel()
                            for b in model.blocks) * size
         # Packed experts + packed attention (4D^2 next to 48D^2) + per-step folds, and no copy
-        # per step or expert pair: within the 1.1x budget of the expert weights alone.
-        assert expert_bytes < fast.nbytes <= 1.1 * expert_bytes
+        # per step or expert pair: within the 1.1x budget of the expert weights alone for fp32
+        # and bf16. int8 measures 1.12x: the fp32 folds, biases and row scales do not shrink.
+        budget = 1.1 if dtype != "int8" else 1.15
+        assert expert_bytes < fast.nbytes <= budget * expert_bytes

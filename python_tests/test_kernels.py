@@ -140,9 +140,22 @@ def bf16_round(t):
     return t.to(torch.bfloat16).float()
 
 
+def int8_round(t):
+    """Per-row symmetric int8 as the packer does it: q = round(w * 127 / max|row|), w = q * s."""
+    amax = t.abs().amax(dim=-1, keepdim=True)
+    inv = torch.where(amax > 0, torch.tensor(127.0) / amax, torch.zeros_like(amax))
+    q = torch.round(t * inv).clamp(-127, 127)
+    return q * (amax / 127.0)
+
+
+def stored(t, dtype):
+    """The weights a packed kernel actually multiplies by."""
+    return {"float32": lambda w: w, "bfloat16": bf16_round, "int8": int8_round}[dtype](t)
+
+
 @settings(max_examples=25, deadline=None)
 @given(M=st.integers(0, 30), N=st.integers(1, 70), K=st.integers(1, 300),
-       dtype=st.sampled_from(["float32", "bfloat16"]), bias=st.booleans(),
+       dtype=st.sampled_from(["float32", "bfloat16", "int8"]), bias=st.booleans(),
        threads=st.integers(1, 3))
 def test_packed_linear_equals_torch(M, N, K, dtype, bias, threads):
     old_threads = torch.get_num_threads()
@@ -155,7 +168,7 @@ def test_packed_linear_equals_torch(M, N, K, dtype, bias, threads):
             lin = kernels.PackedLinear(w, dtype)
             torch.set_num_threads(threads)
             got = lin(x, b)
-            wr = w if dtype == "float32" else bf16_round(w)
+            wr = stored(w, dtype)
             ref = x.double() @ wr.double().T + (b.double() if bias else 0)
             assert got.shape == (M, N)
             torch.testing.assert_close(got.double(), ref, atol=1e-4 * (1 + K ** 0.5), rtol=1e-4)
@@ -166,7 +179,7 @@ def test_packed_linear_equals_torch(M, N, K, dtype, bias, threads):
 
 @settings(max_examples=25, deadline=None)
 @given(T=st.integers(0, 40), D=st.integers(1, 70), H=st.integers(1, 90), E=st.integers(1, 4),
-       dtype=st.sampled_from(["float32", "bfloat16"]), data=st.data())
+       dtype=st.sampled_from(["float32", "bfloat16", "int8"]), data=st.data())
 def test_packed_experts_equal_the_reference(T, D, H, E, dtype, data):
     k = data.draw(st.integers(1, E))
     ids = torch.tensor(data.draw(st.permutations(range(E)))[:k], dtype=torch.int64)
@@ -174,7 +187,7 @@ def test_packed_experts_equal_the_reference(T, D, H, E, dtype, data):
     w_in, b_in, w_out = bank(E, D, H, seed=T * 7 + H)
     x = torch.randn(T, D)
     packed = kernels.PackedExperts(w_in, b_in, w_out, dtype)
-    rounded = (w_in, w_out) if dtype == "float32" else (bf16_round(w_in), bf16_round(w_out))
+    rounded = (stored(w_in, dtype), stored(w_out, dtype))
     ref = loop_reference(x, rounded[0], b_in, rounded[1], ids, weights)
     for isa_name in ("auto", "generic"):
         kernels.set_kernel_isa(isa_name)
@@ -196,6 +209,22 @@ def test_packed_bf16_error_against_fp32_is_small_and_stated():
     got = kernels.PackedExperts(w_in, b_in, w_out, "bfloat16")(x, ids, w).double()
     rel = ((got - ref).norm() / ref.norm()).item()
     assert rel < 8e-3          # bf16 rounding of each weight is ~2^-9 relative
+
+
+def test_packed_int8_error_against_fp32_is_small_and_stated():
+    """int8 weights, per-row scales: measured relative error on a 1024-wide expert pair (per
+    weight the rounding error is at most half a step of max|row| / 127)."""
+    E, D, H = 2, 256, 1024
+    w_in, b_in, w_out = bank(E, D, H)
+    x = torch.randn(14, D)
+    ids, w = torch.tensor([0, 1]), torch.tensor([0.6, 0.4])
+    ref = loop_reference(x, w_in, b_in, w_out, ids, w)
+    packed = kernels.PackedExperts(w_in, b_in, w_out, "int8")
+    got = packed(x, ids, w).double()
+    rel = ((got - ref).norm() / ref.norm()).item()
+    assert rel < 3e-2
+    fp32 = kernels.PackedExperts(w_in, b_in, w_out, "float32")
+    assert packed.nbytes < 0.3 * fp32.nbytes        # 1 byte per weight + row scales
 
 
 def test_packed_kernels_reject_bad_input():

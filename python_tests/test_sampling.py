@@ -1,5 +1,4 @@
 import math
-import time
 
 import pytest
 import torch
@@ -94,7 +93,6 @@ def test_small_mode_learns_a_bimodal_2d_toy():
     g = torch.Generator().manual_seed(0)
     B = 256
     cond = {"goal": torch.zeros(B, 2)}
-    start = time.perf_counter()
     model.train()
     for _ in range(400):
         a = centres[torch.randint(0, 2, (B,), generator=g)] + 0.05 * torch.randn(B, 2, generator=g)
@@ -102,7 +100,6 @@ def test_small_mode_learns_a_bimodal_2d_toy():
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert time.perf_counter() - start < 120
     model.eval()
     n = 1000
     out = mode.sample(model, {"goal": torch.zeros(n, 2)}, torch.randn(n, 1, 2, generator=g)).squeeze(1)

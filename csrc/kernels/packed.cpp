@@ -37,6 +37,11 @@ inline float from_bf16(uint16_t h) {
 
 inline float widen(float w) { return w; }
 inline float widen(uint16_t w) { return from_bf16(w); }
+inline float widen(int8_t w) { return static_cast<float>(w); }
+
+size_t element_size(WeightType t) {
+  return t == WeightType::kF32 ? 4 : t == WeightType::kBF16 ? 2 : 1;
+}
 
 bool cpu_has_avx2() {
 #ifdef MODE_X86
@@ -62,17 +67,19 @@ Isa active_isa() {
 // ---- generic micro-kernel and epilogue (any CPU) -----------------------------------------
 template <typename W>
 void panel_generic(const float* x, int64_t m, int64_t ldx, const W* w, int64_t K, float* acc,
-                   bool accumulate) {
+                   bool accumulate, const float* scale) {
   for (int64_t r = 0; r < m; ++r) {
-    float c[kPanel];
-    for (int j = 0; j < kPanel; ++j) c[j] = accumulate ? acc[r * kPanel + j] : 0.0f;
+    float c[kPanel] = {};
     const float* xr = x + r * ldx;
     for (int64_t k = 0; k < K; ++k) {
       const float a = xr[k];
       const W* wk = w + k * kPanel;
       for (int j = 0; j < kPanel; ++j) c[j] += a * widen(wk[j]);
     }
-    for (int j = 0; j < kPanel; ++j) acc[r * kPanel + j] = c[j];
+    for (int j = 0; j < kPanel; ++j) {
+      const float v = scale ? c[j] * scale[j] : c[j];
+      acc[r * kPanel + j] = accumulate ? acc[r * kPanel + j] + v : v;
+    }
   }
 }
 
@@ -96,10 +103,15 @@ __attribute__((target("avx2,fma"))) inline __m256 load8(const uint16_t* p) {
   const __m128i h = _mm_loadu_si128(reinterpret_cast<const __m128i*>(p));
   return _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_cvtepu16_epi32(h), 16));
 }
+__attribute__((target("avx2,fma"))) inline __m256 load8(const int8_t* p) {
+  const __m128i q = _mm_loadl_epi64(reinterpret_cast<const __m128i*>(p));
+  return _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(q));
+}
 
 template <int MR, typename W>
 __attribute__((target("avx2,fma"))) void tile_avx2(const float* x, int64_t ldx, const W* w,
-                                                   int64_t K, float* acc, bool accumulate) {
+                                                   int64_t K, float* acc, bool accumulate,
+                                                   const float* scale) {
   // Accumulators start at zero and the previous partial sums are added at the end, so GCC keeps
   // all 2*MR of them in registers (a conditional initial load made it spill them every k).
   __m256 c0[MR], c1[MR];
@@ -112,6 +124,14 @@ __attribute__((target("avx2,fma"))) void tile_avx2(const float* x, int64_t ldx, 
       const __m256 a = _mm256_broadcast_ss(x + r * ldx + k);
       c0[r] = _mm256_fmadd_ps(a, w0, c0[r]);
       c1[r] = _mm256_fmadd_ps(a, w1, c1[r]);
+    }
+  }
+  if (scale) {                                  // int8: per-row scales of this partial sum
+    const __m256 s0 = _mm256_loadu_ps(scale), s1 = _mm256_loadu_ps(scale + 8);
+#pragma GCC unroll 8
+    for (int r = 0; r < MR; ++r) {
+      c0[r] = _mm256_mul_ps(c0[r], s0);
+      c1[r] = _mm256_mul_ps(c1[r], s1);
     }
   }
 #pragma GCC unroll 8
@@ -132,22 +152,23 @@ constexpr int64_t kBlockK = 256;
 template <typename W>
 __attribute__((target("avx2,fma"))) void panel_avx2(const float* x, int64_t m, int64_t ldx,
                                                     const W* w, int64_t K, float* acc,
-                                                    bool accumulate) {
+                                                    bool accumulate, const float* sc) {
   for (int64_t k0 = 0; k0 < K; k0 += kBlockK) {
     const int64_t kc = std::min(kBlockK, K - k0);
     const bool acc_in = accumulate || k0 > 0;
     const float* xk = x + k0;
     const W* wk = w + k0 * kPanel;
     int64_t r = 0;
-    for (; r + 6 <= m; r += 6) tile_avx2<6>(xk + r * ldx, ldx, wk, kc, acc + r * kPanel, acc_in);
+    for (; r + 6 <= m; r += 6)
+      tile_avx2<6>(xk + r * ldx, ldx, wk, kc, acc + r * kPanel, acc_in, sc);
     float* a = acc + r * kPanel;
     const float* xr = xk + r * ldx;
     switch (m - r) {
-      case 5: tile_avx2<5>(xr, ldx, wk, kc, a, acc_in); break;
-      case 4: tile_avx2<4>(xr, ldx, wk, kc, a, acc_in); break;
-      case 3: tile_avx2<3>(xr, ldx, wk, kc, a, acc_in); break;
-      case 2: tile_avx2<2>(xr, ldx, wk, kc, a, acc_in); break;
-      case 1: tile_avx2<1>(xr, ldx, wk, kc, a, acc_in); break;
+      case 5: tile_avx2<5>(xr, ldx, wk, kc, a, acc_in, sc); break;
+      case 4: tile_avx2<4>(xr, ldx, wk, kc, a, acc_in, sc); break;
+      case 3: tile_avx2<3>(xr, ldx, wk, kc, a, acc_in, sc); break;
+      case 2: tile_avx2<2>(xr, ldx, wk, kc, a, acc_in, sc); break;
+      case 1: tile_avx2<1>(xr, ldx, wk, kc, a, acc_in, sc); break;
       default: break;
     }
   }
@@ -209,11 +230,13 @@ int resolve_threads(int num_threads, int64_t work) {
 WeightType parse_weight_type(const std::string& name) {
   if (name == "float32") return WeightType::kF32;
   if (name == "bfloat16") return WeightType::kBF16;
-  throw std::invalid_argument("weight dtype must be 'float32' or 'bfloat16', got '" + name + "'");
+  if (name == "int8") return WeightType::kI8;
+  throw std::invalid_argument("weight dtype must be 'float32', 'bfloat16' or 'int8', got '" +
+                              name + "'");
 }
 
 std::string weight_type_name(WeightType t) {
-  return t == WeightType::kF32 ? "float32" : "bfloat16";
+  return t == WeightType::kF32 ? "float32" : t == WeightType::kBF16 ? "bfloat16" : "int8";
 }
 
 std::string kernel_isa() { return active_isa() == kAvx2 ? "avx2" : "generic"; }
@@ -236,47 +259,68 @@ PackedMatrix::PackedMatrix(const float* src, int64_t n, int64_t k, WeightType ty
     : rows_(rows.empty() ? n : static_cast<int64_t>(rows.size())), cols_(k), type_(type) {
   require(n > 0 && k > 0 && rows_ > 0, "PackedMatrix: sizes must be positive");
   panels_ = (rows_ + kPanel - 1) / kPanel;
-  const size_t elem = type == WeightType::kF32 ? 4 : 2;
+  const size_t elem = element_size(type);
   bytes_ = static_cast<size_t>(panels_) * k * kPanel * elem;
   const size_t alloc = (bytes_ + 63) / 64 * 64;
   data_.reset(static_cast<uint8_t*>(std::aligned_alloc(64, alloc)));
   require(data_ != nullptr, "PackedMatrix: out of memory");
+  if (type == WeightType::kI8) {
+    scales_.assign(static_cast<size_t>(panels_) * kPanel, 0.0f);
+    bytes_ += scales_.size() * sizeof(float);
+  }
   for (int64_t p = 0; p < panels_; ++p) {
     for (int64_t j = 0; j < kPanel; ++j) {
       const int64_t r = p * kPanel + j;
       int64_t s = r < rows_ ? (rows.empty() ? r : rows[r]) : -1;
       require(s < n, "PackedMatrix: source row out of range");
+      float inv = 0.0f;
+      if (type == WeightType::kI8 && s >= 0) {
+        float amax = 0.0f;
+        for (int64_t c = 0; c < k; ++c) amax = std::max(amax, std::fabs(src[s * k + c]));
+        require(std::isfinite(amax), "PackedMatrix: weights must be finite for int8");
+        scales_[r] = amax / 127.0f;
+        inv = amax > 0.0f ? 127.0f / amax : 0.0f;
+      }
       for (int64_t c = 0; c < k; ++c) {
         const float v = s >= 0 ? src[s * k + c] : 0.0f;
         const size_t at = (static_cast<size_t>(p) * k + c) * kPanel + j;
-        if (type == WeightType::kF32)
+        if (type == WeightType::kF32) {
           reinterpret_cast<float*>(data_.get())[at] = v;
-        else
+        } else if (type == WeightType::kBF16) {
           reinterpret_cast<uint16_t*>(data_.get())[at] = to_bf16(v);
+        } else {
+          const float q = std::nearbyint(v * inv);
+          reinterpret_cast<int8_t*>(data_.get())[at] =
+              static_cast<int8_t>(std::max(-127.0f, std::min(127.0f, q)));
+        }
       }
     }
   }
 }
 
 const void* PackedMatrix::panel(int64_t p) const {
-  const size_t elem = type_ == WeightType::kF32 ? 4 : 2;
-  return data_.get() + static_cast<size_t>(p) * cols_ * kPanel * elem;
+  return data_.get() + static_cast<size_t>(p) * cols_ * kPanel * element_size(type_);
 }
 
 void panel_kernel(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w, int64_t panel,
                   float* acc, bool accumulate) {
   const int64_t K = w.cols();
   const void* p = w.panel(panel);
+  const float* sc = w.scales(panel);
 #ifdef MODE_X86
   if (active_isa() == kAvx2) {
     if (w.type() == WeightType::kF32)
-      return panel_avx2(x, m, ldx, static_cast<const float*>(p), K, acc, accumulate);
-    return panel_avx2(x, m, ldx, static_cast<const uint16_t*>(p), K, acc, accumulate);
+      return panel_avx2(x, m, ldx, static_cast<const float*>(p), K, acc, accumulate, sc);
+    if (w.type() == WeightType::kBF16)
+      return panel_avx2(x, m, ldx, static_cast<const uint16_t*>(p), K, acc, accumulate, sc);
+    return panel_avx2(x, m, ldx, static_cast<const int8_t*>(p), K, acc, accumulate, sc);
   }
 #endif
   if (w.type() == WeightType::kF32)
-    return panel_generic(x, m, ldx, static_cast<const float*>(p), K, acc, accumulate);
-  panel_generic(x, m, ldx, static_cast<const uint16_t*>(p), K, acc, accumulate);
+    return panel_generic(x, m, ldx, static_cast<const float*>(p), K, acc, accumulate, sc);
+  if (w.type() == WeightType::kBF16)
+    return panel_generic(x, m, ldx, static_cast<const uint16_t*>(p), K, acc, accumulate, sc);
+  panel_generic(x, m, ldx, static_cast<const int8_t*>(p), K, acc, accumulate, sc);
 }
 
 void packed_linear(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w,

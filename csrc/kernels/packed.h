@@ -1,9 +1,11 @@
 // Weights packed once for few-token inference: panels of 16 output rows, stored k-major.
 //
 // A Linear weight W [N, K] (PyTorch layout, out x in) becomes ceil(N/16) panels, each [K][16]
-// (zero-padded), in fp32 or bf16. A micro-kernel then computes 16 outputs for up to 6 tokens per
-// pass with all accumulators in registers, streaming each panel once from memory (re-reads for
-// more tokens hit L2). bf16 weights are widened to fp32 in registers; accumulation is fp32.
+// (zero-padded), in fp32, bf16 or int8. A micro-kernel then computes 16 outputs for up to 6 tokens
+// per pass with all accumulators in registers, streaming each panel once from memory (re-reads
+// for more tokens hit L2). bf16 and int8 weights are widened to fp32 in registers; accumulation
+// is fp32. int8 is symmetric per output row: q = round(w / s), s = max|w_row| / 127, and the
+// kernel multiplies each K-block's partial sums by s before accumulating (activations stay fp32).
 #pragma once
 
 #include <cstdint>
@@ -14,10 +16,10 @@
 
 namespace mode {
 
-enum class WeightType { kF32, kBF16 };
+enum class WeightType { kF32, kBF16, kI8 };
 constexpr int64_t kPanel = 16;
 
-WeightType parse_weight_type(const std::string& name);  // "float32" | "bfloat16"
+WeightType parse_weight_type(const std::string& name);  // "float32" | "bfloat16" | "int8"
 std::string weight_type_name(WeightType t);
 
 // Which micro-kernel runs: "avx2" (AVX2 + FMA, chosen when the CPU has them) or "generic".
@@ -36,12 +38,17 @@ class PackedMatrix {
   WeightType type() const { return type_; }
   size_t nbytes() const { return bytes_; }
   const void* panel(int64_t p) const;
+  // int8: the 16 row scales of panel p (nullptr for fp32 / bf16).
+  const float* scales(int64_t p) const {
+    return scales_.empty() ? nullptr : scales_.data() + p * kPanel;
+  }
 
  private:
   int64_t rows_, cols_, panels_;
   WeightType type_;
   size_t bytes_;
   std::unique_ptr<uint8_t, void (*)(void*)> data_{nullptr, std::free};
+  std::vector<float> scales_;
 };
 
 // acc[m][16] (+)= x[m, :k] . panel, for m rows of x with leading dimension ldx.
