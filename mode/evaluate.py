@@ -233,8 +233,8 @@ def run_evaluation(factory: str, factory_args: dict[str, Any], jobs: list[dict],
         pool.submit(job)
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=len(jobs), desc="eval", dynamic_ncols=True)
+        from .progress import progress_bar
+        bar = progress_bar(len(jobs), "eval")
     t0 = time.perf_counter()
     episodes = []
     with pool:
@@ -249,7 +249,8 @@ def run_evaluation(factory: str, factory_args: dict[str, Any], jobs: list[dict],
             episodes.append(record)
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(success=f"{np.mean([e['success'] for e in episodes]):.2f}")
+                rate = np.mean([e["success"] for e in episodes])
+                bar.set_postfix(success=f"{rate:.2f}", refresh=False)
     if bar is not None:
         bar.close()
     episodes.sort(key=lambda e: (e["seed"], tasks.index(e["task"]), e["episode"]))

@@ -245,8 +245,8 @@ class Trainer:
                                                self.epoch, self.pos)
         bar = None
         if cfg.progress and self.dp.is_main:
-            from tqdm.auto import tqdm
-            bar = tqdm(total=cfg.steps, initial=self.step, desc="train", dynamic_ncols=True)
+            from .progress import progress_bar
+            bar = progress_bar(cfg.steps, "train", initial=self.step)
         lo, hi = self.dp.shard(cfg.batch_size)
         policy.train()
         t0, seen = time.perf_counter(), 0
@@ -289,7 +289,7 @@ class Trainer:
                 if self.step % cfg.log_every == 0 or self.step == end:
                     rate = seen / max(time.perf_counter() - t0, 1e-9)
                     bar.set_postfix(loss=f"{loss_sum:.4f}", lr=f"{record['lr']:.2e}",
-                                    samples_s=f"{rate:.0f}")
+                                    samples_s=f"{rate:.0f}", refresh=False)
             if cfg.val_every and self.step % cfg.val_every == 0 and self.dp.is_main:
                 record.update(self.validate())
             if self.step % cfg.log_every == 0:

@@ -8,8 +8,7 @@ import torch
 
 import mode
 from mode.data.mixture import MixtureDataset
-from mode.policy import collate
-from mode.train import Trainer, TrainConfig, prepare_run
+from mode.train import Trainer, prepare_run
 from policy_fixtures import make_file
 
 TINY = dict(embed_dim=32, n_layers=2, n_heads=4, attn_dropout=0.0, resid_dropout=0.0,

@@ -76,8 +76,8 @@ def collect_metaworld(tasks: str | list[str], episodes: int, out: str | Path,
         report[task]["attempts"] = episodes
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=episodes * len(names), desc="collect", dynamic_ncols=True)
+        from ..progress import progress_bar
+        bar = progress_bar(episodes * len(names), "collect")
 
     def stream() -> Iterator[dict[str, Any]]:
         for _, job, result, error in pool.results():
