@@ -395,13 +395,29 @@ def prepare_run(data: "str | Path | list", out: str | Path, preset: str = "small
     train_keys = {f.name for f in fields(TrainConfig)}
     policy_keys = {f.name for f in fields(PolicyConfig)} - {"model", "state_dim", "action_dim"}
     model_keys = {f.name for f in fields(denoiser_preset(architecture, preset))} - {"architecture"}
-    allowed = train_keys if init_from is not None else train_keys | policy_keys | model_keys
-    unknown = sorted(set(overrides) - allowed)
+    # A plain key goes to the first config that has it, in the order TrainConfig, PolicyConfig,
+    # denoiser config: "steps" is the number of optimizer steps, "policy.steps" the number of
+    # DDIM sampling steps. "train.", "policy." and "model." prefixes route explicitly.
+    groups = {"train": train_keys, "policy": set() if init_from is not None else policy_keys,
+              "model": set() if init_from is not None else model_keys}
+    routed: dict[str, dict[str, Any]] = {"train": {}, "policy": {}, "model": {}}
+    unknown = []
+    for key, value in overrides.items():
+        prefix, dot, name = key.partition(".")
+        if dot and prefix in groups:
+            target = prefix if name in groups[prefix] else None
+        else:
+            name = key
+            target = next((g for g, keys in groups.items() if key in keys), None)
+        if target is None:
+            unknown.append(key)
+        else:
+            routed[target][name] = value
     if unknown:
-        raise ValueError(f"unknown override(s) {unknown}" + (
+        raise ValueError(f"unknown override(s) {sorted(unknown)}" + (
             " (a fine-tuning run keeps the saved policy's config; only TrainConfig fields)"
             if init_from is not None else ""))
-    train_cfg = TrainConfig(**{k: v for k, v in overrides.items() if k in train_keys})
+    train_cfg = TrainConfig(**routed["train"])
     torch.manual_seed(train_cfg.seed)          # the same seed gives the same initial weights
     if init_from is not None:
         policy = MoDEPolicy.from_pretrained(init_from)
@@ -435,13 +451,13 @@ def prepare_run(data: "str | Path | list", out: str | Path, preset: str = "small
         else:
             dataset = MixtureDataset(members, [w for _, w in specs])
             stats = dataset.stats([state_key] if state_key else [])
-        policy_fields = {k: v for k, v in overrides.items() if k in policy_keys}
+        policy_fields = dict(routed["policy"])
         policy_fields.setdefault("task_vocab", sorted(set(dataset.instructions.values())))
         state_dim = dataset.obs_shapes[state_key][0] if state_key else 0
         config = PolicyConfig.create(
             preset, state_dim=state_dim, action_dim=dataset.action_dim, chunk=chunk,
             state_key=state_key, cameras=cameras, goal=goal, architecture=architecture,
-            model_overrides={k: v for k, v in overrides.items() if k in model_keys},
+            model_overrides=routed["model"],
             **policy_fields)
         policy = MoDEPolicy(config, stats)
     resolved = {"policy": config.to_dict(), "train": asdict(train_cfg),

@@ -196,3 +196,19 @@ def test_tensorboard_logging_or_a_clear_hint(dataset, tmp_path):
     losses = events.Scalars("train/loss")
     assert [e.step for e in losses] == [5, 10]
     assert losses[-1].value == pytest.approx(trainer.history[-1]["loss"], rel=1e-5)
+
+
+def test_steps_means_training_steps_and_policy_steps_the_sampler(dataset, tmp_path):
+    """'steps' names both TrainConfig.steps and PolicyConfig.steps (DDIM): a plain key trains,
+    a prefixed one routes explicitly."""
+    from mode.train import prepare_run
+    run = prepare_run(dataset.path, tmp_path / "a", chunk=5,
+                      overrides={"steps": 123, "embed_dim": 32, "n_heads": 4})
+    assert run.train_config.steps == 123 and run.policy.config.steps == 10
+    run = prepare_run(dataset.path, tmp_path / "b", chunk=5,
+                      overrides={"policy.steps": 4, "train.steps": 7, "model.embed_dim": 32,
+                                 "n_heads": 4})
+    assert run.train_config.steps == 7 and run.policy.config.steps == 4
+    assert run.policy.config.model.embed_dim == 32
+    with pytest.raises(ValueError, match="unknown override"):
+        prepare_run(dataset.path, tmp_path / "c", chunk=5, overrides={"policy.lr": 1.0})
