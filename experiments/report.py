@@ -36,11 +36,13 @@ def table(results: list[dict]) -> str:
         gflop = rs[0]["flops_per_forward"] / 1e9
         lat = [r["replan_ms_median"] for r in rs if r["replan_ms_median"]]
         lat_txt = f"{statistics.mean(lat):.1f}" if lat else "-"
+        walls = [r["train_wall_s"] for r in rs if r.get("train_wall_s")]
+        train_txt = f"{statistics.mean(walls) / 60:.1f}" if walls else "-"
         rows.append(
             f"| {name} | {len(rs)} | {statistics.mean(s):.3f} | "
             f"{statistics.pstdev(s):.3f} | {p['total'] / 1e6:.2f}M / {p['active'] / 1e6:.2f}M | "
             f"{gflop:.3f} | {statistics.mean(s) / gflop:.1f} | "
-            f"{statistics.mean(r['train_wall_s'] for r in rs) / 60:.1f} | {lat_txt} |")
+            f"{train_txt} | {lat_txt} |")
     rows += ["", "Per task (mean over seeds):", "",
              "| run | " + " | ".join(t.removesuffix("-v3") for t in tasks) + " |",
              "| --- |" + " ---: |" * len(tasks)]
