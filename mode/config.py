@@ -34,8 +34,25 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+class DictConfig:
+    """from_dict / to_dict for a config dataclass: unknown keys raise, naming them."""
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Any:
+        if not isinstance(data, dict):
+            raise ValueError(f"{cls.__name__}.from_dict: expected a dict, got "
+                             f"{type(data).__name__}")
+        unknown = sorted(set(data) - {f.name for f in fields(cls)})
+        if unknown:
+            raise ValueError(f"{cls.__name__}: unknown field(s) {unknown}")
+        return cls(**data)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
 @dataclass
-class MoDEConfig:
+class MoDEConfig(DictConfig):
     """Configuration of the MoDE denoising transformer.
 
     Token order is ``[noise][goal][obs_1 .. obs_n][action_1 .. action_chunk]``; the noise token is
@@ -183,19 +200,6 @@ class MoDEConfig:
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
         return cls.from_dict({**PRESETS[name], **overrides})
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "MoDEConfig":
-        if not isinstance(data, dict):
-            raise ValueError(f"MoDEConfig.from_dict: expected a dict, got {type(data).__name__}")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"MoDEConfig: unknown field(s) {unknown}")
-        return cls(**data)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
     def to_json(self, path: str | Path | None = None) -> str:
         text = json.dumps(self.to_dict(), indent=2, sort_keys=True)

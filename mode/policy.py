@@ -18,6 +18,7 @@ import torch
 from torch import Tensor, nn
 
 from .atomic import atomic_write
+from .config import DictConfig
 from .data.normalize import NormStats
 from .diffusion import EDM, sample
 from .language import FrozenTextEncoder, TaskTable
@@ -34,7 +35,7 @@ class CheckpointError(ValueError):
 
 
 @dataclass
-class PolicyConfig:
+class PolicyConfig(DictConfig):
     """What the policy observes and how it samples; `model` is the denoiser's config (MoDEConfig,
     or DPCNNConfig / DPTConfig for the paper's baselines).
 
@@ -141,14 +142,6 @@ class PolicyConfig:
         d = asdict(self)
         d["model"] = self.model.to_dict()
         return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "PolicyConfig":
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"PolicyConfig: unknown field(s) {unknown}")
-        return cls(**d)
 
 
 class ActionQueue:

@@ -12,19 +12,19 @@ Non-causal: every output step sees the whole chunk (convolutions look both ways)
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
-from typing import Any
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..config import DictConfig
 from .embeddings import NoiseEmbedding
 from .transformer import DenoiserOutput, check_denoiser_inputs
 
 
 @dataclass
-class DPCNNConfig:
+class DPCNNConfig(DictConfig):
     architecture: str = "dp-cnn"
     down_dims: list[int] = field(default_factory=lambda: [256, 512, 1024])
     """Channels per U-Net level (Chi et al.: 256, 512, 1024)."""
@@ -67,15 +67,6 @@ class DPCNNConfig:
         step = 2 ** (len(self.down_dims) - 1)
         return math.ceil(self.action_horizon / step) * step
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "DPCNNConfig":
-        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
-        if unknown:
-            raise ValueError(f"DPCNNConfig: unknown field(s) {unknown}")
-        return cls(**d)
 
 
 class Conv1dBlock(nn.Sequential):

@@ -11,18 +11,18 @@ the whole conditioning sequence.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
+from ..config import DictConfig
 from .embeddings import NoiseEmbedding
 from .transformer import DenoiserOutput, check_denoiser_inputs
 
 
 @dataclass
-class DPTConfig:
+class DPTConfig(DictConfig):
     architecture: str = "dp-t"
     embed_dim: int = 1024
     n_layers: int = 8
@@ -60,15 +60,6 @@ class DPTConfig:
     def n_cond_tokens(self) -> int:
         return 2 + self.n_obs_tokens
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "DPTConfig":
-        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
-        if unknown:
-            raise ValueError(f"DPTConfig: unknown field(s) {unknown}")
-        return cls(**d)
 
 
 class DPTransformer(nn.Module):
