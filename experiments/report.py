@@ -1,8 +1,10 @@
-"""Tabulate experiments/runs/*/result.json into the results table of docs/RESULTS.md.
+"""Tabulate experiments/runs/**/result.json and cached_eval.json into docs/RESULTS.md.
 
   python experiments/report.py [--runs experiments/runs] [--print]
-Rewrites the block between the RESULTS-TABLE markers of docs/RESULTS.md (or prints it) and
-copies each run's small result.json into experiments/results/ (committed; checkpoints are not).
+Rewrites the block between each pair of markers `<!-- RESULTS:<key> -->` and
+`<!-- /RESULTS:<key> -->` of docs/RESULTS.md (or prints the blocks), where <key> is a setup of
+experiments/compare.py (mt10, mt50, images) or "cached" (experiments/cached_eval.py), and copies
+each run's small JSON files into experiments/results/ (committed; checkpoints are not).
 """
 
 from __future__ import annotations
@@ -15,11 +17,14 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).parent
-BEGIN, END = "<!-- RESULTS-TABLE -->", "<!-- /RESULTS-TABLE -->"
 
 
-def load(runs: Path) -> list[dict]:
-    return [json.loads(p.read_text()) for p in sorted(runs.glob("*/result.json"))]
+def load(runs: Path, name: str) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted(runs.glob(f"**/{name}"))]
+
+
+def setup_of(record: dict) -> str:
+    return record.get("setup", "mt10")      # the first runs were written before there were setups
 
 
 def table(results: list[dict]) -> str:
@@ -27,7 +32,7 @@ def table(results: list[dict]) -> str:
     for r in results:
         by.setdefault(r["run"], []).append(r)
     tasks = sorted({t for r in results for t in r["per_task"]})
-    rows = ["| run | seeds | MT10 success | spread | params total / active | GFLOP / forward | "
+    rows = ["| run | seeds | success | spread | params total / active | GFLOP / forward | "
             "success per GFLOP | train min | replan ms |",
             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for name, rs in by.items():
@@ -43,13 +48,40 @@ def table(results: list[dict]) -> str:
             f"{statistics.pstdev(s):.3f} | {p['total'] / 1e6:.2f}M / {p['active'] / 1e6:.2f}M | "
             f"{gflop:.3f} | {statistics.mean(s) / gflop:.1f} | "
             f"{train_txt} | {lat_txt} |")
-    rows += ["", "Per task (mean over seeds):", "",
-             "| run | " + " | ".join(t.removesuffix("-v3") for t in tasks) + " |",
-             "| --- |" + " ---: |" * len(tasks)]
-    for name, rs in by.items():
-        rows.append(f"| {name} | " + " | ".join(
-            f"{statistics.mean(r['per_task'][t] for r in rs):.2f}" for t in tasks) + " |")
+    rows += ["", "Per task (mean over seeds):", ""]
+
+    def rate(name: str, task: str) -> str:
+        return f"{statistics.mean(r['per_task'][task] for r in by[name]):.2f}"
+    if len(tasks) <= 10:
+        rows += ["| run | " + " | ".join(t.removesuffix("-v3") for t in tasks) + " |",
+                 "| --- |" + " ---: |" * len(tasks)]
+        rows += [f"| {n} | " + " | ".join(rate(n, t) for t in tasks) + " |" for n in by]
+    else:                                   # MT50: one row per task
+        rows += ["| task | " + " | ".join(by) + " |", "| --- |" + " ---: |" * len(by)]
+        rows += [f"| {t.removesuffix('-v3')} | " + " | ".join(rate(n, t) for n in by) + " |"
+                 for t in tasks]
     return "\n".join(rows)
+
+
+def cached_table(records: list[dict]) -> str:
+    rows = ["| run | path | success | agrees with PyTorch | replan ms median | p95 |",
+            "| --- | --- | ---: | ---: | ---: | ---: |"]
+    for r in records:
+        for path, v in r["paths"].items():
+            rows.append(f"| {r['run']} seed {r['seed']} ({setup_of(r)}) | {path} | "
+                        f"{v['success_mean']:.3f} | {v['agree_with_pytorch']:.3f} | "
+                        f"{v['replan_ms_median']:.1f} | {v['replan_ms_p95']:.1f} |")
+    return "\n".join(rows)
+
+
+def blocks(runs: Path) -> dict[str, str]:
+    results = load(runs, "result.json")
+    out = {setup: table([r for r in results if setup_of(r) == setup])
+           for setup in sorted({setup_of(r) for r in results})}
+    cached = load(runs, "cached_eval.json")
+    if cached:
+        out["cached"] = cached_table(cached)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,23 +90,34 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--doc", default=str(HERE.parent / "docs" / "RESULTS.md"))
     p.add_argument("--print", action="store_true")
     args = p.parse_args(argv)
-    results = load(Path(args.runs))
-    if not results:
-        print(f"no result.json under {args.runs}", file=sys.stderr)
+    runs = Path(args.runs)
+    texts = blocks(runs)
+    if not texts:
+        print(f"no result.json under {runs}", file=sys.stderr)
         return 1
-    text = table(results)
     if args.print:
-        print(text)
+        for key, text in texts.items():
+            print(f"## {key}\n\n{text}\n")
         return 0
-    keep = HERE / "results"
-    keep.mkdir(exist_ok=True)
-    for r in Path(args.runs).glob("*/result.json"):
-        shutil.copy(r, keep / f"{r.parent.name}.json")
     doc = Path(args.doc)
     body = doc.read_text()
-    start, end = body.index(BEGIN) + len(BEGIN), body.index(END)
-    doc.write_text(body[:start] + "\n" + text + "\n" + body[end:])
-    print(f"updated {doc}")
+    for key, text in texts.items():
+        begin, end = f"<!-- RESULTS:{key} -->", f"<!-- /RESULTS:{key} -->"
+        if begin not in body or end not in body:
+            print(f"{doc} has no {begin} ... {end} block for these results", file=sys.stderr)
+            return 1
+        start, stop = body.index(begin) + len(begin), body.index(end)
+        body = body[:start] + "\n" + text + "\n" + body[stop:]
+    doc.write_text(body)
+    keep = HERE / "results"
+    keep.mkdir(exist_ok=True)
+    for name in ("result.json", "cached_eval.json"):
+        for f in runs.glob(f"**/{name}"):
+            rel = f.parent.relative_to(runs)
+            prefix = "_".join(rel.parts)
+            suffix = "" if name == "result.json" else "_cached_eval"
+            shutil.copy(f, keep / f"{prefix}{suffix}.json")
+    print(f"updated {doc}: {', '.join(texts)}")
     return 0
 
 
