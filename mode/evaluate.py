@@ -114,19 +114,19 @@ def make_agent_episode(policy: str | None, compiled: bool = False, dtype: str = 
     """Episode factory for EpisodePool. policy=None drives Meta-World's scripted expert."""
     agent = None
     cameras: tuple[str, ...] = ()
-    size = 128
+    size, state = 128, True
     if policy is not None:
         agent = load_agent(policy, compiled, dtype)
         cfg = policy_config(agent)
         if cfg.state_key is not None and cfg.state_dim != 39:
             raise ValueError(f"{policy}: state_dim {cfg.state_dim}, Meta-World states are 39-d")
-        cameras, size = tuple(cfg.cameras), cfg.image_size
+        cameras, size, state = tuple(cfg.cameras), cfg.image_size, cfg.state_key is not None
     envs: dict[str, MetaWorldTask] = {}
 
     def episode(job: dict) -> dict:
         task = job["task"]
         if task not in envs:
-            envs[task] = MetaWorldTask(task, cameras, size)
+            envs[task] = MetaWorldTask(task, cameras, size, state)
         out = rollout(envs[task], agent if agent is not None else ScriptedExpert(task),
                       job["layout_seed"], job.get("video"), video_camera, video_size)
         return {**out, "worker_pid": os.getpid(), "worker_rss_mb": rss_mb()}

@@ -64,6 +64,25 @@ def test_eval_info_schema_with_compiled_policy_in_workers(reach_data, tmp_path):
     assert (out / "success.png").is_file() and info["plot"] == str(out / "success.png")
 
 
+def test_image_only_policy_evaluates_through_both_paths(tmp_path):
+    # Its observation must carry the camera images and no state: the policy refuses unknown keys.
+    data = tmp_path / "reach_img.hdf5"
+    collect_metaworld("reach", 1, data, cameras=["corner"], size=32, workers=0, progress=False)
+    ds = mode.DemoDataset(data, ["corner_image"], chunk=5)
+    cfg = mode.PolicyConfig.create("small", state_dim=0, action_dim=4, chunk=5, state_key=None,
+                                   cameras=["corner"], image_size=32, task_dim=16,
+                                   task_vocab=sorted(set(ds.instructions.values())),
+                                   model_overrides=TINY)
+    policy = tmp_path / "policy"
+    mode.MoDEPolicy(cfg, mode.NormStats.compute(ds, [])).save_pretrained(policy)
+    for compiled in (False, True):
+        info = evaluate(str(policy), "reach", 1, seeds=[0], workers=1, compiled=compiled,
+                        progress=False)
+        (episode,) = info["episodes"]
+        assert episode["error"] is None, episode["error"]
+        assert episode["replans"] == -(-episode["length"] // 5)
+
+
 def test_goal_state_policies_are_refused_with_the_reason(reach_data, tmp_path):
     policy = save_policy(reach_data, tmp_path / "policy", goal="state")
     with pytest.raises(WorkerStartError, match="goal-state policy"):

@@ -125,7 +125,10 @@ def check_gl() -> None:
 class MetaWorldTask:
     """One goal-observable Meta-World task; every reset(seed) draws a fresh layout from `seed`."""
 
-    def __init__(self, name: str, cameras: tuple[str, ...] | list[str] = (), size: int = 128):
+    def __init__(self, name: str, cameras: tuple[str, ...] | list[str] = (), size: int = 128,
+                 state: bool = True):
+        """`state`: whether policy_obs includes the 39-d state (an image-only policy has no
+        state input and refuses an observation that carries one)."""
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
         (self.name,) = resolve_tasks([name])
@@ -135,7 +138,7 @@ class MetaWorldTask:
         if size < 16:
             raise ValueError(f"image size {size}: must be >= 16")
         self.instruction = INSTRUCTIONS[self.name]
-        self.cameras, self.size = tuple(cameras), size
+        self.cameras, self.size, self.state = tuple(cameras), size, state
         self.env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{self.name}-goal-observable"]()
         self.env._freeze_rand_vec = False          # a new layout per reset ...
         self.env.seeded_rand_vec = True            # ... drawn from the env's seeded generator
@@ -163,7 +166,7 @@ class MetaWorldTask:
         return self.observe(state), success, success or truncated or self.t >= self.max_steps
 
     def policy_obs(self, obs: dict[str, np.ndarray]) -> dict[str, Any]:
-        return policy_obs(obs, self.instruction)
+        return policy_obs(obs, self.instruction, self.state)
 
     def observe(self, state: np.ndarray) -> dict[str, np.ndarray]:
         obs = {"state": np.asarray(state, dtype=np.float32)}
@@ -212,11 +215,14 @@ class MetaWorldTask:
         self.env.close()
 
 
-def policy_obs(obs: dict[str, np.ndarray], instruction: str) -> dict[str, Any]:
-    """An environment observation -> a batch-1 policy observation with LeRobot keys."""
+def policy_obs(obs: dict[str, np.ndarray], instruction: str, state: bool = True
+               ) -> dict[str, Any]:
+    """An environment observation -> a batch-1 policy observation with LeRobot keys
+    (without "observation.state" when `state` is False)."""
     import torch
-    out: dict[str, Any] = {"observation.state": torch.from_numpy(obs["state"])[None],
-                           "task": [instruction]}
+    out: dict[str, Any] = {"task": [instruction]}
+    if state:
+        out["observation.state"] = torch.from_numpy(obs["state"])[None]
     for key, value in obs.items():
         if key.endswith("_image"):
             out[f"observation.images.{key[:-len('_image')]}"] = \
