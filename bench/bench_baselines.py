@@ -28,7 +28,7 @@ import mode
 from mode.nn.denoisers import build_denoiser, preset
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_inference import timed  # noqa: E402
+from bench_inference import step_and_chunk, timed  # noqa: E402
 
 LAYOUT = dict(action_dim=7, action_horizon=10, goal_dim=512, obs_dim=512, n_obs_tokens=2)
 ARCHS = {"mode": "mode", "dp_cnn": "dp-cnn", "dp_t": "dp-t"}
@@ -51,29 +51,14 @@ def case(name: str, arch: str, batch: int, repeats: int, budget: float) -> list[
     x = noise * 2.0
     counts = mode.count_parameters(model)
     flops = forward_flops(model, cond, x)
-    edm = mode.EDM.for_model(model)
-    sigma = torch.full((batch,), 2.0)
     runs = [(f"{arch.replace('-', '_')}_eager", None)]
     if arch == "mode":
         runs.append(("mode_cached", mode.compile_cached(model)))
     rows = []
     for method, fast in runs:
-        if fast is None:
-            def step():
-                with torch.inference_mode():
-                    edm.denoise(model, x, sigma, cond)
-
-            def chunk():
-                return mode.sample(model, cond, noise)
-        else:
-            ct = fast.denoiser.cond_tokens(cond)
-
-            def step():
-                with torch.inference_mode():
-                    fast.denoiser(x, ct, 5)
-
-            def chunk():
-                return fast.sample(cond, noise)
+        # Step 5 of the 10-step schedule; the eager forward runs at sigma 2.0 (a mid-schedule
+        # level: the cost of a forward does not depend on sigma).
+        step, chunk = step_and_chunk(model, fast, cond, noise, 5, 2.0)
         row = {"preset": name, "architecture": arch, "method": method, "batch": batch,
                "params_total": counts["total"], "params_active": counts["active"],
                "flops_per_forward": flops, "step": timed(step, repeats, budget),

@@ -35,6 +35,7 @@ import torch
 
 import mode
 from mode.diffusion import get_sigmas
+from mode.evaluate import memory_mb
 
 METHODS = ["uncached_eager", "cached_torch_fp32", "compiled_fp32", "compiled_bf16",
            "cached_torch_bf16", "native_fp32", "native_bf16", "native_int8", "dense_active_eager",
@@ -54,23 +55,11 @@ def timed(fn, repeats: int, budget_s: float) -> dict:
     return {"median_s": statistics.median(times), "p25_s": q[0], "p75_s": q[2], "n": len(times)}
 
 
-def rss_mb() -> tuple[float, float]:
-    """(current, peak) resident set of this process, from /proc (VmHWM is reset by exec, unlike
-    ru_maxrss, which a child inherits from the parent that forked it)."""
-    fields = {}
-    with open("/proc/self/status") as f:
-        for line in f:
-            key, _, value = line.partition(":")
-            fields[key] = value.strip()
-    kb = lambda k: float(fields[k].split()[0]) / 1024  # noqa: E731
-    return kb("VmRSS"), kb("VmHWM")
-
-
 def machine_peaks() -> dict:
     """Read bandwidth and GEMM throughput measured in this run, with torch's threads."""
     x = torch.ones(2**28)                               # 1 GiB fp32
     read = timed(lambda: x.sum(), 5, 10)["median_s"]
-    del x
+    x = None                                            # free the GiB before the GEMMs
     a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
     fp32 = timed(lambda: a @ b, 5, 10)["median_s"]
     # bf16 at 1024^3: without AVX512-BF16/AMX torch's bf16 GEMM can be ~1 GFLOP/s.
@@ -137,6 +126,33 @@ def build(method: str, model: mode.MoDE, dense: dict) -> tuple[object, mode.MoDE
     return mode.compile_cached(model, backend=backend, dtype=dtype), model
 
 
+def step_and_chunk(net, fast, cond: dict, noise, step: int, sigma: float):
+    """Closures timing one denoiser forward at schedule index `step` (noise level `sigma`) and
+    one full sampling of a chunk: through PyTorch when `fast` is None, else through `fast` (a
+    compile_cached object of `net`)."""
+    x = noise * sigma
+    if fast is None:
+        edm, s = mode.EDM.for_model(net), torch.full((noise.shape[0],), sigma)
+
+        def one_step():
+            with torch.inference_mode():
+                edm.denoise(net, x, s, cond)
+
+        def chunk():
+            return mode.sample(net, cond, noise)
+    else:
+        with torch.inference_mode():
+            ct = fast.denoiser.cond_tokens(cond)
+
+        def one_step():
+            with torch.inference_mode():
+                fast.denoiser(x, ct, step)
+
+        def chunk():
+            return fast.sample(cond, noise)
+    return one_step, chunk
+
+
 def setup(preset: str, batch: int):
     torch.manual_seed(0)
     cfg = mode.MoDEConfig.preset(preset)
@@ -164,27 +180,7 @@ def measure(preset: str, batch: int, method: str, args, peaks: dict) -> dict:
     fast, net = build(method, model, dense)
     row = {"preset": preset, "batch": batch, "method": method,
            "build_s": time.perf_counter() - t0}
-    edm = mode.EDM.for_model(net)
-    x = noise * sigma_step
-    if fast is None:
-        s = torch.full((batch,), sigma_step)
-
-        def step():
-            with torch.inference_mode():
-                edm.denoise(net, x, s, cond)
-
-        def chunk():
-            return mode.sample(net, cond, noise)
-    else:
-        with torch.inference_mode():
-            ct = fast.denoiser.cond_tokens(cond)
-
-        def step():
-            with torch.inference_mode():
-                fast.denoiser(x, ct, STEP)
-
-        def chunk():
-            return fast.sample(cond, noise)
+    step, chunk = step_and_chunk(net, fast, cond, noise, STEP, sigma_step)
     row["step"] = timed(step, args.repeats, args.budget)
     if chunk_ok:
         row["chunk"] = timed(chunk, max(3, args.repeats // 2), args.budget)
@@ -202,7 +198,7 @@ def measure(preset: str, batch: int, method: str, args, peaks: dict) -> dict:
                fraction_of_read_bw=a["weight_params"] * bytes_per / t_step / 1e9 / peaks["read_GBps"])
     if fast is not None and getattr(fast, "nbytes", 0):
         row["compiled_bytes"] = fast.nbytes
-    row["rss_mb"], row["peak_rss_mb"] = rss_mb()
+    row["rss_mb"], row["peak_rss_mb"] = memory_mb()
     return row
 
 

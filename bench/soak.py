@@ -21,10 +21,7 @@ import torch
 
 import mode
 from mode.envs.metaworld import MT10, MetaWorldTask
-from mode.evaluate import evaluate
-
-sys.path.insert(0, str(Path(__file__).parent))
-from bench_inference import rss_mb  # noqa: E402
+from mode.evaluate import evaluate, memory_mb
 
 
 def inferences(policy_dir: str, n: int) -> dict:
@@ -34,12 +31,13 @@ def inferences(policy_dir: str, n: int) -> dict:
     env.close()
     for _ in range(100):
         fast.predict_action_chunk(obs)
-    marks = [{"calls": 0, "rss_mb": rss_mb()[0], "peak_rss_mb": rss_mb()[1]}]
+    cur, peak = memory_mb()
+    marks = [{"calls": 0, "rss_mb": cur, "peak_rss_mb": peak}]
     t0 = time.perf_counter()
     for i in range(1, n + 1):
         fast.predict_action_chunk(obs)
         if i % max(1, n // 10) == 0:
-            cur, peak = rss_mb()
+            cur, peak = memory_mb()
             marks.append({"calls": i, "rss_mb": cur, "peak_rss_mb": peak})
     return {"calls": n, "wall_s": time.perf_counter() - t0, "marks": marks,
             "rss_growth_mb": marks[-1]["rss_mb"] - marks[0]["rss_mb"],

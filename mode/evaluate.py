@@ -129,21 +129,24 @@ def make_agent_episode(policy: str | None, compiled: bool = False, dtype: str = 
             envs[task] = MetaWorldTask(task, cameras, size, state)
         out = rollout(envs[task], agent if agent is not None else ScriptedExpert(task),
                       job["layout_seed"], job.get("video"), video_camera, video_size)
-        return {**out, "worker_pid": os.getpid(), "worker_rss_mb": rss_mb()}
+        return {**out, "worker_pid": os.getpid(), "worker_rss_mb": memory_mb()[0]}
 
     return episode
 
 
-def rss_mb() -> float | None:
-    """Resident set of this process in MiB (Linux /proc; None elsewhere)."""
+def memory_mb() -> tuple[float, float] | tuple[None, None]:
+    """(current, peak) resident set of this process in MiB from /proc (VmHWM is reset by exec,
+    unlike ru_maxrss, which a child inherits from the parent that forked it); (None, None)
+    where there is no /proc."""
+    fields = {}
     try:
         with open("/proc/self/status") as f:
             for line in f:
-                if line.startswith("VmRSS:"):
-                    return float(line.split()[1]) / 1024
+                key, _, value = line.partition(":")
+                fields[key] = value.split()
     except OSError:
-        pass
-    return None
+        return None, None
+    return float(fields["VmRSS"][0]) / 1024, float(fields["VmHWM"][0]) / 1024
 
 
 def machine_info() -> dict[str, Any]:
