@@ -3,8 +3,9 @@
   python experiments/report.py [--runs experiments/runs] [--print]
 Rewrites the block between each pair of markers `<!-- RESULTS:<key> -->` and
 `<!-- /RESULTS:<key> -->` of docs/RESULTS.md (or prints the blocks), where <key> is a setup of
-experiments/compare.py (mt10, mt50, images) or "cached" (experiments/cached_eval.py), and copies
-each run's small JSON files into experiments/results/ (committed; checkpoints are not).
+experiments/compare.py (mt10, mt50, images), "cached" (experiments/cached_eval.py) or
+"image_cost" (experiments/image_cost.py), and copies each run's small JSON files into
+experiments/results/ (committed; checkpoints are not).
 """
 
 from __future__ import annotations
@@ -74,6 +75,19 @@ def cached_table(records: list[dict]) -> str:
     return "\n".join(rows)
 
 
+def cost_table(cost: dict) -> str:
+    rows = ["| run | batch | s / step | samples / s | 1500 steps (h) | replan ms PyTorch | "
+            "replan ms compile_cached |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for name, r in cost["runs"].items():
+        cached = r.get("replan_ms_cached_fp32")
+        rows.append(f"| {name} | {r['batch']} | {r['step_s']:.2f} | {r['samples_per_s']:.1f} | "
+                    f"{r['projected_train_h']:.1f} | {r['replan_ms_pytorch']:.0f} | "
+                    f"{'-' if cached is None else f'{cached:.0f}'} |")
+    rows.append(f"\nCollection with both cameras rendering: "
+                f"{cost['collect_s_per_demo']:.1f} s per demonstration (2 workers).")
+    return "\n".join(rows)
+
+
 def blocks(runs: Path) -> dict[str, str]:
     results = load(runs, "result.json")
     out = {setup: table([r for r in results if setup_of(r) == setup])
@@ -81,6 +95,9 @@ def blocks(runs: Path) -> dict[str, str]:
     cached = load(runs, "cached_eval.json")
     if cached:
         out["cached"] = cached_table(cached)
+    cost = runs / "images" / "image_cost.json"
+    if cost.is_file():
+        out["image_cost"] = cost_table(json.loads(cost.read_text()))
     return out
 
 
@@ -111,6 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     doc.write_text(body)
     keep = HERE / "results"
     keep.mkdir(exist_ok=True)
+    if (runs / "images" / "image_cost.json").is_file():
+        shutil.copy(runs / "images" / "image_cost.json", keep / "image_cost.json")
     for name in ("result.json", "cached_eval.json"):
         for f in runs.glob(f"**/{name}"):
             rel = f.parent.relative_to(runs)
