@@ -1,0 +1,75 @@
+"""Training curves (the EDM denoising loss, without the load-balancing term) of the runs of one setup (mean over seeds), to read a miss in
+docs/RESULTS.md: does one method fit the demonstrations worse, or only act worse?
+
+  python experiments/curves.py [--setup mt10] [--runs mode,dense_active] [--out docs/curves.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).parent
+
+
+def curves(runs: Path, setup: str, names: list[str] | None, window: int) -> dict[str, dict]:
+    """name -> {"steps": [S], "loss": [S] mean over seeds of the loss averaged over `window`
+    steps, "final": the last window's mean per seed}."""
+    by: dict[str, list[np.ndarray]] = {}
+    for result_file in sorted(runs.glob("**/result.json")):
+        result = json.loads(result_file.read_text())
+        if result.get("setup", "mt10") != setup or (names and result["run"] not in names):
+            continue
+        history = json.loads((result_file.parent / "history.json").read_text())
+        loss = np.array([h["mse"] for h in history])      # without the load-balancing term
+        n = len(loss) // window * window
+        by.setdefault(result["run"], []).append(loss[:n].reshape(-1, window).mean(axis=1))
+    out = {}
+    for name, seeds in by.items():
+        n = min(len(s) for s in seeds)
+        stacked = np.stack([s[:n] for s in seeds])
+        out[name] = {"steps": ((np.arange(n) + 1) * window).tolist(),
+                     "loss": stacked.mean(axis=0).tolist(),
+                     "final": stacked[:, -1].tolist()}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--runs-dir", default=str(HERE / "runs"))
+    p.add_argument("--setup", default="mt10")
+    p.add_argument("--runs", default="", help="comma-separated run names (default: all)")
+    p.add_argument("--window", type=int, default=50)
+    p.add_argument("--out", default=str(HERE.parent / "docs" / "training_curves_mt10.png"))
+    args = p.parse_args(argv)
+    data = curves(Path(args.runs_dir), args.setup, [n for n in args.runs.split(",") if n],
+                  args.window)
+    if not data:
+        print(f"no runs of setup {args.setup} under {args.runs_dir}", file=sys.stderr)
+        return 1
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, c in sorted(data.items()):
+        ax.plot(c["steps"], c["loss"], label=f"{name} ({len(c['final'])} seed(s))")
+    ax.set_yscale("log")
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel(f"denoising loss (mean of {args.window} steps)")
+    ax.set_title(f"{args.setup}: EDM denoising loss")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=110)
+    Path(args.out).with_suffix(".json").write_text(json.dumps(data, indent=1) + "\n")
+    print(f"wrote {args.out}")
+    for name, c in sorted(data.items()):
+        print(f"{name:20s} final loss per seed {[round(v, 4) for v in c['final']]}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
