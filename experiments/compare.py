@@ -96,8 +96,13 @@ def run_one(name: str, seed: int, setup: str, data: Path, out: Path, steps: int,
              "seed": seed}
     run = prepare_run(data, run_dir, preset="small", architecture=arch, cameras=cameras,
                       state_key="state" if state else None, overrides={**overrides, **train, "goal_encoder": "minilm"})
+    trainer = Trainer(run.policy, run.dataset, run.train_config, run_dir)
+    latest = trainer.latest_checkpoint()
+    if latest is not None:                    # resume; only the steps run here are timed
+        trainer.load_checkpoint(latest)
+    first = trainer.step
     t0 = time.perf_counter()
-    history = Trainer(run.policy, run.dataset, run.train_config, run_dir).fit(resume=True)
+    history = trainer.fit()
     train_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     compiled = arch == "mode" and overrides.get("routing", "noise") == "noise"
@@ -105,7 +110,9 @@ def run_one(name: str, seed: int, setup: str, data: Path, out: Path, steps: int,
                     out=run_dir / "eval", workers=workers, compiled=compiled, progress=False)
     policy = mode.MoDEPolicy.from_pretrained(run_dir / "policy")
     result = {"run": name, "seed": seed, "setup": setup, "architecture": arch, "overrides": overrides,
-              "train": train, "steps_done": len(history), "train_wall_s": train_s,
+              "train": train, "steps_done": len(history), "steps_timed": len(history) - first,
+              "train_s_per_step": train_s / (len(history) - first) if len(history) > first
+              else None,
               "final_loss": sum(h["loss"] for h in history[-50:]) / min(50, len(history)),
               "eval_wall_s": time.perf_counter() - t0, "compiled_eval": compiled,
               "success_mean": info["aggregate"]["success_mean"],
@@ -148,8 +155,7 @@ def main(argv: list[str] | None = None) -> int:
             r = run_one(name, seed, args.setup, data, out, args.steps, args.batch, args.eval_episodes,
                         args.workers)
             print(f"{name:20s} seed {seed}: success {r['success_mean']:.3f} "
-                  f"({r['episodes']} episodes), train {r['train_wall_s'] / 60:.1f} min",
-                  flush=True)
+                  f"({r['episodes']} episodes)", flush=True)
     return 0
 
 

@@ -42,7 +42,11 @@ def table(results: list[dict]) -> str:
         gflop = rs[0]["flops_per_forward"] / 1e9
         lat = [r["replan_ms_median"] for r in rs if r["replan_ms_median"]]
         lat_txt = f"{statistics.mean(lat):.1f}" if lat else "-"
-        walls = [r["train_wall_s"] for r in rs if r.get("train_wall_s")]
+        # Minutes for all steps at the rate of the steps timed (a resumed run times only the
+        # steps after its checkpoint; the first runs recorded the wall time of the whole fit).
+        walls = [r["train_s_per_step"] * r["steps_done"] if r.get("train_s_per_step")
+                 else r.get("train_wall_s") for r in rs]
+        walls = [w for w in walls if w]
         train_txt = f"{statistics.mean(walls) / 60:.1f}" if walls else "-"
         rows.append(
             f"| {name} | {len(rs)} | {statistics.mean(s):.3f} | "

@@ -23,3 +23,7 @@ def make_faulty(delay: float = 0.0):
 
 def make_broken():
     raise FileNotFoundError("no policy here")
+
+
+def make_dying():
+    os._exit(3)            # as a worker whose spawn cannot import the main script does

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from mode.envs.runner import EpisodePool, WorkerStartError
@@ -57,3 +59,12 @@ def test_a_factory_that_cannot_start_is_fatal_with_its_reason():
     pool.submit({"kind": "ok", "value": 0})
     with pytest.raises(WorkerStartError, match="no policy here"):
         run_all(pool)
+
+
+def test_a_worker_that_dies_before_it_is_ready_is_fatal_not_a_hang():
+    pool = EpisodePool("faulty_episodes:make_dying", workers=2, timeout_s=3600)
+    pool.submit({"kind": "ok", "value": 0})
+    t0 = time.monotonic()
+    with pytest.raises(WorkerStartError, match="exited with code 3 before it was ready"):
+        run_all(pool)
+    assert time.monotonic() - t0 < 60
