@@ -126,6 +126,9 @@ def test_policy_obs_uses_lerobot_keys():
     assert obs["observation.state"].shape == (1, 39)
     assert obs["observation.images.gripperPOV"].shape == (1, 3, 32, 32)
     assert obs["task"] == [INSTRUCTIONS["reach-v3"]]
+    # An image-only policy gets no state (it refuses unknown observation keys).
+    assert set(policy_obs(env.reset(0), env.instruction, state=False)) == {
+        "observation.images.gripperPOV", "task"}
     env.close()
 
 
