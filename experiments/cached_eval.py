@@ -17,6 +17,7 @@ import json
 import sys
 from pathlib import Path
 
+from compare import cacheable
 from mode.evaluate import evaluate
 
 PATHS = {"pytorch": (False, "float32"), "cached_fp32": (True, "float32"),
@@ -56,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         if not result_file.is_file():
             p.error(f"{run_dir}: no result.json (train it with experiments/compare.py first)")
         result = json.loads(result_file.read_text())
-        if result["architecture"] != "mode" or result["overrides"].get("routing") == "token":
+        if not cacheable(result["architecture"], result["overrides"]):
             p.error(f"{run_dir}: only noise-routed MoDE runs can be cached")
         infos = {path: evaluate_path(run_dir, path, result, args.workers) for path in PATHS}
         reference = outcomes(infos["pytorch"])

@@ -64,6 +64,11 @@ SETUPS: dict[str, tuple[str | list[str], list[str], bool]] = {
 }
 
 
+def cacheable(arch: str, overrides: dict) -> bool:
+    """Whether compile_cached accepts a run's model (noise routing; dense twins included)."""
+    return arch == "mode" and overrides.get("routing", "noise") == "noise"
+
+
 def git_commit() -> str:
     try:
         return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
@@ -95,7 +100,8 @@ def run_one(name: str, seed: int, setup: str, data: Path, out: Path, steps: int,
              "hold_frac": 0.15, "ema_max": 0.999, "ckpt_every": 250, "log_every": 50,
              "seed": seed}
     run = prepare_run(data, run_dir, preset="small", architecture=arch, cameras=cameras,
-                      state_key="state" if state else None, overrides={**overrides, **train, "goal_encoder": "minilm"})
+                      state_key="state" if state else None,
+                      overrides={**overrides, **train, "goal_encoder": "minilm"})
     trainer = Trainer(run.policy, run.dataset, run.train_config, run_dir)
     latest = trainer.latest_checkpoint()
     if latest is not None:                    # resume; only the steps run here are timed
@@ -105,11 +111,12 @@ def run_one(name: str, seed: int, setup: str, data: Path, out: Path, steps: int,
     history = trainer.fit()
     train_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    compiled = arch == "mode" and overrides.get("routing", "noise") == "noise"
+    compiled = cacheable(arch, overrides)
     info = evaluate(run_dir / "policy", tasks, eval_episodes, seeds=[seed],
                     out=run_dir / "eval", workers=workers, compiled=compiled, progress=False)
     policy = mode.MoDEPolicy.from_pretrained(run_dir / "policy")
-    result = {"run": name, "seed": seed, "setup": setup, "architecture": arch, "overrides": overrides,
+    result = {"run": name, "seed": seed, "setup": setup, "architecture": arch,
+              "overrides": overrides,
               "train": train, "steps_done": len(history), "steps_timed": len(history) - first,
               "train_s_per_step": train_s / (len(history) - first) if len(history) > first
               else None,
@@ -152,8 +159,8 @@ def main(argv: list[str] | None = None) -> int:
         collect_metaworld(tasks, args.demos, data, cameras=cameras, workers=args.workers)
     for seed in args.seeds:
         for name in names:
-            r = run_one(name, seed, args.setup, data, out, args.steps, args.batch, args.eval_episodes,
-                        args.workers)
+            r = run_one(name, seed, args.setup, data, out, args.steps, args.batch,
+                        args.eval_episodes, args.workers)
             print(f"{name:20s} seed {seed}: success {r['success_mean']:.3f} "
                   f"({r['episodes']} episodes)", flush=True)
     return 0

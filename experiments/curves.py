@@ -1,5 +1,6 @@
-"""Training curves (the EDM denoising loss, without the load-balancing term) of the runs of one setup (mean over seeds), to read a miss in
-docs/RESULTS.md: does one method fit the demonstrations worse, or only act worse?
+"""Training curves (the EDM denoising loss, without the load-balancing term) of the runs of
+one setup (mean over seeds), to read a miss in docs/RESULTS.md: does one method fit the
+demonstrations worse, or only act worse?
 
   python experiments/curves.py [--setup mt10] [--runs mode,dense_active] [--out docs/curves.png]
 """

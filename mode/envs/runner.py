@@ -117,15 +117,14 @@ class EpisodePool:
                 yield (idx, self.jobs[idx], payload if kind == "done" else None,
                        payload if kind == "error" else None)
             for wid, slot in list(self.slots.items()):
-                # Died before reporting (a spawn that cannot re-import the main script, a
-                # crash while importing): nothing would ever arrive from it.
-                if wid not in ready and kind is None and not slot.proc.is_alive():
-                    code = slot.proc.exitcode
-                    self.close()
-                    raise WorkerStartError(f"episode worker exited with code {code} before it "
-                                           "was ready (its stderr says why)")
-            for wid, slot in list(self.slots.items()):
                 if slot.job is None:
+                    # Died before reporting (a spawn that cannot re-import the main script, a
+                    # crash while importing): nothing would ever arrive from it.
+                    if wid not in ready and kind is None and not slot.proc.is_alive():
+                        code = slot.proc.exitcode
+                        self.close()
+                        raise WorkerStartError(f"episode worker exited with code {code} before "
+                                               "it was ready (its stderr says why)")
                     continue
                 dead = not slot.proc.is_alive()
                 late = time.monotonic() - slot.started > self.timeout_s
