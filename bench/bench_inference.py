@@ -118,12 +118,19 @@ def build(method: str, model: mode.MoDE, dense: dict) -> tuple[object, mode.MoDE
     if method.startswith("dense_"):
         _, which, kind = method.split("_")
         twin = dense[which]
-        return (None if kind == "eager" else mode.compile_cached(twin)), twin
+        return (None if kind == "eager" else mode.compile_cached(twin, threads=pinned())), twin
     if method.startswith("compiled_"):
         return compiled(model, "float32" if method.endswith("fp32") else "bfloat16"), model
     backend = "torch" if method.startswith("cached_torch") else "native"
     dtype = {"fp32": "float32", "bf16": "bfloat16", "int8": "int8"}[method.rsplit("_", 1)[1]]
-    return mode.compile_cached(model, backend=backend, dtype=dtype), model
+    return mode.compile_cached(model, backend=backend, dtype=dtype,
+                               **({"threads": pinned()} if backend == "native" else {})), model
+
+
+def pinned() -> int:
+    """The native kernels run on torch's count throughout: the bench measures the kernels, not
+    the thread governor's reaction to whatever else runs on the machine."""
+    return torch.get_num_threads()
 
 
 def step_and_chunk(net, fast, cond: dict, noise, step: int, sigma: float):

@@ -18,6 +18,7 @@ from .diffusion import ddim_steps, get_sigmas
 from .diffusion.sampling import check_noise
 from .nn import MoDE
 from .route_table import RouteTable, check_cacheable
+from .threads import ThreadGovernor
 
 BACKENDS = ("native", "torch")
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "int8": torch.int8}
@@ -32,11 +33,15 @@ class CachedMoDE:
     int8 is native only. "torch": the same folded
     computation in PyTorch eager on weight views (the paper's cached fused MLP in PyTorch), in
     the chosen dtype; its `denoiser` is an nn.Module that torch.compile can freeze.
+
+    threads (native): "auto" runs the kernels on torch.get_num_threads() threads while the calling
+    thread gets its CPU and on one while other processes starve it (mode.threads); an int pins
+    the count. The count never changes the result. The torch backend uses torch's threads.
     """
 
     def __init__(self, model: MoDE, steps: int = 10, schedule: str = "exponential",
                  sigma_min: float = 1e-3, sigma_max: float = 80.0, dtype: str = "float32",
-                 backend: str = "native"):
+                 backend: str = "native", threads: int | str = "auto"):
         check_cacheable(model)
         if dtype not in DTYPES:
             raise ValueError(f"dtype={dtype!r}: must be one of {sorted(DTYPES)}")
@@ -45,6 +50,9 @@ class CachedMoDE:
         if dtype == "int8" and backend != "native":
             raise ValueError("dtype='int8' (int8 weights, fp32 activations) runs on the native "
                              "backend only")
+        if backend != "native" and threads != "auto":
+            raise ValueError(f"threads={threads!r} applies to the native backend; backend "
+                             "'torch' follows torch.set_num_threads")
         if next(model.parameters()).device.type != "cpu":
             raise ValueError("compile_cached targets the CPU; move the model with .cpu() first")
         self.model = model
@@ -54,6 +62,7 @@ class CachedMoDE:
         self.schedule = (schedule, steps, sigma_min, sigma_max)
         self.sigmas = get_sigmas(schedule, steps, sigma_min, sigma_max)
         self.rebuilds = 0
+        self.governor = ThreadGovernor(threads) if backend == "native" else None
         self._build()
 
     def _weights_fingerprint(self) -> tuple:
@@ -88,8 +97,15 @@ class CachedMoDE:
         self.refresh()
         with torch.inference_mode():
             cond_tokens = self.denoiser.cond_tokens(cond)
-            return ddim_steps(lambda x, i: self.denoiser(x, cond_tokens, i),
+            return ddim_steps(lambda x, i: self._governed(self.denoiser, x, cond_tokens, i),
                               noise * self.sigmas[0].item(), self.sigmas)
+
+    def _governed(self, fn: Any, *args: Any) -> Tensor:
+        """fn(*args, threads) on the governor's thread count (native), fn(*args, None) else."""
+        if self.governor is None:
+            return fn(*args, None)
+        with self.governor.measure() as n:
+            return fn(*args, n)
 
     def __repr__(self) -> str:
         name, steps, lo, hi = self.schedule
@@ -99,7 +115,8 @@ class CachedMoDE:
 
 def compile_cached(model: Any, steps: int | None = None, schedule: str | None = None,
                    sigma_min: float | None = None, sigma_max: float | None = None,
-                   dtype: str = "float32", backend: str = "native") -> Any:
+                   dtype: str = "float32", backend: str = "native",
+                   threads: int | str = "auto") -> Any:
     """Precompute the experts of every denoising step and return a fast inference object.
 
     For a MoDE model: a CachedMoDE (schedule defaults: 10 steps, exponential, sigma in
@@ -110,9 +127,9 @@ def compile_cached(model: Any, steps: int | None = None, schedule: str | None = 
     from .policy import CachedPolicy, MoDEPolicy
     if isinstance(model, MoDEPolicy):
         return CachedPolicy(model, steps=steps, schedule=schedule, sigma_min=sigma_min,
-                            sigma_max=sigma_max, dtype=dtype, backend=backend)
+                            sigma_max=sigma_max, dtype=dtype, backend=backend, threads=threads)
     return CachedMoDE(model, steps=10 if steps is None else steps,
                       schedule=schedule or "exponential",
                       sigma_min=1e-3 if sigma_min is None else sigma_min,
                       sigma_max=80.0 if sigma_max is None else sigma_max,
-                      dtype=dtype, backend=backend)
+                      dtype=dtype, backend=backend, threads=threads)

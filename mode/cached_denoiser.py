@@ -86,26 +86,34 @@ class CachedDenoiser(nn.Module):
         self.register_buffer("head_w", cast(model.head.weight), persistent=False)
         self.register_buffer("head_b", cast(model.head.bias), persistent=False)
 
-    def cond_tokens(self, cond: dict[str, Tensor]) -> Tensor:
+    def cond_tokens(self, cond: dict[str, Tensor], threads: int | None = None) -> Tensor:
+        """Once per sampling, on torch's threads (`threads` is unused)."""
         parts = [(cond["goal"].to(self.act_dtype) @ self.goal_w.T).unsqueeze(1)]
         if self.obs_w is not None:
             parts.append(cond["obs"].to(self.act_dtype) @ self.obs_w.T)
         tokens = torch.cat(parts, dim=1)
         return tokens + self.pos[: tokens.shape[1]]
 
-    def blocks(self, h: Tensor, step: int) -> Tensor:
+    def linear(self, x: Tensor, name: str, threads: int | None) -> Tensor:
+        """x @ W^T for the action embedding ("action"), + bias for the head ("head")."""
+        return F.linear(x, getattr(self, f"{name}_w"), self.head_b if name == "head" else None)
+
+    def blocks(self, h: Tensor, step: int, threads: int | None) -> Tensor:
         raise NotImplementedError
 
-    def forward(self, x: Tensor, cond_tokens: Tensor, step: int) -> Tensor:
+    def forward(self, x: Tensor, cond_tokens: Tensor, step: int,
+                threads: int | None = None) -> Tensor:
+        """threads: of the native kernels (default torch.get_num_threads()); the torch blocks
+        run on torch's own threads."""
         cfg = self.cfg
         c_skip, c_out, c_in = self.scalings[step]
-        act = (c_in * x).to(self.act_dtype) @ self.action_w.T + self.pos[cond_tokens.shape[1]:]
-        parts = [cond_tokens, act]
+        act = self.linear((c_in * x).to(self.act_dtype), "action", threads)
+        parts = [cond_tokens, act + self.pos[cond_tokens.shape[1]:]]
         if cfg.has_noise_token:
             parts.insert(0, self.noise_token[step].expand(x.shape[0], 1, -1))
-        h = self.blocks(torch.cat(parts, dim=1).contiguous(), step)
+        h = self.blocks(torch.cat(parts, dim=1).contiguous(), step, threads)
         h = rms(h[:, -cfg.action_horizon:], cfg.norm_eps) * self.norm_gain
-        out = F.linear(h, self.head_w, self.head_b)
+        out = self.linear(h, "head", threads)
         return c_skip * x + c_out * out.to(x.dtype)
 
 
@@ -137,7 +145,7 @@ class TorchCachedDenoiser(CachedDenoiser):
         value, gate = F.linear(m, w_in[e], b_in[e]).chunk(2, dim=-1)
         return F.linear(value * F.silu(gate), w_out[e])
 
-    def blocks(self, h: Tensor, step: int) -> Tensor:
+    def blocks(self, h: Tensor, step: int, threads: int | None = None) -> Tensor:
         cfg = self.cfg
         B, T, D = h.shape
         eps = cfg.norm_eps
@@ -184,9 +192,17 @@ class NativeCachedDenoiser(CachedDenoiser):
                 n_heads=self.cfg.n_heads, eps=self.cfg.norm_eps,
                 prenorm=self.cfg.block_style == "prenorm", dtype=name))
         self.folds = []                     # baked into the native blocks; drop the copies
-        self.nbytes = sum(b.nbytes for b in self.native)
+        self.packed = {"action": kernels.PackedLinear(self.action_w),
+                       "head": kernels.PackedLinear(self.head_w)}
+        self.nbytes = sum(b.nbytes for b in self.native) + sum(
+            p.nbytes for p in self.packed.values())
 
-    def blocks(self, h: Tensor, step: int) -> Tensor:
+    def linear(self, x: Tensor, name: str, threads: int | None) -> Tensor:
+        # Packed too: each step's MKL GEMMs of these few rows would wait on torch's threads
+        # (ms each on a busy machine) whatever count the blocks run on.
+        return self.packed[name](x, self.head_b if name == "head" else None, threads)
+
+    def blocks(self, h: Tensor, step: int, threads: int | None) -> Tensor:
         for block in self.native:
-            block(h, step)                  # in place
+            block(h, step, threads)         # in place
         return h

@@ -121,6 +121,10 @@ def _rows(x: Tensor, name: str) -> np.ndarray:
     return _cpu_view(x.reshape(-1, x.shape[-1]).contiguous(), name, torch.float32)
 
 
+def _threads(threads: int | None) -> int:
+    return torch.get_num_threads() if threads is None else int(threads)
+
+
 class PackedLinear(_Handled):
     """y = x W^T + bias with W [N, K] packed once in panels of 16 rows ("float32", "bfloat16",
     or "int8" with per-row scales; narrow weights are widened in registers, activations and
@@ -134,14 +138,16 @@ class PackedLinear(_Handled):
         self.nbytes = self._impl.nbytes
         self._register()
 
-    def __call__(self, x: Tensor, bias: Tensor | None = None) -> Tensor:
+    def __call__(self, x: Tensor, bias: Tensor | None = None, threads: int | None = None
+                 ) -> Tensor:
+        """threads: default torch.get_num_threads() (always, inside torch.compile)."""
         if torch.compiler.is_compiling():
             return _packed_linear_op(x, self._handle, bias)
-        return self._run(x, bias)
+        return self._run(x, bias, threads)
 
-    def _run(self, x: Tensor, bias: Tensor | None) -> Tensor:
+    def _run(self, x: Tensor, bias: Tensor | None, threads: int | None = None) -> Tensor:
         b = None if bias is None else _cpu_view(bias.contiguous(), "bias", torch.float32)
-        y = self._impl.forward(_rows(x, "x"), b, torch.get_num_threads())
+        y = self._impl.forward(_rows(x, "x"), b, _threads(threads))
         return torch.from_numpy(y).view(*x.shape[:-1], self.out_features)
 
 
@@ -206,16 +212,16 @@ class CachedBlock(_Handled):
         self.nbytes = self._impl.nbytes
         self._register()
 
-    def __call__(self, h: Tensor, step: int) -> None:
-        """h [B, T, D] contiguous float32, updated in place."""
+    def __call__(self, h: Tensor, step: int, threads: int | None = None) -> None:
+        """h [B, T, D] contiguous float32, updated in place; threads as for PackedLinear."""
         if torch.compiler.is_compiling():
             _cached_block_op(h, self._handle, step)
             return
-        self._run(h, step)
+        self._run(h, step, threads)
 
-    def _run(self, h: Tensor, step: int) -> None:
+    def _run(self, h: Tensor, step: int, threads: int | None = None) -> None:
         if not h.is_contiguous():
             raise ValueError("h: must be contiguous (it is updated in place)")
         B, T, D = h.shape
         self._impl.forward(_cpu_view(h, "h", torch.float32).reshape(B * T, D), B, T, step,
-                           torch.get_num_threads())
+                           _threads(threads))

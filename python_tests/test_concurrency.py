@@ -12,6 +12,7 @@ import threading
 import torch
 
 import mode
+from mode.threads import ThreadGovernor
 from policy_fixtures import make_file, tiny_policy
 
 
@@ -46,35 +47,86 @@ def test_compiled_policy_from_several_threads_gives_the_serial_results(tmp_path)
         torch.testing.assert_close(out, serial[i], rtol=0, atol=1e-6)
 
 
-def test_kernels_use_torch_thread_count_and_leave_it_unchanged(tmp_path):
-    ds = mode.DemoDataset(make_file(tmp_path / "d.hdf5", n_per_task=2), ["state"], chunk=5)
-    fast = mode.compile_cached(tiny_policy(ds).eval())
-    blocks = fast.fast.denoiser.native
+class FakeClocks:
+    """Wall and thread-CPU clocks that advance together per reading: the calling thread gets
+    `share` of the wall time (1.0: it runs freely; 0.5: it shares its core)."""
+
+    def __init__(self, share: float, tick: float = 0.01):
+        self.share, self.tick, self.t = share, tick, 0.0
+
+    def wall(self) -> float:
+        self.t += self.tick
+        return self.t
+
+    def cpu(self) -> float:
+        return self.t * self.share
+
+
+def spy_threads(fast) -> list[int]:
+    """Record the thread count every native call of a CachedPolicy receives."""
     seen: list[int] = []
 
     class Spy:
         def __init__(self, impl):
             self.impl = impl
 
-        def forward(self, *args):                     # (h, batch, tokens, step, threads)
+        def forward(self, *args):                     # ..., threads
             seen.append(args[-1])
             return self.impl.forward(*args)
 
         def __getattr__(self, name):
             return getattr(self.impl, name)
 
-    for b in blocks:
-        b._impl = Spy(b._impl)
+    den = fast.fast.denoiser
+    for k in list(den.native) + list(den.packed.values()):
+        k._impl = Spy(k._impl)
+    return seen
+
+
+def test_kernels_use_torch_thread_count_and_leave_it_unchanged(tmp_path):
+    ds = mode.DemoDataset(make_file(tmp_path / "d.hdf5", n_per_task=2), ["state"], chunk=5)
+    policy = tiny_policy(ds).eval()
     obs = {"observation.state": torch.randn(1, 6), "task": [sorted(ds.instructions.values())[0]]}
     before = torch.get_num_threads()
     omp_before = mode.build_info()["omp_max_threads"]
     try:
         for n in (1, 2):
             torch.set_num_threads(n)
-            seen.clear()
+            fast = mode.compile_cached(policy)
+            clocks = FakeClocks(share=1.0)
+            fast.fast.governor = ThreadGovernor(wall_clock=clocks.wall, cpu_clock=clocks.cpu)
+            seen = spy_threads(fast)
             fast.predict_action_chunk(obs)
             assert seen and set(seen) == {n}
             assert torch.get_num_threads() == n
+            pinned = mode.compile_cached(policy, threads=3)
+            seen = spy_threads(pinned)
+            pinned.predict_action_chunk(obs)
+            assert set(seen) == {3} and torch.get_num_threads() == n
         assert mode.build_info()["omp_max_threads"] == omp_before
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_a_starved_caller_drops_to_one_thread_and_gets_the_same_actions(tmp_path):
+    ds = mode.DemoDataset(make_file(tmp_path / "d.hdf5", n_per_task=2), ["state"], chunk=5)
+    policy = tiny_policy(ds).eval()
+    obs = {"observation.state": torch.randn(2, 6), "task": [sorted(ds.instructions.values())[0]] * 2}
+    noise = torch.randn(2, 5, 3)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        free = mode.compile_cached(policy, threads=2).predict_action_chunk(obs, noise=noise)
+        fast = mode.compile_cached(policy)
+        clocks = FakeClocks(share=0.5)                 # every 10 ms step runs 5 ms: starved
+        fast.fast.governor = ThreadGovernor(wall_clock=clocks.wall, cpu_clock=clocks.cpu,
+                                            window_s=0.005, probe_after=64)
+        seen = spy_threads(fast)
+        got = fast.predict_action_chunk(obs, noise=noise)
+        # The first step (action embedding, blocks, head) ran on 2; after its window, 1.
+        n_first = len(fast.fast.denoiser.native) + 2
+        assert seen[:n_first] == [2] * n_first and set(seen[n_first:]) == {1}
+        assert fast.fast.governor.switches == 1 and torch.get_num_threads() == 2
+        assert torch.equal(got, free)                # the count never changes the result
     finally:
         torch.set_num_threads(before)
