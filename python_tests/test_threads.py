@@ -75,3 +75,14 @@ def test_measure_reads_both_clocks(two_threads):
 def test_bad_settings_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
         ThreadGovernor(**kwargs)
+
+
+def test_compile_cached_refuses_a_thread_count_for_the_torch_backend():
+    import mode
+    from conftest import tiny_config
+    model = mode.MoDE(tiny_config()).eval()
+    with pytest.raises(ValueError, match="native backend"):
+        mode.compile_cached(model, backend="torch", threads=2)
+    with pytest.raises(ValueError, match="positive int"):
+        mode.compile_cached(model, threads=0)
+    assert mode.compile_cached(model, backend="torch").governor is None
