@@ -89,19 +89,27 @@ def forward_flops(policy: mode.MoDEPolicy) -> int:
     return counter.get_total_flops()
 
 
+def prepare(name: str, setup: str, data: Path, run_dir: Path, train: dict):
+    """The policy, dataset and training config of run `name` in `setup` (mode.train.prepare_run
+    with the run's architecture and overrides, the setup's observations and the MiniLM goal)."""
+    arch, overrides = RUNS[name]
+    _, cameras, state = SETUPS[setup]
+    return prepare_run(data, run_dir, preset="small", architecture=arch, cameras=cameras,
+                       state_key="state" if state else None,
+                       overrides={**overrides, **train, "goal_encoder": "minilm"})
+
+
 def run_one(name: str, seed: int, setup: str, data: Path, out: Path, steps: int, batch: int,
             eval_episodes: int, workers: int) -> dict:
     arch, overrides = RUNS[name]
-    tasks, cameras, state = SETUPS[setup]
+    tasks = SETUPS[setup][0]
     run_dir = out / f"{name}_seed{seed}"
     if (run_dir / "result.json").is_file():
         return json.loads((run_dir / "result.json").read_text())
     train = {"steps": steps, "batch_size": batch, "lr": 3e-4, "warmup_frac": 0.05,
              "hold_frac": 0.15, "ema_max": 0.999, "ckpt_every": 250, "log_every": 50,
              "seed": seed}
-    run = prepare_run(data, run_dir, preset="small", architecture=arch, cameras=cameras,
-                      state_key="state" if state else None,
-                      overrides={**overrides, **train, "goal_encoder": "minilm"})
+    run = prepare(name, setup, data, run_dir, train)
     trainer = Trainer(run.policy, run.dataset, run.train_config, run_dir)
     latest = trainer.latest_checkpoint()
     if latest is not None:                    # resume; only the steps run here are timed

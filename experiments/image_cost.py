@@ -21,21 +21,18 @@ from pathlib import Path
 
 import torch
 
-from compare import MODEL, RUNS, SETUPS, git_commit
+from compare import MODEL, SETUPS, git_commit, prepare
 from mode.envs.collect import collect_metaworld
 from mode.evaluate import evaluate
-from mode.train import Trainer, prepare_run
+from mode.train import Trainer
 
 
 def time_training(name: str, data: Path, out: Path, steps: int, batch: int) -> dict:
-    _, overrides = RUNS[name]
-    _, cameras, _ = SETUPS["images"]
     warm = 2
     # One step more than is run, so that neither a checkpoint nor the export is timed.
     train = {"steps": warm + steps + 1, "batch_size": batch, "ckpt_every": 10_000,
              "progress": False}
-    run = prepare_run(data, out / name, preset="small", architecture="mode", cameras=cameras,
-                      state_key=None, overrides={**overrides, **train, "goal_encoder": "minilm"})
+    run = prepare(name, "images", data, out / name, train)
     trainer = Trainer(run.policy, run.dataset, run.train_config, out / name)
     trainer.fit(stop_at=warm)                  # first steps pay for allocation and warm-up
     t0 = time.perf_counter()
