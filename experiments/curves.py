@@ -56,8 +56,10 @@ def main(argv: list[str] | None = None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(7, 4))
-    for name, c in sorted(data.items()):
-        ax.plot(c["steps"], c["loss"], label=f"{name} ({len(c['final'])} seed(s))")
+    for i, (name, c) in enumerate(sorted(data.items())):
+        # tab20 keeps the 13 MT10 runs apart (the default cycle repeats after 10 colours).
+        ax.plot(c["steps"], c["loss"], color=plt.get_cmap("tab20")(i % 20),
+                linestyle="-" if i % 2 == 0 else "--", label=f"{name} ({len(c['final'])} seed(s))")
     ax.set_yscale("log")
     ax.set_xlabel("optimizer step")
     ax.set_ylabel(f"denoising loss (mean of {args.window} steps)")
