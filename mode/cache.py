@@ -97,15 +97,15 @@ class CachedMoDE:
         self.refresh()
         with torch.inference_mode():
             cond_tokens = self.denoiser.cond_tokens(cond)
-            return ddim_steps(lambda x, i: self._governed(self.denoiser, x, cond_tokens, i),
+            return ddim_steps(lambda x, i: self._step(x, cond_tokens, i),
                               noise * self.sigmas[0].item(), self.sigmas)
 
-    def _governed(self, fn: Any, *args: Any) -> Tensor:
-        """fn(*args, threads) on the governor's thread count (native), fn(*args, None) else."""
+    def _step(self, x: Tensor, cond_tokens: Tensor, i: int) -> Tensor:
+        """D(x; sigma_i) on the governor's thread count (native) or torch's (torch backend)."""
         if self.governor is None:
-            return fn(*args, None)
+            return self.denoiser(x, cond_tokens, i)
         with self.governor.measure() as n:
-            return fn(*args, n)
+            return self.denoiser(x, cond_tokens, i, n)
 
     def __repr__(self) -> str:
         name, steps, lo, hi = self.schedule

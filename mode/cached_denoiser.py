@@ -86,8 +86,8 @@ class CachedDenoiser(nn.Module):
         self.register_buffer("head_w", cast(model.head.weight), persistent=False)
         self.register_buffer("head_b", cast(model.head.bias), persistent=False)
 
-    def cond_tokens(self, cond: dict[str, Tensor], threads: int | None = None) -> Tensor:
-        """Once per sampling, on torch's threads (`threads` is unused)."""
+    def cond_tokens(self, cond: dict[str, Tensor]) -> Tensor:
+        """Once per sampling, on torch's threads."""
         parts = [(cond["goal"].to(self.act_dtype) @ self.goal_w.T).unsqueeze(1)]
         if self.obs_w is not None:
             parts.append(cond["obs"].to(self.act_dtype) @ self.obs_w.T)
