@@ -51,8 +51,43 @@ class DictConfig:
         return dataclasses.asdict(self)
 
 
+def check_positive_ints(cfg: Any, names: tuple[str, ...]) -> None:
+    for name in names:
+        value = getattr(cfg, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{type(cfg).__name__}.{name}={value!r}: must be a positive integer")
+
+
 @dataclass
-class MoDEConfig(DictConfig):
+class TokenLayout(DictConfig):
+    """What every denoiser (MoDE, DP-T, DP-CNN) reads and predicts: the action chunk and the
+    conditioning tokens. PolicyConfig.create derives these fields from the observation spec."""
+
+    action_dim: int = 7
+    action_horizon: int = 10
+    """Chunk length: number of action tokens predicted per sampling."""
+    goal_dim: int = 512
+    obs_dim: int = 512
+    n_obs_tokens: int = 2
+    sigma_data: float = 0.5
+    """EDM's data standard deviation; stored with the model because sampling must use the value
+    the model was trained with."""
+
+    def __post_init__(self) -> None:
+        check_positive_ints(self, ("action_dim", "action_horizon", "goal_dim", "obs_dim"))
+        name = type(self).__name__
+        if isinstance(self.n_obs_tokens, bool) or not isinstance(self.n_obs_tokens, int) \
+                or self.n_obs_tokens < 0:
+            raise ValueError(f"{name}.n_obs_tokens={self.n_obs_tokens!r}: must be a "
+                             "non-negative integer")
+        if isinstance(self.sigma_data, bool) or not isinstance(self.sigma_data, (int, float)) \
+                or not math.isfinite(self.sigma_data) or self.sigma_data <= 0:
+            raise ValueError(f"{name}.sigma_data={self.sigma_data!r}: must be a finite number > 0")
+        self.sigma_data = float(self.sigma_data)
+
+
+@dataclass
+class MoDEConfig(TokenLayout):
     """Configuration of the MoDE denoising transformer.
 
     Token order is ``[noise][goal][obs_1 .. obs_n][action_1 .. action_chunk]``; the noise token is
@@ -98,28 +133,14 @@ class MoDEConfig(DictConfig):
     resid_dropout: float = 0.1
     mlp_dropout: float = 0.1
     norm_eps: float = 1e-6
-    action_dim: int = 7
-    action_horizon: int = 10
-    """Chunk length: number of action tokens predicted per sampling."""
-    goal_dim: int = 512
-    obs_dim: int = 512
-    n_obs_tokens: int = 2
-    sigma_data: float = 0.5
-    """EDM's data standard deviation; stored with the model because sampling must use the value
-    the model was trained with."""
 
     def __post_init__(self) -> None:
         def fail(name: str, why: str) -> None:
             raise ValueError(f"MoDEConfig.{name}={getattr(self, name)!r}: {why}")
 
-        for name in ("embed_dim", "n_layers", "n_heads", "n_experts", "top_k", "mlp_ratio",
-                     "action_dim", "action_horizon", "goal_dim", "obs_dim"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                fail(name, "must be a positive integer")
-        if isinstance(self.n_obs_tokens, bool) or not isinstance(self.n_obs_tokens, int) \
-                or self.n_obs_tokens < 0:
-            fail("n_obs_tokens", "must be a non-negative integer")
+        super().__post_init__()
+        check_positive_ints(self, ("embed_dim", "n_layers", "n_heads", "n_experts", "top_k",
+                                   "mlp_ratio"))
         if not isinstance(self.shared_expert, bool):
             fail("shared_expert", "must be a bool")
         for name, allowed in (("routing", ROUTINGS), ("router_sampling", ROUTER_SAMPLING),
@@ -129,7 +150,7 @@ class MoDEConfig(DictConfig):
             if getattr(self, name) not in allowed:
                 fail(name, f"must be one of {allowed}")
         for name in ("lb_weight", "router_init_std", "attn_dropout", "resid_dropout",
-                     "mlp_dropout", "norm_eps", "sigma_data"):
+                     "mlp_dropout", "norm_eps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not math.isfinite(value):
@@ -138,7 +159,7 @@ class MoDEConfig(DictConfig):
         for name in ("attn_dropout", "resid_dropout", "mlp_dropout"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 fail(name, "must be in [0, 1)")
-        for name in ("norm_eps", "sigma_data", "router_init_std"):
+        for name in ("norm_eps", "router_init_std"):
             if getattr(self, name) <= 0:
                 fail(name, "must be > 0")
         if self.lb_weight < 0:

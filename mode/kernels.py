@@ -41,6 +41,10 @@ def _cpu_view(t: Tensor, name: str, dtype: torch.dtype) -> np.ndarray:
     return t.detach().numpy()
 
 
+def _threads(threads: int | None) -> int:
+    return torch.get_num_threads() if threads is None else int(threads)
+
+
 def swiglu_experts_ref(x: Tensor, w_in: Tensor, b_in: Tensor, w_out: Tensor, ids: Tensor,
                        weights: Tensor, num_threads: int | None = None) -> Tensor:
     """fp32 Eigen reference of the fused SwiGLU over chosen experts (see swiglu_reference).
@@ -49,7 +53,7 @@ def swiglu_experts_ref(x: Tensor, w_in: Tensor, b_in: Tensor, w_out: Tensor, ids
     w_out [E, D, H] contiguous float32 (read in place); ids int64 [k]; weights float32 [k].
     Threads default to torch.get_num_threads(), so the kernel never oversubscribes torch's pool.
     """
-    threads = torch.get_num_threads() if num_threads is None else int(num_threads)
+    threads = _threads(num_threads)
     out = _C.swiglu_experts_ref(
         _cpu_view(x.contiguous() if isinstance(x, Tensor) else x, "x", torch.float32),
         _cpu_view(w_in, "w_in", torch.float32), _cpu_view(b_in, "b_in", torch.float32),
@@ -121,10 +125,6 @@ def _rows(x: Tensor, name: str) -> np.ndarray:
     return _cpu_view(x.reshape(-1, x.shape[-1]).contiguous(), name, torch.float32)
 
 
-def _threads(threads: int | None) -> int:
-    return torch.get_num_threads() if threads is None else int(threads)
-
-
 class PackedLinear(_Handled):
     """y = x W^T + bias with W [N, K] packed once in panels of 16 rows ("float32", "bfloat16",
     or "int8" with per-row scales; narrow weights are widened in registers, activations and
@@ -163,16 +163,19 @@ class PackedExperts(_Handled):
         self.nbytes = self._impl.nbytes
         self._register()
 
-    def __call__(self, x: Tensor, ids: Tensor, weights: Tensor) -> Tensor:
-        """x [..., D], ids int64 [k], weights float32 [k] -> [..., D]."""
+    def __call__(self, x: Tensor, ids: Tensor, weights: Tensor, threads: int | None = None
+                 ) -> Tensor:
+        """x [..., D], ids int64 [k], weights float32 [k] -> [..., D]; threads as for
+        PackedLinear."""
         if torch.compiler.is_compiling():
             return _packed_experts_op(x, self._handle, ids, weights)
-        return self._run(x, ids, weights)
+        return self._run(x, ids, weights, threads)
 
-    def _run(self, x: Tensor, ids: Tensor, weights: Tensor) -> Tensor:
+    def _run(self, x: Tensor, ids: Tensor, weights: Tensor, threads: int | None = None
+             ) -> Tensor:
         y = self._impl.forward(_rows(x, "x"), _cpu_view(ids.contiguous(), "ids", torch.int64),
                                _cpu_view(weights.contiguous(), "weights", torch.float32),
-                               torch.get_num_threads())
+                               _threads(threads))
         return torch.from_numpy(y).view(x.shape)
 
 

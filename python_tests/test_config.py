@@ -63,3 +63,20 @@ def test_derived_token_layout():
     assert tiny_config(noise_conditioning="attention").has_noise_token is False
     shared = tiny_config(shared_expert=True, n_experts=4, top_k=2)
     assert (shared.n_routed_experts, shared.routed_top_k) == (3, 1)
+
+
+@pytest.mark.parametrize("arch, name", [("mode", "MoDEConfig"), ("dp-t", "DPTConfig"),
+                                        ("dp-cnn", "DPCNNConfig")])
+@pytest.mark.parametrize("overrides, field", [
+    (dict(action_dim=0), "action_dim"),
+    (dict(action_horizon=2.0), "action_horizon"),
+    (dict(goal_dim=True), "goal_dim"),
+    (dict(n_obs_tokens=-1), "n_obs_tokens"),
+    (dict(sigma_data=0.0), "sigma_data"),
+    (dict(sigma_data=float("inf")), "sigma_data"),
+])
+def test_every_denoiser_checks_the_token_layout_alike(arch, name, overrides, field):
+    from mode.nn.denoisers import preset
+    with pytest.raises(ValueError, match=rf"{name}\.{field}="):
+        preset(arch, "small", **overrides)
+    assert preset(arch, "small", sigma_data=1).sigma_data == 1.0      # stored as a float

@@ -179,8 +179,9 @@ def test_packed_linear_equals_torch(M, N, K, dtype, bias, threads):
 
 @settings(max_examples=25, deadline=None)
 @given(T=st.integers(0, 40), D=st.integers(1, 70), H=st.integers(1, 90), E=st.integers(1, 4),
-       dtype=st.sampled_from(["float32", "bfloat16", "int8"]), data=st.data())
-def test_packed_experts_equal_the_reference(T, D, H, E, dtype, data):
+       dtype=st.sampled_from(["float32", "bfloat16", "int8"]), threads=st.integers(1, 3),
+       data=st.data())
+def test_packed_experts_equal_the_reference(T, D, H, E, dtype, threads, data):
     k = data.draw(st.integers(1, E))
     ids = torch.tensor(data.draw(st.permutations(range(E)))[:k], dtype=torch.int64)
     weights = torch.rand(k) + 0.1
@@ -192,7 +193,7 @@ def test_packed_experts_equal_the_reference(T, D, H, E, dtype, data):
     for isa_name in ("auto", "generic"):
         kernels.set_kernel_isa(isa_name)
         try:
-            got = packed(x, ids, weights)
+            got = packed(x, ids, weights, threads=threads)
         finally:
             kernels.set_kernel_isa("auto")
         tol = 2e-5 * (1 + ref.abs().max().item() if T else 1)

@@ -18,37 +18,28 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..config import DictConfig
+from ..config import TokenLayout, check_positive_ints
 from .embeddings import NoiseEmbedding
 from .transformer import DenoiserOutput, check_denoiser_inputs
 
 
 @dataclass
-class DPCNNConfig(DictConfig):
+class DPCNNConfig(TokenLayout):
     architecture: str = "dp-cnn"
     down_dims: list[int] = field(default_factory=lambda: [256, 512, 1024])
     """Channels per U-Net level (Chi et al.: 256, 512, 1024)."""
     kernel_size: int = 5
     n_groups: int = 8
     noise_embed_dim: int = 256
-    action_dim: int = 7
-    action_horizon: int = 10
-    goal_dim: int = 512
-    obs_dim: int = 512
-    n_obs_tokens: int = 2
-    sigma_data: float = 0.5
     lb_weight: float = 0.0
     """No experts, no load balancing (kept so EDM.loss reads every denoiser alike)."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         self.down_dims = list(self.down_dims)
         if self.architecture != "dp-cnn":
             raise ValueError(f"DPCNNConfig.architecture={self.architecture!r}: must be 'dp-cnn'")
-        for name in ("kernel_size", "n_groups", "noise_embed_dim", "action_dim",
-                     "action_horizon", "goal_dim", "obs_dim"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"DPCNNConfig.{name}={v!r}: must be a positive integer")
+        check_positive_ints(self, ("kernel_size", "n_groups", "noise_embed_dim"))
         if not self.down_dims or any(not isinstance(d, int) or d < 1 or d % self.n_groups
                                      for d in self.down_dims):
             raise ValueError(f"DPCNNConfig.down_dims={self.down_dims}: positive integers "

@@ -16,13 +16,13 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from ..config import DictConfig
+from ..config import TokenLayout, check_positive_ints
 from .embeddings import NoiseEmbedding
 from .transformer import DenoiserOutput, check_denoiser_inputs
 
 
 @dataclass
-class DPTConfig(DictConfig):
+class DPTConfig(TokenLayout):
     architecture: str = "dp-t"
     embed_dim: int = 1024
     n_layers: int = 8
@@ -31,22 +31,13 @@ class DPTConfig(DictConfig):
     """Inside the decoder layers (attention and feed-forward)."""
     emb_dropout: float = 0.0
     causal: bool = True
-    action_dim: int = 7
-    action_horizon: int = 10
-    goal_dim: int = 512
-    obs_dim: int = 512
-    n_obs_tokens: int = 2
-    sigma_data: float = 0.5
     lb_weight: float = 0.0
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.architecture != "dp-t":
             raise ValueError(f"DPTConfig.architecture={self.architecture!r}: must be 'dp-t'")
-        for name in ("embed_dim", "n_layers", "n_heads", "action_dim", "action_horizon",
-                     "goal_dim", "obs_dim"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"DPTConfig.{name}={v!r}: must be a positive integer")
+        check_positive_ints(self, ("embed_dim", "n_layers", "n_heads"))
         if self.embed_dim % self.n_heads:
             raise ValueError(f"DPTConfig.embed_dim={self.embed_dim} is not divisible by "
                              f"n_heads={self.n_heads}")
