@@ -1,9 +1,11 @@
-"""Tabulate experiments/runs/**/result.json and cached_eval.json into docs/RESULTS.md.
+"""Tabulate experiments/runs/**/result.json, long_eval_*.json and cached_eval.json into
+docs/RESULTS.md.
 
   python experiments/report.py [--runs experiments/runs] [--print]
 Rewrites the block between each pair of markers `<!-- RESULTS:<key> -->` and
 `<!-- /RESULTS:<key> -->` of docs/RESULTS.md (or prints the blocks), where <key> is a setup of
-experiments/compare.py (mt10, mt50, images), "cached" (experiments/cached_eval.py) or
+experiments/compare.py (mt10, mt50, images), <setup>_long (experiments/long_eval.py), "cached"
+(experiments/cached_eval.py) or
 "image_cost" (experiments/image_cost.py), and copies each run's small JSON files into
 experiments/results/ (committed; checkpoints are not).
 """
@@ -68,6 +70,30 @@ def table(results: list[dict]) -> str:
     return "\n".join(rows)
 
 
+def long_table(records: list[dict]) -> str:
+    """long_eval.py summaries: success over more layouts per task, beside the same checkpoints'
+    20-layout success; the standard error is the binomial one of all episodes pooled."""
+    by: dict[str, list[dict]] = {}
+    for r in records:
+        by.setdefault(r["run"], []).append(r)
+    rows = ["| run | seeds | layouts per task | episodes | success | spread | standard error | "
+            "same checkpoints, 20 per task |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for name, rs in by.items():
+        s = [r["success_mean"] for r in rs]
+        n = sum(r["episodes"] for r in rs)
+        mean = sum(r["success_mean"] * r["episodes"] for r in rs) / n
+        rows.append(f"| {name} | {len(rs)} | {rs[0]['episodes_per_task']} | {n} | {mean:.3f} | "
+                    f"{statistics.pstdev(s):.3f} | {(mean * (1 - mean) / n) ** 0.5:.3f} | "
+                    f"{statistics.mean(r['success_mean_20'] for r in rs):.3f} |")
+    tasks = sorted({t for r in records for t in r["per_task"]})
+    rows += ["", "Per task (mean over seeds):", "",
+             "| run | " + " | ".join(t.removesuffix("-v3") for t in tasks) + " |",
+             "| --- |" + " ---: |" * len(tasks)]
+    rows += [f"| {n} | " + " | ".join(f"{statistics.mean(r['per_task'][t] for r in rs):.2f}"
+                                      for t in tasks) + " |" for n, rs in by.items()]
+    return "\n".join(rows)
+
+
 def cached_table(records: list[dict]) -> str:
     rows = ["| run | path | success | agrees with PyTorch | replan ms median | p95 |",
             "| --- | --- | ---: | ---: | ---: | ---: |"]
@@ -96,6 +122,9 @@ def blocks(runs: Path) -> dict[str, str]:
     results = load(runs, "result.json")
     out = {setup: table([r for r in results if setup_of(r) == setup])
            for setup in sorted({setup_of(r) for r in results})}
+    longer = load(runs, "long_eval_*.json")
+    for setup in sorted({setup_of(r) for r in longer}):
+        out[f"{setup}_long"] = long_table([r for r in longer if setup_of(r) == setup])
     cached = load(runs, "cached_eval.json")
     if cached:
         out["cached"] = cached_table(cached)
@@ -134,11 +163,11 @@ def main(argv: list[str] | None = None) -> int:
     keep.mkdir(exist_ok=True)
     if (runs / "images" / "image_cost.json").is_file():
         shutil.copy(runs / "images" / "image_cost.json", keep / "image_cost.json")
-    for name in ("result.json", "cached_eval.json"):
+    for name in ("result.json", "cached_eval.json", "long_eval_*.json"):
         for f in runs.glob(f"**/{name}"):
             rel = f.parent.relative_to(runs)
             prefix = "_".join(rel.parts)
-            suffix = "" if name == "result.json" else "_cached_eval"
+            suffix = "" if name == "result.json" else f"_{f.stem}"
             shutil.copy(f, keep / f"{prefix}{suffix}.json")
     print(f"updated {doc}: {', '.join(texts)}")
     return 0
