@@ -88,10 +88,10 @@ def test_kernels_use_torch_thread_count_and_leave_it_unchanged(tmp_path):
     policy = tiny_policy(ds).eval()
     obs = {"observation.state": torch.randn(1, 6), "task": [sorted(ds.instructions.values())[0]]}
     before = torch.get_num_threads()
-    omp_before = mode.build_info()["omp_max_threads"]
     try:
         for n in (1, 2):
-            torch.set_num_threads(n)
+            torch.set_num_threads(n)             # sets the shared libgomp's count too
+            omp_before = mode.build_info()["omp_max_threads"]
             fast = mode.compile_cached(policy)
             clocks = FakeClocks(share=1.0)
             fast.fast.governor = ThreadGovernor(wall_clock=clocks.wall, cpu_clock=clocks.cpu)
@@ -103,7 +103,7 @@ def test_kernels_use_torch_thread_count_and_leave_it_unchanged(tmp_path):
             seen = spy_threads(pinned)
             pinned.predict_action_chunk(obs)
             assert set(seen) == {3} and torch.get_num_threads() == n
-        assert mode.build_info()["omp_max_threads"] == omp_before
+            assert mode.build_info()["omp_max_threads"] == omp_before
     finally:
         torch.set_num_threads(before)
 
