@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-from compare import cacheable
+from compare import cacheable, check_episodes
 from mode.evaluate import evaluate
 
 PATHS = {"pytorch": (False, "float32"), "cached_fp32": (True, "float32"),
@@ -39,10 +39,7 @@ def evaluate_path(run_dir: Path, path: str, result: dict, workers: int) -> dict:
     info = evaluate(run_dir / "policy", sorted(result["per_task"]), n, seeds=[result["seed"]],
                     out=run_dir / f"eval_{path}", workers=workers, compiled=compiled,
                     dtype=dtype, progress=False)
-    errors = [e["error"] for e in info["episodes"] if e["error"]]
-    if errors:        # a crashed episode is not a failed one: its success would mean nothing
-        raise RuntimeError(f"{run_dir} {path}: {len(errors)} episode(s) raised; the first:\n"
-                           f"{errors[0]}")
+    check_episodes(info, f"{run_dir} {path}")
     return info
 
 

@@ -77,6 +77,14 @@ def git_commit() -> str:
         return "unknown"
 
 
+def check_episodes(info: dict, what: str) -> None:
+    """Refuse an evaluation in which an episode raised: a crashed episode is not a failed one,
+    and a success rate that counted it would mean nothing."""
+    errors = [e["error"] for e in info["episodes"] if e["error"]]
+    if errors:
+        raise RuntimeError(f"{what}: {len(errors)} episode(s) raised; the first:\n{errors[0]}")
+
+
 def forward_flops(policy: mode.MoDEPolicy) -> int:
     from torch.utils.flop_counter import FlopCounterMode
     cfg = policy.config.model
@@ -122,6 +130,7 @@ def run_one(name: str, seed: int, setup: str, data: Path, out: Path, steps: int,
     compiled = cacheable(arch, overrides)
     info = evaluate(run_dir / "policy", tasks, eval_episodes, seeds=[seed],
                     out=run_dir / "eval", workers=workers, compiled=compiled, progress=False)
+    check_episodes(info, str(run_dir))
     policy = mode.MoDEPolicy.from_pretrained(run_dir / "policy")
     result = {"run": name, "seed": seed, "setup": setup, "architecture": arch,
               "overrides": overrides,

@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from compare import RUNS, SETUPS, cacheable, git_commit
+from compare import RUNS, SETUPS, cacheable, check_episodes, git_commit
 from mode.evaluate import evaluate
 
 
@@ -30,9 +30,7 @@ def long_eval(run_dir: Path, episodes: int, workers: int) -> dict:
     info = evaluate(run_dir / "policy", sorted(result["per_task"]), episodes,
                     seeds=[result["seed"]], out=run_dir / f"eval_{episodes}", workers=workers,
                     compiled=compiled, progress=False)
-    errors = [e["error"] for e in info["episodes"] if e["error"]]
-    if errors:        # a crashed episode is not a failed one: its success would mean nothing
-        raise RuntimeError(f"{run_dir}: {len(errors)} episode(s) raised; the first:\n{errors[0]}")
+    check_episodes(info, str(run_dir))
     agg = info["aggregate"]
     return {"run": result["run"], "seed": result["seed"], "setup": result.get("setup", "mt10"),
             "episodes_per_task": episodes, "episodes": agg["episodes"],

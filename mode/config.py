@@ -51,11 +51,24 @@ class DictConfig:
         return dataclasses.asdict(self)
 
 
-def check_positive_ints(cfg: Any, names: tuple[str, ...]) -> None:
+def check_ints(cfg: Any, names: tuple[str, ...], minimum: int = 1) -> None:
+    """Refuse a bool, a non-integer or a value below `minimum` in each field."""
     for name in names:
         value = getattr(cfg, name)
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{type(cfg).__name__}.{name}={value!r}: must be a positive integer")
+        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+            what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+            raise ValueError(f"{type(cfg).__name__}.{name}={value!r}: must be {what}")
+
+
+def check_finite_numbers(cfg: Any, names: tuple[str, ...]) -> None:
+    """Refuse a bool, a non-number, NaN or inf in each field; store the rest as float (JSON
+    gives ints for whole numbers)."""
+    for name in names:
+        value = getattr(cfg, name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or not math.isfinite(value):
+            raise ValueError(f"{type(cfg).__name__}.{name}={value!r}: must be a finite number")
+        setattr(cfg, name, float(value))
 
 
 @dataclass
@@ -74,16 +87,11 @@ class TokenLayout(DictConfig):
     the model was trained with."""
 
     def __post_init__(self) -> None:
-        check_positive_ints(self, ("action_dim", "action_horizon", "goal_dim", "obs_dim"))
-        name = type(self).__name__
-        if isinstance(self.n_obs_tokens, bool) or not isinstance(self.n_obs_tokens, int) \
-                or self.n_obs_tokens < 0:
-            raise ValueError(f"{name}.n_obs_tokens={self.n_obs_tokens!r}: must be a "
-                             "non-negative integer")
-        if isinstance(self.sigma_data, bool) or not isinstance(self.sigma_data, (int, float)) \
-                or not math.isfinite(self.sigma_data) or self.sigma_data <= 0:
-            raise ValueError(f"{name}.sigma_data={self.sigma_data!r}: must be a finite number > 0")
-        self.sigma_data = float(self.sigma_data)
+        check_ints(self, ("action_dim", "action_horizon", "goal_dim", "obs_dim"))
+        check_ints(self, ("n_obs_tokens",), minimum=0)
+        check_finite_numbers(self, ("sigma_data",))
+        if self.sigma_data <= 0:
+            raise ValueError(f"{type(self).__name__}.sigma_data={self.sigma_data!r}: must be > 0")
 
 
 @dataclass
@@ -139,7 +147,7 @@ class MoDEConfig(TokenLayout):
             raise ValueError(f"MoDEConfig.{name}={getattr(self, name)!r}: {why}")
 
         super().__post_init__()
-        check_positive_ints(self, ("embed_dim", "n_layers", "n_heads", "n_experts", "top_k",
+        check_ints(self, ("embed_dim", "n_layers", "n_heads", "n_experts", "top_k",
                                    "mlp_ratio"))
         if not isinstance(self.shared_expert, bool):
             fail("shared_expert", "must be a bool")
@@ -149,13 +157,8 @@ class MoDEConfig(TokenLayout):
                               ("block_style", BLOCK_STYLES), ("lb_probs", LB_PROBS)):
             if getattr(self, name) not in allowed:
                 fail(name, f"must be one of {allowed}")
-        for name in ("lb_weight", "router_init_std", "attn_dropout", "resid_dropout",
-                     "mlp_dropout", "norm_eps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not math.isfinite(value):
-                fail(name, "must be a finite number")
-            setattr(self, name, float(value))
+        check_finite_numbers(self, ("lb_weight", "router_init_std", "attn_dropout",
+                                    "resid_dropout", "mlp_dropout", "norm_eps"))
         for name in ("attn_dropout", "resid_dropout", "mlp_dropout"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 fail(name, "must be in [0, 1)")

@@ -18,9 +18,9 @@ import torch
 from torch import Tensor, nn
 
 from .atomic import atomic_write
-from .config import DictConfig
+from .config import DictConfig, check_finite_numbers, check_ints
 from .data.normalize import NormStats
-from .diffusion import EDM, sample
+from .diffusion import EDM, get_sigmas, sample
 from .language import FrozenTextEncoder, TaskTable
 from .nn.denoisers import DenoiserConfig, architecture_of, build_denoiser, config_from_dict
 from .nn.denoisers import preset as denoiser_preset
@@ -74,6 +74,14 @@ class PolicyConfig(DictConfig):
         def fail(name: str, why: str) -> None:
             raise ValueError(f"PolicyConfig.{name}={getattr(self, name)!r}: {why}")
 
+        check_ints(self, ("action_dim", "image_size", "task_dim", "steps", "n_action_steps",
+                          "format_version"))
+        check_ints(self, ("state_dim", "shift_pad"), minimum=0)
+        check_finite_numbers(self, ("sigma_min", "sigma_max"))
+        try:                  # the sampler's own checks, at load time rather than first use
+            get_sigmas(self.schedule, self.steps, self.sigma_min, self.sigma_max)
+        except ValueError as e:
+            raise ValueError(f"PolicyConfig: {e}") from None
         if self.goal not in GOALS:
             fail("goal", f"must be one of {GOALS}")
         if self.state_key is None and not self.cameras:

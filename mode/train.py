@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from .atomic import atomic_write
+from .config import check_finite_numbers, check_ints
 from .data import DemoDataset
 from .data.mixture import MixtureDataset
 from .distributed import DataParallel
@@ -67,14 +68,20 @@ class TrainConfig:
     tensorboard`; refused with that hint when it is missing)."""
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "grad_accum", "ckpt_every", "log_every"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ValueError(f"TrainConfig.{name}={getattr(self, name)!r}: must be a "
-                                 "positive integer")
+        check_ints(self, ("steps", "batch_size", "grad_accum", "ckpt_every", "log_every"))
+        check_ints(self, ("seed", "num_workers", "val_every", "val_windows"), minimum=0)
+        check_finite_numbers(self, ("lr", "beta1", "beta2", "weight_decay", "warmup_frac",
+                                    "hold_frac", "ema_max"))
         if not self.lr > 0:
             raise ValueError(f"TrainConfig.lr={self.lr!r}: must be > 0")
-        if not 0 <= self.warmup_frac + self.hold_frac <= 1:
-            raise ValueError("TrainConfig.warmup_frac + hold_frac must be in [0, 1]")
+        if self.weight_decay < 0:
+            raise ValueError(f"TrainConfig.weight_decay={self.weight_decay!r}: must be >= 0")
+        for name in ("beta1", "beta2", "ema_max"):
+            if not 0 <= getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name}={getattr(self, name)!r}: must be in [0, 1)")
+        if min(self.warmup_frac, self.hold_frac) < 0 or self.warmup_frac + self.hold_frac > 1:
+            raise ValueError("TrainConfig.warmup_frac and hold_frac must be >= 0 with a sum "
+                             f"<= 1, got {self.warmup_frac} and {self.hold_frac}")
 
 
 def lr_factor(step: int, total: int, warmup_frac: float, hold_frac: float) -> float:

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..config import TokenLayout, check_positive_ints
+from ..config import TokenLayout, check_ints
 from .embeddings import NoiseEmbedding
 from .transformer import DenoiserOutput, check_denoiser_inputs
 
@@ -39,7 +39,7 @@ class DPCNNConfig(TokenLayout):
         self.down_dims = list(self.down_dims)
         if self.architecture != "dp-cnn":
             raise ValueError(f"DPCNNConfig.architecture={self.architecture!r}: must be 'dp-cnn'")
-        check_positive_ints(self, ("kernel_size", "n_groups", "noise_embed_dim"))
+        check_ints(self, ("kernel_size", "n_groups", "noise_embed_dim"))
         if not self.down_dims or any(not isinstance(d, int) or d < 1 or d % self.n_groups
                                      for d in self.down_dims):
             raise ValueError(f"DPCNNConfig.down_dims={self.down_dims}: positive integers "

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from ..config import TokenLayout, check_positive_ints
+from ..config import TokenLayout, check_finite_numbers, check_ints
 from .embeddings import NoiseEmbedding
 from .transformer import DenoiserOutput, check_denoiser_inputs
 
@@ -37,7 +37,8 @@ class DPTConfig(TokenLayout):
         super().__post_init__()
         if self.architecture != "dp-t":
             raise ValueError(f"DPTConfig.architecture={self.architecture!r}: must be 'dp-t'")
-        check_positive_ints(self, ("embed_dim", "n_layers", "n_heads"))
+        check_ints(self, ("embed_dim", "n_layers", "n_heads"))
+        check_finite_numbers(self, ("dropout", "emb_dropout", "lb_weight"))
         if self.embed_dim % self.n_heads:
             raise ValueError(f"DPTConfig.embed_dim={self.embed_dim} is not divisible by "
                              f"n_heads={self.n_heads}")
