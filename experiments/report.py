@@ -4,7 +4,7 @@ docs/RESULTS.md.
   python experiments/report.py [--runs experiments/runs] [--print]
 Rewrites the block between each pair of markers `<!-- RESULTS:<key> -->` and
 `<!-- /RESULTS:<key> -->` of docs/RESULTS.md (or prints the blocks), where <key> is a setup of
-experiments/compare.py (mt10, mt50, images), <setup>_long (experiments/long_eval.py), "cached"
+experiments/compare.py (mt10, mt50, images), mt10_ablations, <setup>_long (experiments/long_eval.py), "cached"
 (experiments/cached_eval.py) or
 "image_cost" (experiments/image_cost.py), and copies each run's small JSON files into
 experiments/results/ (committed; checkpoints are not).
@@ -24,6 +24,15 @@ HERE = Path(__file__).parent
 
 def load(runs: Path, name: str) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted(runs.glob(f"**/{name}"))]
+
+
+def final_mse(result_file: Path) -> float | None:
+    """The EDM denoising loss (no load-balancing term) over a run's last 50 steps."""
+    history = result_file.parent / "history.json"
+    if not history.is_file():
+        return None
+    mse = [h["mse"] for h in json.loads(history.read_text())[-50:]]
+    return sum(mse) / len(mse)
 
 
 def setup_of(record: dict) -> str:
@@ -67,6 +76,45 @@ def table(results: list[dict]) -> str:
         rows += ["| task | " + " | ".join(by) + " |", "| --- |" + " ---: |" * len(by)]
         rows += [f"| {t.removesuffix('-v3')} | " + " | ".join(rate(n, t) for n in by) + " |"
                  for t in tasks]
+    return "\n".join(rows)
+
+
+# The ablations of the paper, as variants of the default MoDE run (experiments/compare.py RUNS).
+ABLATIONS = {
+    "mode": "noise routing, 4 experts, top-2, gamma_LB 0.01, noise token + noise in attention",
+    "top1": "top-1 of 4 experts",
+    "shared_expert": "one always-on expert + top-1 of the other 3",
+    "lb_0.1": "gamma_LB 0.1",
+    "lb_0.001": "gamma_LB 0.001",
+    "film": "FiLM noise conditioning per block (no noise token)",
+    "no_noise_token": "noise embedding in attention only",
+    "no_noise_attention": "noise token only",
+}
+
+
+def ablation_table(results: list[dict]) -> str:
+    """Each variant beside the default on the same seeds: a paired difference, since a seed
+    fixes the data order, the initialisation draw and the evaluation layouts alike."""
+    by = {name: {r["seed"]: r for r in results if r["run"] == name} for name in ABLATIONS}
+    base = by["mode"]
+    rows = ["| variant | what changes | seeds | success per seed | mean | minus `mode` on the "
+            "same seeds | denoising loss, last 50 steps | active params | replan ms |",
+            "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for name, what in ABLATIONS.items():
+        rs = by[name]
+        if not rs:
+            continue
+        seeds = sorted(rs)
+        s = [rs[k]["success_mean"] for k in seeds]
+        paired = [rs[k]["success_mean"] - base[k]["success_mean"] for k in seeds if k in base]
+        diff = "-" if name == "mode" or not paired else f"{statistics.mean(paired):+.3f}"
+        mse = [rs[k]["final_mse"] for k in seeds if rs[k]["final_mse"] is not None]
+        rows.append(
+            f"| `{name}` | {what} | {','.join(map(str, seeds))} | "
+            f"{' / '.join(f'{v:.3f}' for v in s)} | {statistics.mean(s):.3f} | {diff} | "
+            f"{f'{statistics.mean(mse):.3f}' if mse else '-'} | "
+            f"{rs[seeds[0]]['parameters']['active'] / 1e6:.2f}M | "
+            f"{statistics.mean(rs[k]['replan_ms_median'] for k in seeds):.1f} |")
     return "\n".join(rows)
 
 
@@ -120,8 +168,13 @@ def cost_table(cost: dict) -> str:
 
 def blocks(runs: Path) -> dict[str, str]:
     results = load(runs, "result.json")
+    for r, f in zip(results, sorted(runs.glob("**/result.json"))):
+        r["final_mse"] = final_mse(f)
     out = {setup: table([r for r in results if setup_of(r) == setup])
            for setup in sorted({setup_of(r) for r in results})}
+    mt10 = [r for r in results if setup_of(r) == "mt10"]
+    if any(r["run"] in ABLATIONS and r["run"] != "mode" for r in mt10):
+        out["mt10_ablations"] = ablation_table(mt10)
     longer = load(runs, "long_eval_*.json")
     for setup in sorted({setup_of(r) for r in longer}):
         out[f"{setup}_long"] = long_table([r for r in longer if setup_of(r) == setup])
