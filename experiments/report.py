@@ -4,9 +4,9 @@ docs/RESULTS.md.
   python experiments/report.py [--runs experiments/runs] [--print]
 Rewrites the block between each pair of markers `<!-- RESULTS:<key> -->` and
 `<!-- /RESULTS:<key> -->` of docs/RESULTS.md (or prints the blocks), where <key> is a setup of
-experiments/compare.py (mt10, mt50, images), mt10_ablations, <setup>_long (experiments/long_eval.py), "cached"
-(experiments/cached_eval.py) or
-"image_cost" (experiments/image_cost.py), and copies each run's small JSON files into
+experiments/compare.py (mt10, mt50, images), mt10_ablations, <setup>_long
+(experiments/long_eval.py), "cached" (experiments/cached_eval.py) or "image_cost"
+(experiments/image_cost.py), and copies each run's small JSON files into
 experiments/results/ (committed; checkpoints are not).
 """
 
@@ -167,9 +167,8 @@ def cost_table(cost: dict) -> str:
 
 
 def blocks(runs: Path) -> dict[str, str]:
-    results = load(runs, "result.json")
-    for r, f in zip(results, sorted(runs.glob("**/result.json"))):
-        r["final_mse"] = final_mse(f)
+    results = [{**json.loads(f.read_text()), "final_mse": final_mse(f)}
+               for f in sorted(runs.glob("**/result.json"))]
     out = {setup: table([r for r in results if setup_of(r) == setup])
            for setup in sorted({setup_of(r) for r in results})}
     mt10 = [r for r in results if setup_of(r) == "mt10"]

@@ -148,7 +148,7 @@ class MoDEConfig(TokenLayout):
 
         super().__post_init__()
         check_ints(self, ("embed_dim", "n_layers", "n_heads", "n_experts", "top_k",
-                                   "mlp_ratio"))
+                          "mlp_ratio"))
         if not isinstance(self.shared_expert, bool):
             fail("shared_expert", "must be a bool")
         for name, allowed in (("routing", ROUTINGS), ("router_sampling", ROUTER_SAMPLING),

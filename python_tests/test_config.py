@@ -82,25 +82,6 @@ def test_every_denoiser_checks_the_token_layout_alike(arch, name, overrides, fie
     assert preset(arch, "small", sigma_data=1).sigma_data == 1.0      # stored as a float
 
 
-@pytest.mark.parametrize("overrides, field", [
-    (dict(lr=float("inf")), "lr"),
-    (dict(lr="1e-4"), "lr"),
-    (dict(beta2=1.0), "beta2"),
-    (dict(ema_max=float("nan")), "ema_max"),
-    (dict(weight_decay=-0.1), "weight_decay"),
-    (dict(batch_size=True), "batch_size"),
-    (dict(seed=-1), "seed"),
-    (dict(val_every=0.5), "val_every"),
-])
-def test_train_config_names_the_bad_field(overrides, field):
-    from mode.train import TrainConfig
-    with pytest.raises(ValueError, match=rf"TrainConfig\.{field}="):
-        TrainConfig(**overrides)
-    with pytest.raises(ValueError, match="warmup_frac and hold_frac"):
-        TrainConfig(warmup_frac=-0.5, hold_frac=0.6)      # the sum alone is in [0, 1]
-    assert TrainConfig(lr=1).lr == 1.0 and isinstance(TrainConfig(lr=1).lr, float)
-
-
 @pytest.mark.parametrize("key, value, match", [
     ("steps", 0, r"PolicyConfig\.steps=0"),
     ("sigma_min", float("nan"), r"PolicyConfig\.sigma_min=nan"),

@@ -162,6 +162,24 @@ def test_train_config_validation():
     with pytest.raises(ValueError, match="TrainConfig.lr"):
         TrainConfig(lr=-1.0)
     assert math.isclose(TrainConfig().weight_decay, 0.05)
+    with pytest.raises(ValueError, match="warmup_frac and hold_frac"):
+        TrainConfig(warmup_frac=-0.5, hold_frac=0.6)      # the sum alone is in [0, 1]
+    assert TrainConfig(lr=1).lr == 1.0 and isinstance(TrainConfig(lr=1).lr, float)
+
+
+@pytest.mark.parametrize("overrides, field", [
+    (dict(lr=float("inf")), "lr"),
+    (dict(lr="1e-4"), "lr"),
+    (dict(beta2=1.0), "beta2"),
+    (dict(ema_max=float("nan")), "ema_max"),
+    (dict(weight_decay=-0.1), "weight_decay"),
+    (dict(batch_size=True), "batch_size"),
+    (dict(seed=-1), "seed"),
+    (dict(val_every=0.5), "val_every"),
+])
+def test_train_config_names_the_bad_field(overrides, field):
+    with pytest.raises(ValueError, match=rf"TrainConfig\.{field}="):
+        TrainConfig(**overrides)
 
 
 def test_periodic_validation_and_rollout_hook(dataset, tmp_path):
