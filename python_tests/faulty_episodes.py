@@ -16,6 +16,8 @@ def make_faulty(delay: float = 0.0):
             os.kill(os.getpid(), signal.SIGSEGV)
         if kind == "hang":
             time.sleep(3600)
+        if kind == "unpicklable":
+            return {"value": lambda: None}
         time.sleep(delay)
         return {"value": job["value"] * 2, "pid": os.getpid()}
     return episode
@@ -27,3 +29,7 @@ def make_broken():
 
 def make_dying():
     os._exit(3)            # as a worker whose spawn cannot import the main script does
+
+
+def make_stuck():
+    time.sleep(3600)       # as a factory waiting on a lock or a device that never frees

@@ -34,6 +34,20 @@ def test_faults_are_recorded_and_the_run_goes_on():
     assert len({out[i][0]["pid"] for i, k in enumerate(kinds) if k == "ok"}) >= 2
 
 
+def test_many_crashes_do_not_stall_the_other_workers():
+    # A shared result queue hung here about once in ten runs on a loaded machine: a worker that
+    # crashed while its queue feeder held the write lock blocked every other worker for good.
+    pool = EpisodePool("faulty_episodes:make_faulty", workers=2, timeout_s=60.0)
+    kinds = ["ok", "crash"] * 5 + ["unpicklable", "ok"]
+    for i, kind in enumerate(kinds):
+        pool.submit({"kind": kind, "value": i})
+    out = run_all(pool)
+    assert sorted(out) == list(range(len(kinds)))
+    assert all(out[i][0]["value"] == 2 * i for i, k in enumerate(kinds) if k == "ok")
+    assert all("worker crashed" in out[i][1] for i, k in enumerate(kinds) if k == "crash")
+    assert out[10][0] is None and "result could not be sent" in out[10][1]
+
+
 def test_jobs_submitted_while_iterating_run():
     pool = EpisodePool("faulty_episodes:make_faulty", workers=1)
     pool.submit({"kind": "ok", "value": 1})
@@ -59,6 +73,15 @@ def test_a_factory_that_cannot_start_is_fatal_with_its_reason():
     pool.submit({"kind": "ok", "value": 0})
     with pytest.raises(WorkerStartError, match="no policy here"):
         run_all(pool)
+
+
+def test_a_factory_that_never_returns_is_fatal_after_the_start_timeout():
+    pool = EpisodePool("faulty_episodes:make_stuck", workers=1, start_timeout_s=5.0)
+    pool.submit({"kind": "ok", "value": 0})
+    t0 = time.monotonic()
+    with pytest.raises(WorkerStartError, match="not ready after 5 s"):
+        run_all(pool)
+    assert time.monotonic() - t0 < 60
 
 
 def test_a_worker_that_dies_before_it_is_ready_is_fatal_not_a_hang():
