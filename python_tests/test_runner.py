@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import time
 
 import pytest
@@ -12,6 +14,18 @@ from mode.envs.runner import EpisodePool, WorkerStartError
 def run_all(pool):
     with pool:
         return {idx: (result, error) for idx, _, result, error in pool.results()}
+
+
+def wait_until_dead(pid):
+    for _ in range(500):                       # a zombie until the pool reaps it
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] == "Z":
+                    return
+        except FileNotFoundError:
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"process {pid} still running")
 
 
 def test_faults_are_recorded_and_the_run_goes_on():
@@ -58,6 +72,21 @@ def test_jobs_submitted_while_iterating_run():
             if job["value"] < 4:
                 pool.submit({"kind": "ok", "value": job["value"] + 1})
     assert seen == [2, 4, 6, 8]
+
+
+def test_a_worker_that_dies_while_idle_is_replaced():
+    pool = EpisodePool("faulty_episodes:make_faulty", workers=1, timeout_s=60.0)
+    pool.submit({"kind": "ok", "value": 1})
+    pids = []
+    with pool:
+        for idx, job, result, error in pool.results():
+            assert error is None
+            pids.append(result["pid"])
+            if idx == 0:                       # kill the worker while it has no job
+                os.kill(result["pid"], signal.SIGKILL)
+                wait_until_dead(result["pid"])
+                pool.submit({"kind": "ok", "value": 2})
+    assert len(pids) == 2 and pids[0] != pids[1]
 
 
 def test_in_process_mode_records_exceptions():

@@ -131,7 +131,9 @@ class EpisodePool:
         finished: set[int] = set()
         while len(finished) < len(self.jobs):
             for slot in self.slots:
-                if slot.ready and slot.job is None and self.pending:
+                # is_alive: a worker that died idle is replaced below; a job sent to it would
+                # be reported as crashed without having run.
+                if slot.ready and slot.job is None and self.pending and slot.proc.is_alive():
                     idx = self.pending.popleft()
                     slot.send_job(idx, self.jobs[idx])
             wait([s.conn for s in self.slots] + [s.proc.sentinel for s in self.slots], 0.2)
