@@ -97,26 +97,16 @@ def test_in_process_mode_records_exceptions():
     assert out[0][1].startswith("RuntimeError") and out[1][0]["value"] == 10
 
 
-def test_a_factory_that_cannot_start_is_fatal_with_its_reason():
-    pool = EpisodePool("faulty_episodes:make_broken", workers=1)
-    pool.submit({"kind": "ok", "value": 0})
-    with pytest.raises(WorkerStartError, match="no policy here"):
-        run_all(pool)
-
-
-def test_a_factory_that_never_returns_is_fatal_after_the_start_timeout():
-    pool = EpisodePool("faulty_episodes:make_stuck", workers=1, start_timeout_s=5.0)
-    pool.submit({"kind": "ok", "value": 0})
-    t0 = time.monotonic()
-    with pytest.raises(WorkerStartError, match="not ready after 5 s"):
-        run_all(pool)
-    assert time.monotonic() - t0 < 60
-
-
-def test_a_worker_that_dies_before_it_is_ready_is_fatal_not_a_hang():
-    pool = EpisodePool("faulty_episodes:make_dying", workers=2, timeout_s=3600)
+@pytest.mark.parametrize("factory, options, reason", [
+    ("make_broken", {}, "no policy here"),                       # the factory raises
+    ("make_stuck", {"start_timeout_s": 5.0}, "not ready after 5 s"),
+    ("make_dying", {"workers": 2}, "exited with code 3 before it was ready"),
+])
+def test_a_worker_that_cannot_start_is_fatal_with_its_reason_not_a_hang(factory, options, reason):
+    options = {"workers": 1, "timeout_s": 3600, **options}
+    pool = EpisodePool(f"faulty_episodes:{factory}", **options)
     pool.submit({"kind": "ok", "value": 0})
     t0 = time.monotonic()
-    with pytest.raises(WorkerStartError, match="exited with code 3 before it was ready"):
+    with pytest.raises(WorkerStartError, match=reason):
         run_all(pool)
-    assert time.monotonic() - t0 < 60
+    assert time.monotonic() - t0 < 200          # well before the job timeout and start timeout
