@@ -89,6 +89,23 @@ def test_a_worker_that_dies_while_idle_is_replaced():
     assert len(pids) == 2 and pids[0] != pids[1]
 
 
+class KillsItsReader:
+    """Unpickling this calls os._exit(5): the worker dies as the job arrives, before it begins."""
+
+    def __reduce__(self):
+        return os._exit, (5,)
+
+
+def test_a_job_that_kills_its_worker_before_it_begins_fails_after_one_retry():
+    pool = EpisodePool("faulty_episodes:make_faulty", workers=1, timeout_s=60.0)
+    pool.submit({"kind": "ok", "value": 0, "payload": KillsItsReader()})
+    pool.submit({"kind": "ok", "value": 1})
+    out = run_all(pool)
+    assert out[0][0] is None
+    assert "worker crashed (exit code 5) before it began the job" in out[0][1]
+    assert out[1] == ({"value": 2, "pid": out[1][0]["pid"]}, None)
+
+
 def test_in_process_mode_records_exceptions():
     pool = EpisodePool("faulty_episodes:make_faulty", workers=0)
     pool.submit({"kind": "raise", "value": 0})

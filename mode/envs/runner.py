@@ -4,8 +4,9 @@ A simulator can segfault or loop forever in one episode; evaluation and collecti
 `EpisodePool` runs jobs (small dicts) through `fn = factory(**factory_args)` in spawned worker
 processes, one job in flight per worker. A job that raises is returned with its error; a worker
 that dies (a crash) or exceeds `timeout_s` on one job is killed and replaced, and that job is
-returned as failed. Only a factory that cannot start (a policy that does not load, a worker
-that exits or is not ready within `start_timeout_s`) is fatal.
+returned as failed; a job whose worker died before it began the job is queued again, once.
+Only a factory that cannot start (a policy that does not load, a worker that exits or is not
+ready within `start_timeout_s`) is fatal.
 
 Each worker talks to the pool over its own pipe, written synchronously. A shared result queue
 would not survive a crash: a worker killed while its queue feeder holds the queue's write lock
@@ -51,6 +52,7 @@ def _worker_main(factory: str, factory_args: dict, threads: int, conn: Any) -> N
         if item is None:
             return
         idx, job = item
+        conn.send(("started", idx, None))
         try:
             reply = ("done", idx, fn(job))
         except Exception as err:
@@ -72,10 +74,11 @@ class _Slot:
         child.close()                                  # so the worker's death reads as EOF here
         self.ready = False
         self.job: int | None = None
+        self.started = False                           # the worker acknowledged self.job
         self.since = time.monotonic()                  # spawn time, then the current job's start
 
     def send_job(self, idx: int, job: dict) -> None:
-        self.job, self.since = idx, time.monotonic()
+        self.job, self.since, self.started = idx, time.monotonic(), False
         try:
             self.conn.send((idx, job))
         except OSError:                                # died meanwhile: found dead below
@@ -110,6 +113,7 @@ class EpisodePool:
         self.start_timeout_s = start_timeout_s
         self.jobs: list[dict] = []
         self.pending: deque[int] = deque()
+        self.requeued: set[int] = set()
         self._local_fn: Callable[[dict], dict] | None = None
         self.slots: list[_Slot] = []
         if workers > 0:
@@ -131,8 +135,6 @@ class EpisodePool:
         finished: set[int] = set()
         while len(finished) < len(self.jobs):
             for slot in self.slots:
-                # is_alive: a worker that died idle is replaced below; a job sent to it would
-                # be reported as crashed without having run.
                 if slot.ready and slot.job is None and self.pending and slot.proc.is_alive():
                     idx = self.pending.popleft()
                     slot.send_job(idx, self.jobs[idx])
@@ -145,6 +147,8 @@ class EpisodePool:
                         raise WorkerStartError(f"episode worker could not start: {payload}")
                     if kind == "ready":
                         slot.ready, slot.since = True, time.monotonic()
+                    elif kind == "started":
+                        slot.started = slot.started or idx == slot.job
                     elif idx == slot.job:
                         slot.job = None
                         events.append((idx, payload if kind == "done" else None,
@@ -152,11 +156,16 @@ class EpisodePool:
                 why = self._check(slot)
                 if why is None:
                     continue
-                lost = slot.job
+                lost, ran = slot.job, slot.started
                 slot.kill()
                 self.slots[self.slots.index(slot)] = self._spawn()
-                if lost is not None:
-                    events.append((lost, None, why))
+                if lost is not None and not ran and lost not in self.requeued:
+                    # It died before it began this job (while idle, or as the job arrived):
+                    # the job never ran, so it runs again, once.
+                    self.requeued.add(lost)
+                    self.pending.appendleft(lost)
+                elif lost is not None:
+                    events.append((lost, None, why if ran else f"{why} before it began the job"))
             for idx, result, error in events:
                 if idx not in finished:
                     finished.add(idx)
