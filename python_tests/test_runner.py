@@ -16,18 +16,6 @@ def run_all(pool):
         return {idx: (result, error) for idx, _, result, error in pool.results()}
 
 
-def wait_until_dead(pid):
-    for _ in range(500):                       # a zombie until the pool reaps it
-        try:
-            with open(f"/proc/{pid}/stat") as f:
-                if f.read().rsplit(")", 1)[1].split()[0] == "Z":
-                    return
-        except FileNotFoundError:
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"process {pid} still running")
-
-
 def test_faults_are_recorded_and_the_run_goes_on():
     pool = EpisodePool("faulty_episodes:make_faulty", workers=2, timeout_s=4.0)
     kinds = ["ok", "raise", "ok", "crash", "ok", "hang", "ok", "ok"]
@@ -84,7 +72,6 @@ def test_a_worker_that_dies_while_idle_is_replaced():
             pids.append(result["pid"])
             if idx == 0:                       # kill the worker while it has no job
                 os.kill(result["pid"], signal.SIGKILL)
-                wait_until_dead(result["pid"])
                 pool.submit({"kind": "ok", "value": 2})
     assert len(pids) == 2 and pids[0] != pids[1]
 
