@@ -2,6 +2,7 @@
 paper's baselines, trained and evaluated by the same code. Queue several runs; each is resumable.
 
   python experiments/compare.py --runs mode,dense_active --seeds 0 [--steps 1500]
+  python experiments/compare.py --runs mode,dense_active --seeds 0 --steps 3000   # training length
   python experiments/compare.py --setup mt50 --runs mode,dense_active --eval-episodes 10
   python experiments/report.py            # -> docs/RESULTS.md
 
@@ -64,6 +65,16 @@ SETUPS: dict[str, tuple[str | list[str], list[str], bool]] = {
 }
 
 
+DEFAULT_STEPS = 1500
+
+
+def run_label(name: str, steps: int) -> str:
+    """A run's name in tables and directories: `name`, or `name_<steps>steps` for a run trained
+    longer or shorter than the comparisons' DEFAULT_STEPS (a separate run, not a continuation:
+    the learning-rate schedule scales with the steps)."""
+    return name if steps == DEFAULT_STEPS else f"{name}_{steps}steps"
+
+
 def cacheable(arch: str, overrides: dict) -> bool:
     """Whether compile_cached accepts a run's model (noise routing; dense twins included)."""
     return arch == "mode" and overrides.get("routing", "noise") == "noise"
@@ -111,7 +122,8 @@ def run_one(name: str, seed: int, setup: str, data: Path, out: Path, steps: int,
             eval_episodes: int, workers: int) -> dict:
     arch, overrides = RUNS[name]
     tasks = SETUPS[setup][0]
-    run_dir = out / f"{name}_seed{seed}"
+    label = run_label(name, steps)
+    run_dir = out / f"{label}_seed{seed}"
     if (run_dir / "result.json").is_file():
         return json.loads((run_dir / "result.json").read_text())
     train = {"steps": steps, "batch_size": batch, "lr": 3e-4, "warmup_frac": 0.05,
@@ -132,7 +144,7 @@ def run_one(name: str, seed: int, setup: str, data: Path, out: Path, steps: int,
                     out=run_dir / "eval", workers=workers, compiled=compiled, progress=False)
     check_episodes(info, str(run_dir))
     policy = mode.MoDEPolicy.from_pretrained(run_dir / "policy")
-    result = {"run": name, "seed": seed, "setup": setup, "architecture": arch,
+    result = {"run": name, "label": label, "seed": seed, "setup": setup, "architecture": arch,
               "overrides": overrides,
               "train": train, "steps_done": len(history), "steps_timed": len(history) - first,
               "train_s_per_step": train_s / (len(history) - first) if len(history) > first
@@ -156,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", default="mode,dense_active",
                    help=f"comma-separated, from {sorted(RUNS)}")
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
-    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--steps", type=int, default=DEFAULT_STEPS,
+                   help="a value other than the default trains separate runs, <run>_<steps>steps")
     p.add_argument("--batch", type=int, default=128)
     p.add_argument("--demos", type=int, default=50)
     p.add_argument("--eval-episodes", type=int, default=20)

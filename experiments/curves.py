@@ -23,12 +23,13 @@ def curves(runs: Path, setup: str, names: list[str] | None, window: int) -> dict
     by: dict[str, list[np.ndarray]] = {}
     for result_file in sorted(runs.glob("**/result.json")):
         result = json.loads(result_file.read_text())
-        if result.get("setup", "mt10") != setup or (names and result["run"] not in names):
+        name = result.get("label", result["run"])          # <run>_<steps>steps when not 1500
+        if result.get("setup", "mt10") != setup or (names and name not in names):
             continue
         history = json.loads((result_file.parent / "history.json").read_text())
         loss = np.array([h["mse"] for h in history])      # without the load-balancing term
         n = len(loss) // window * window
-        by.setdefault(result["run"], []).append(loss[:n].reshape(-1, window).mean(axis=1))
+        by.setdefault(name, []).append(loss[:n].reshape(-1, window).mean(axis=1))
     out = {}
     for name, seeds in by.items():
         n = min(len(s) for s in seeds)

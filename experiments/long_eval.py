@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from compare import RUNS, SETUPS, cacheable, check_episodes, git_commit
+from compare import DEFAULT_STEPS, RUNS, SETUPS, cacheable, check_episodes, git_commit, run_label
 from mode.evaluate import evaluate
 
 
@@ -32,7 +32,8 @@ def long_eval(run_dir: Path, episodes: int, workers: int) -> dict:
                     compiled=compiled, progress=False)
     check_episodes(info, str(run_dir))
     agg = info["aggregate"]
-    return {"run": result["run"], "seed": result["seed"], "setup": result.get("setup", "mt10"),
+    return {"run": result["run"], "label": result.get("label", result["run"]),
+            "seed": result["seed"], "setup": result.get("setup", "mt10"),
             "episodes_per_task": episodes, "episodes": agg["episodes"],
             "success_mean": agg["success_mean"],
             "per_task": {t: v["success_mean"] for t, v in info["per_task"].items()},
@@ -48,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", default="mode,dense_active", help=f"comma-separated, from {sorted(RUNS)}")
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--steps", type=int, default=DEFAULT_STEPS,
+                   help="evaluate the runs compare.py trained with this --steps")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default=None, help="default: experiments/runs[/<setup>]")
     args = p.parse_args(argv)
@@ -55,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out) if args.out else runs if args.setup == "mt10" else runs / args.setup
     for seed in args.seeds:
         for name in args.runs.split(","):
-            run_dir = out / f"{name}_seed{seed}"
+            run_dir = out / f"{run_label(name, args.steps)}_seed{seed}"
             if not (run_dir / "result.json").is_file():
                 p.error(f"{run_dir}: no result.json (train it with experiments/compare.py first)")
             target = run_dir / f"long_eval_{args.episodes}.json"

@@ -39,10 +39,16 @@ def setup_of(record: dict) -> str:
     return record.get("setup", "mt10")      # the first runs were written before there were setups
 
 
+def label(record: dict) -> str:
+    """The run's row: its name, with the steps when they differ from the comparisons' default
+    (compare.run_label; the first runs were written before there were labels)."""
+    return record.get("label", record["run"])
+
+
 def table(results: list[dict]) -> str:
     by: dict[str, list[dict]] = {}
     for r in results:
-        by.setdefault(r["run"], []).append(r)
+        by.setdefault(label(r), []).append(r)
     tasks = sorted({t for r in results for t in r["per_task"]})
     rows = ["| run | seeds | success | spread | params total / active | GFLOP / forward | "
             "success per GFLOP | train min | replan ms |",
@@ -95,7 +101,7 @@ ABLATIONS = {
 def ablation_table(results: list[dict]) -> str:
     """Each variant beside the default on the same seeds: a paired difference, since a seed
     fixes the data order, the initialisation draw and the evaluation layouts alike."""
-    by = {name: {r["seed"]: r for r in results if r["run"] == name} for name in ABLATIONS}
+    by = {name: {r["seed"]: r for r in results if label(r) == name} for name in ABLATIONS}
     base = by["mode"]
     rows = ["| variant | what changes | seeds | success per seed | mean | minus `mode` on the "
             "same seeds | denoising loss, last 50 steps | active params | replan ms |",
@@ -123,7 +129,7 @@ def long_table(records: list[dict]) -> str:
     20-layout success; the standard error is the binomial one of all episodes pooled."""
     by: dict[str, list[dict]] = {}
     for r in records:
-        by.setdefault(r["run"], []).append(r)
+        by.setdefault(label(r), []).append(r)
     rows = ["| run | seeds | layouts per task | episodes | success | spread | standard error | "
             "same checkpoints, 20 per task |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for name, rs in by.items():
