@@ -3,6 +3,7 @@ one setup (mean over seeds), to read a miss in docs/RESULTS.md: does one method 
 demonstrations worse, or only act worse?
 
   python experiments/curves.py [--setup mt10] [--runs mode,dense_active] [--out docs/curves.png]
+  python experiments/curves.py --steps 0 --runs mode,mode_3000steps   # training lengths together
 """
 
 from __future__ import annotations
@@ -17,14 +18,17 @@ import numpy as np
 HERE = Path(__file__).parent
 
 
-def curves(runs: Path, setup: str, names: list[str] | None, window: int) -> dict[str, dict]:
+def curves(runs: Path, setup: str, names: list[str] | None, window: int,
+           steps: int = 1500) -> dict[str, dict]:
     """name -> {"steps": [S], "loss": [S] mean over seeds of the loss averaged over `window`
-    steps, "final": the last window's mean per seed}."""
+    steps, "final": the last window's mean per seed}, for the runs trained for `steps` (0: any)."""
     by: dict[str, list[np.ndarray]] = {}
     for result_file in sorted(runs.glob("**/result.json")):
         result = json.loads(result_file.read_text())
         name = result.get("label", result["run"])          # <run>_<steps>steps when not 1500
-        if result.get("setup", "mt10") != setup or (names and name not in names):
+        trained = result.get("train", {}).get("steps", 1500)
+        if (result.get("setup", "mt10") != setup or (names and name not in names)
+                or (steps and trained != steps)):
             continue
         history = json.loads((result_file.parent / "history.json").read_text())
         loss = np.array([h["mse"] for h in history])      # without the load-balancing term
@@ -46,10 +50,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--setup", default="mt10")
     p.add_argument("--runs", default="", help="comma-separated run names (default: all)")
     p.add_argument("--window", type=int, default=50)
+    p.add_argument("--steps", type=int, default=1500,
+                   help="only runs trained for this many steps (0: every length)")
     p.add_argument("--out", default=str(HERE.parent / "docs" / "training_curves_mt10.png"))
     args = p.parse_args(argv)
     data = curves(Path(args.runs_dir), args.setup, [n for n in args.runs.split(",") if n],
-                  args.window)
+                  args.window, args.steps)
     if not data:
         print(f"no runs of setup {args.setup} under {args.runs_dir}", file=sys.stderr)
         return 1
