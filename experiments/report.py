@@ -45,10 +45,16 @@ def label(record: dict) -> str:
     return record.get("label", record["run"])
 
 
-def table(results: list[dict]) -> str:
+def grouped(records: list[dict]) -> dict[str, list[dict]]:
+    """Records by label: the comparisons' runs first, then those trained for other lengths."""
     by: dict[str, list[dict]] = {}
-    for r in results:
+    for r in records:
         by.setdefault(label(r), []).append(r)
+    return {n: by[n] for n in sorted(by, key=lambda n: n != by[n][0]["run"])}
+
+
+def table(results: list[dict]) -> str:
+    by = grouped(results)
     tasks = sorted({t for r in results for t in r["per_task"]})
     rows = ["| run | seeds | success | spread | params total / active | GFLOP / forward | "
             "success per GFLOP | train min | replan ms |",
@@ -127,9 +133,7 @@ def ablation_table(results: list[dict]) -> str:
 def long_table(records: list[dict]) -> str:
     """long_eval.py summaries: success over more layouts per task, beside the same checkpoints'
     20-layout success; the standard error is the binomial one of all episodes pooled."""
-    by: dict[str, list[dict]] = {}
-    for r in records:
-        by.setdefault(label(r), []).append(r)
+    by = grouped(records)
     rows = ["| run | seeds | layouts per task | episodes | success | spread | standard error | "
             "same checkpoints, 20 per task |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for name, rs in by.items():
