@@ -13,6 +13,7 @@
 
 #include "build_info.h"
 #include "kernels/cached_block.h"
+#include "kernels/cached_denoiser.h"
 #include "kernels/packed.h"
 #include "kernels/swiglu_ref.h"
 
@@ -191,7 +192,7 @@ std::vector<T> to_vector(const py::array& a, const char* name, const std::vector
   return std::vector<T>(p, p + a.size());
 }
 
-std::unique_ptr<mode::CachedBlock> make_cached_block(
+std::shared_ptr<mode::CachedBlock> make_cached_block(
     const py::array& qkv_w, const py::array& proj_w, const py::tuple& experts,
     const py::object& shared, const py::array& q_gain, const py::array& k_gain,
     const py::array& attn_gain, const py::array& qkv_bias, const py::array& mlp_gain,
@@ -239,7 +240,7 @@ std::unique_ptr<mode::CachedBlock> make_cached_block(
       throw py::value_error("ids: expert id " + std::to_string(id) + " out of range [0, " +
                             std::to_string(routed->n_experts()) + ")");
   if (k > routed->n_experts()) throw py::value_error("ids: more experts per step than experts");
-  return std::make_unique<mode::CachedBlock>(
+  return std::make_shared<mode::CachedBlock>(
       std::move(c),
       mode::PackedMatrix(static_cast<const float*>(qkv_w.data()), 3 * D, D, type),
       mode::PackedMatrix(static_cast<const float*>(proj_w.data()), D, D, type), std::move(routed),
@@ -260,6 +261,81 @@ void cached_block_forward(const mode::CachedBlock& self, py::array& h, int64_t b
   float* hp = static_cast<float*>(h.mutable_data());
   py::gil_scoped_release release;
   self.forward(hp, batch, tokens, step, num_threads);
+}
+
+std::vector<float> finite_vector(const py::array& a, const char* name,
+                                const std::vector<py::ssize_t>& shape) {
+  auto v = to_vector<float>(a, name, shape);
+  for (float f : v)
+    if (!std::isfinite(f)) throw py::value_error(std::string(name) + ": must be finite");
+  return v;
+}
+
+std::unique_ptr<mode::CachedDenoiser> make_cached_denoiser(
+    const std::vector<std::shared_ptr<mode::CachedBlock>>& blocks, const py::array& action_w,
+    const py::array& head_w, const py::array& head_b, const py::object& noise_token,
+    const py::array& action_pos, const py::array& norm_gain, const py::array& c_skip,
+    const py::array& c_out, const py::array& c_in, int64_t n_cond, float eps) {
+  if (blocks.empty()) throw py::value_error("blocks: need at least one CachedBlock");
+  for (const auto& b : blocks)
+    if (!b) throw py::value_error("blocks: every entry must be a CachedBlock, got None");
+  const py::ssize_t D = blocks[0]->dim(), S = blocks[0]->steps();
+  for (const auto& b : blocks)
+    if (b->dim() != D || b->steps() != S)
+      throw py::value_error("blocks: every block must have dim " + std::to_string(D) + " and " +
+                            std::to_string(S) + " steps");
+  check_array<float>(action_w, "action_w", {D, -1});
+  const py::ssize_t A = action_w.shape(1);
+  check_array<float>(action_pos, "action_pos", {-1, D});
+  if (A == 0 || action_pos.shape(0) == 0)
+    throw py::value_error("action_w and action_pos: action_dim and horizon must be positive");
+  check_array<float>(head_w, "head_w", {A, D});
+  if (n_cond < 0) throw py::value_error("n_cond must be >= 0, got " + std::to_string(n_cond));
+  if (!(eps > 0.0f) || !std::isfinite(eps)) throw py::value_error("eps must be positive and finite");
+  mode::DenoiserConstants c;
+  c.steps = S;
+  c.dim = D;
+  c.action_dim = A;
+  c.horizon = action_pos.shape(0);
+  c.n_cond = n_cond;
+  c.eps = eps;
+  c.c_skip = finite_vector(c_skip, "c_skip", {S});
+  c.c_out = finite_vector(c_out, "c_out", {S});
+  c.c_in = finite_vector(c_in, "c_in", {S});
+  if (!noise_token.is_none())
+    c.noise_token = finite_vector(py::array::ensure(noise_token), "noise_token", {S, D});
+  c.action_pos = finite_vector(action_pos, "action_pos", {c.horizon, D});
+  c.norm_gain = finite_vector(norm_gain, "norm_gain", {D});
+  c.head_bias = finite_vector(head_b, "head_b", {A});
+  std::vector<std::shared_ptr<const mode::CachedBlock>> owned(blocks.begin(), blocks.end());
+  return std::make_unique<mode::CachedDenoiser>(
+      std::move(c), mode::PackedMatrix(static_cast<const float*>(action_w.data()), D, A,
+                                       mode::WeightType::kF32),
+      mode::PackedMatrix(static_cast<const float*>(head_w.data()), A, D, mode::WeightType::kF32),
+      std::move(owned));
+}
+
+py::array_t<float> cached_denoiser_forward(const mode::CachedDenoiser& self, const py::array& x,
+                                           const py::array& cond, int64_t step,
+                                           int num_threads) {
+  check_threads(num_threads);
+  const auto& c = self.constants();
+  check_array<float>(x, "x", {-1, c.horizon, c.action_dim});
+  const py::ssize_t B = x.shape(0);
+  check_array<float>(cond, "cond", {B, c.n_cond, c.dim});
+  if (step < 0 || step >= c.steps)
+    throw py::value_error("step " + std::to_string(step) + " outside [0, " +
+                          std::to_string(c.steps) + ")");
+  py::array_t<float> out({B, static_cast<py::ssize_t>(c.horizon),
+                          static_cast<py::ssize_t>(c.action_dim)});
+  const auto* xp = static_cast<const float*>(x.data());
+  const auto* cp = static_cast<const float*>(cond.data());
+  float* op = out.mutable_data();
+  {
+    py::gil_scoped_release release;
+    self.forward(xp, cp, B, step, op, num_threads);
+  }
+  return out;
 }
 
 }  // namespace
@@ -306,7 +382,7 @@ PYBIND11_MODULE(_C, m) {
       })
       .def_property_readonly("nbytes", &mode::PackedExperts::nbytes);
 
-  py::class_<mode::CachedBlock>(m, "CachedBlock")
+  py::class_<mode::CachedBlock, std::shared_ptr<mode::CachedBlock>>(m, "CachedBlock")
       .def(py::init(&make_cached_block), py::arg("qkv_w"), py::arg("proj_w"), py::arg("experts"),
            py::arg("shared"), py::arg("q_gain"), py::arg("k_gain"), py::arg("attn_gain"),
            py::arg("qkv_bias"), py::arg("mlp_gain"), py::arg("mlp_shift"), py::arg("ids"),
@@ -318,4 +394,19 @@ PYBIND11_MODULE(_C, m) {
            "Update the residual stream h [batch * tokens, dim] in place for one denoising step.")
       .def_property_readonly("steps", &mode::CachedBlock::steps)
       .def_property_readonly("nbytes", &mode::CachedBlock::nbytes);
+
+  py::class_<mode::CachedDenoiser>(m, "CachedDenoiser")
+      .def(py::init(&make_cached_denoiser), py::arg("blocks"), py::arg("action_w"),
+           py::arg("head_w"), py::arg("head_b"), py::arg("noise_token"), py::arg("action_pos"),
+           py::arg("norm_gain"), py::arg("c_skip"), py::arg("c_out"), py::arg("c_in"),
+           py::arg("n_cond"), py::arg("eps"),
+           "One denoising step of the cached model in one call: token embedding, the blocks "
+           "(shared with their CachedBlock objects), final RMSNorm, head and EDM skip.")
+      .def("forward", &cached_denoiser_forward, py::arg("x"), py::arg("cond"), py::arg("step"),
+           py::arg("num_threads") = 0,
+           "x [B, horizon, action_dim], cond [B, n_cond, dim] -> D(x; sigma_step) [B, horizon, "
+           "action_dim].")
+      .def_property_readonly("steps", [](const mode::CachedDenoiser& d) { return d.constants().steps; })
+      .def_property_readonly("tokens", &mode::CachedDenoiser::tokens)
+      .def_property_readonly("nbytes", &mode::CachedDenoiser::nbytes);
 }

@@ -43,3 +43,36 @@ class PackedExperts:
     hidden: int
     dtype: str
     nbytes: int
+
+class CachedBlock:
+    def __init__(
+        self, qkv_w: npt.NDArray[np.float32], proj_w: npt.NDArray[np.float32],
+        experts: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]],
+        shared: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]] | None,
+        q_gain: npt.NDArray[np.float32], k_gain: npt.NDArray[np.float32],
+        attn_gain: npt.NDArray[np.float32], qkv_bias: npt.NDArray[np.float32],
+        mlp_gain: npt.NDArray[np.float32], mlp_shift: npt.NDArray[np.float32] | None,
+        ids: npt.NDArray[np.int64], weights: npt.NDArray[np.float32], n_heads: int, eps: float,
+        prenorm: bool, dtype: str = "float32",
+    ) -> None: ...
+    def forward(
+        self, h: npt.NDArray[np.float32], batch: int, tokens: int, step: int, num_threads: int = 0,
+    ) -> None: ...
+    steps: int
+    nbytes: int
+
+class CachedDenoiser:
+    def __init__(
+        self, blocks: list[CachedBlock], action_w: npt.NDArray[np.float32],
+        head_w: npt.NDArray[np.float32], head_b: npt.NDArray[np.float32],
+        noise_token: npt.NDArray[np.float32] | None, action_pos: npt.NDArray[np.float32],
+        norm_gain: npt.NDArray[np.float32], c_skip: npt.NDArray[np.float32],
+        c_out: npt.NDArray[np.float32], c_in: npt.NDArray[np.float32], n_cond: int, eps: float,
+    ) -> None: ...
+    def forward(
+        self, x: npt.NDArray[np.float32], cond: npt.NDArray[np.float32], step: int,
+        num_threads: int = 0,
+    ) -> npt.NDArray[np.float32]: ...
+    steps: int
+    tokens: int
+    nbytes: int

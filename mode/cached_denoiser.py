@@ -8,9 +8,10 @@ Exact folds, all plain algebra (see cache.py for when they are rebuilt):
   shift folded into that bias (attention) or kept as a per-step shift (MLP);
 - the router is gone: each (step, layer) runs its table row's experts, fused.
 
-Two implementations of the blocks share the embedding and output code: TorchCachedDenoiser (plain
-PyTorch on views of the model's weights, an nn.Module that torch.compile can freeze) and
-NativeCachedDenoiser (one mode._C call per block on weights packed once).
+Two implementations: TorchCachedDenoiser (plain PyTorch on views of the model's weights, an
+nn.Module that torch.compile can freeze) and NativeCachedDenoiser (one mode._C call per denoising
+step, embedding and head included, on weights packed once; under torch.compile it composes the
+blocks' custom ops with the PyTorch embedding and output code of the base class instead).
 """
 
 from __future__ import annotations
@@ -173,8 +174,9 @@ class TorchCachedDenoiser(CachedDenoiser):
 
 
 class NativeCachedDenoiser(CachedDenoiser):
-    """Each block is one mode._C call on weights packed once (fp32, bf16 or int8 storage);
-    activations and accumulation stay fp32."""
+    """A whole step is one mode._C call (kernels.CachedDenoiser) over blocks packed once (fp32,
+    bf16 or int8 storage); activations and accumulation stay fp32. Under torch.compile the step is
+    composed in Python around the blocks' custom ops instead (the same computation)."""
 
     def __init__(self, model: MoDE, table: RouteTable, dtype: torch.dtype):
         super().__init__(model, table, torch.float32)
@@ -192,15 +194,21 @@ class NativeCachedDenoiser(CachedDenoiser):
                 n_heads=self.cfg.n_heads, eps=self.cfg.norm_eps,
                 prenorm=self.cfg.block_style == "prenorm", dtype=name))
         self.folds = []                     # baked into the native blocks; drop the copies
-        self.packed = {"action": kernels.PackedLinear(self.action_w),
-                       "head": kernels.PackedLinear(self.head_w)}
-        self.nbytes = sum(b.nbytes for b in self.native) + sum(
-            p.nbytes for p in self.packed.values())
+        cfg = self.cfg
+        scalings = torch.tensor(self.scalings, dtype=torch.float32)      # [S, (skip, out, in)]
+        self.step_kernel = kernels.CachedDenoiser(
+            blocks=self.native, action_w=self.action_w, head_w=self.head_w, head_b=self.head_b,
+            noise_token=self.noise_token if cfg.has_noise_token else None,
+            action_pos=self.pos[-cfg.action_horizon:], norm_gain=self.norm_gain,
+            c_skip=scalings[:, 0], c_out=scalings[:, 1], c_in=scalings[:, 2],
+            n_cond=self.pos.shape[0] - cfg.action_horizon, eps=cfg.norm_eps)
+        self.nbytes = self.step_kernel.nbytes
 
-    def linear(self, x: Tensor, name: str, threads: int | None) -> Tensor:
-        # Packed too: each step's MKL GEMMs of these few rows would wait on torch's threads
-        # (ms each on a busy machine) whatever count the blocks run on.
-        return self.packed[name](x, self.head_b if name == "head" else None, threads)
+    def forward(self, x: Tensor, cond_tokens: Tensor, step: int,
+                threads: int | None = None) -> Tensor:
+        if torch.compiler.is_compiling():
+            return super().forward(x, cond_tokens, step, threads)
+        return self.step_kernel(x, cond_tokens, step, threads).to(x.dtype)
 
     def blocks(self, h: Tensor, step: int, threads: int | None) -> Tensor:
         for block in self.native:

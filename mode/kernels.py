@@ -1,6 +1,7 @@
 """Thin, checked wrappers around the native kernels of mode._C, one per kernel:
-swiglu_experts_ref (the fp32 Eigen oracle), PackedLinear, PackedExperts and CachedBlock (packed
-weights, AVX2/FMA or generic micro-kernels chosen at run time), plus build and ISA queries.
+swiglu_experts_ref (the fp32 Eigen oracle), PackedLinear, PackedExperts, CachedBlock and
+CachedDenoiser (packed weights, AVX2/FMA or generic micro-kernels chosen at run time), plus build
+and ISA queries.
 
 The wrappers take torch tensors, check device and dtype, and pass zero-copy numpy views to C++.
 The bindings re-check everything themselves, so a wrong call raises instead of crashing. The
@@ -228,3 +229,33 @@ class CachedBlock(_Handled):
         B, T, D = h.shape
         self._impl.forward(_cpu_view(h, "h", torch.float32).reshape(B * T, D), B, T, step,
                            _threads(threads))
+
+
+class CachedDenoiser:
+    """A whole denoising step of the cached model in one native call (see
+    csrc/kernels/cached_denoiser.h): c_in scaling, action embedding and positions, the noise and
+    conditioning tokens, the CachedBlocks (shared, not copied), final RMSNorm, head and EDM skip.
+    Eager only: under torch.compile the caller composes the traceable CachedBlock ops instead."""
+
+    def __init__(self, *, blocks: list[CachedBlock], action_w: Tensor, head_w: Tensor,
+                 head_b: Tensor, noise_token: Tensor | None, action_pos: Tensor,
+                 norm_gain: Tensor, c_skip: Tensor, c_out: Tensor, c_in: Tensor, n_cond: int,
+                 eps: float):
+        def f32(t: Tensor, name: str) -> np.ndarray:
+            return _cpu_view(t.detach().float().contiguous(), name, torch.float32)
+
+        self._blocks = list(blocks)          # the native blocks outlive their wrappers anyway
+        self._impl = _C.CachedDenoiser(
+            [b._impl for b in self._blocks], f32(action_w, "action_w"), f32(head_w, "head_w"),
+            f32(head_b, "head_b"), None if noise_token is None else f32(noise_token, "noise_token"),
+            f32(action_pos, "action_pos"), f32(norm_gain, "norm_gain"), f32(c_skip, "c_skip"),
+            f32(c_out, "c_out"), f32(c_in, "c_in"), int(n_cond), float(eps))
+        self.nbytes = self._impl.nbytes
+
+    def __call__(self, x: Tensor, cond_tokens: Tensor, step: int, threads: int | None = None
+                 ) -> Tensor:
+        """x [B, horizon, action_dim], cond_tokens [B, n_cond, dim] float32 -> D(x; sigma_step)."""
+        y = self._impl.forward(_cpu_view(x.contiguous(), "x", torch.float32),
+                               _cpu_view(cond_tokens.contiguous(), "cond_tokens", torch.float32),
+                               int(step), _threads(threads))
+        return torch.from_numpy(y)

@@ -189,15 +189,72 @@ def test_native_block_rejects_bad_calls():
     assert not torch.equal(h, before)       # updated in place
 
 
+def test_native_step_rejects_bad_calls():
+    cfg = tiny_config(n_layers=1)
+    fast = mode.compile_cached(mode.MoDE(cfg).eval(), steps=3)
+    step = fast.denoiser.step_kernel
+    x = torch.randn(2, cfg.action_horizon, cfg.action_dim)
+    cond = torch.randn(2, 3, cfg.embed_dim)                   # goal + 2 observation tokens
+    with pytest.raises(ValueError, match="step 3 outside"):
+        step(x, cond, 3)
+    with pytest.raises(ValueError, match="cond: dimension 1 must be 3"):
+        step(x, cond[:, :2], 0)
+    with pytest.raises(ValueError, match="cond: dimension 0 must be 2"):
+        step(x, cond[:1], 0)
+    with pytest.raises(ValueError, match="x: dimension 2 must be 3"):
+        step(torch.randn(2, cfg.action_horizon, 4), cond, 0)
+    with pytest.raises(TypeError, match="x: expected dtype torch.float32"):
+        step(x.double(), cond, 0)
+    blocks = fast.layers
+    D, H, A, S = cfg.embed_dim, cfg.action_horizon, cfg.action_dim, 3
+    args = dict(blocks=blocks, action_w=torch.randn(D, A), head_w=torch.randn(A, D),
+                head_b=torch.zeros(A), noise_token=torch.zeros(S, D), action_pos=torch.zeros(H, D),
+                norm_gain=torch.ones(D), c_skip=torch.ones(S), c_out=torch.ones(S),
+                c_in=torch.ones(S), n_cond=3, eps=1e-6)
+    assert mode.kernels.CachedDenoiser(**args)(x, cond, 2).shape == x.shape
+    for change, match in ((dict(c_skip=torch.ones(S + 1)), "c_skip: dimension 0 must be 3"),
+                          (dict(c_out=torch.tensor([1.0, float("nan"), 1.0])), "c_out: must be finite"),
+                          (dict(noise_token=torch.zeros(S, D + 1)), "noise_token: dimension 1"),
+                          (dict(head_w=torch.randn(A + 1, D)), "head_w: dimension 0 must be 3"),
+                          (dict(blocks=[]), "at least one CachedBlock"),
+                          (dict(n_cond=-1), "n_cond must be >= 0"),
+                          (dict(eps=0.0), "eps must be positive")):
+        with pytest.raises(ValueError, match=match):
+            mode.kernels.CachedDenoiser(**{**args, **change})
+    other = mode.compile_cached(mode.MoDE(tiny_config(n_layers=1, embed_dim=16, n_heads=2)).eval(),
+                                steps=3).layers
+    with pytest.raises(ValueError, match="every block must have dim 32"):
+        mode.kernels.CachedDenoiser(**{**args, "blocks": blocks + other})
+
+
+@pytest.mark.parametrize("overrides", [dict(), dict(noise_conditioning="attention"),
+                                       dict(n_obs_tokens=0)], ids=["mode", "no_token", "goal_only"])
+def test_native_step_equals_its_composition_under_torch_compile(overrides):
+    """Eager runs the one-call step; torch.compile traces the same step composed of the blocks'
+    custom ops and PyTorch glue. Both must give D(x; sigma_i)."""
+    cfg = tiny_config(n_layers=2, **overrides)
+    model = trained_like(mode.MoDE(cfg))
+    fast = mode.compile_cached(model, steps=4)
+    torch._dynamo.reset()                   # one graph per step index; start from no graphs
+    with torch.inference_mode():
+        ct = fast.denoiser.cond_tokens(random_cond(cfg, 3))
+        x = torch.randn(3, cfg.action_horizon, cfg.action_dim)
+        traced = torch.compile(fast.denoiser, backend="eager", fullgraph=True)
+        for step in range(4):
+            torch.testing.assert_close(traced(x, ct, step), fast.denoiser(x, ct, step),
+                                       rtol=1e-5, atol=1e-5)
+
+
 def test_compiled_memory_is_close_to_the_expert_weights():
-    cfg = mode.MoDEConfig.preset("small", n_layers=2)
+    cfg = mode.MoDEConfig.preset("small")
     model = mode.MoDE(cfg).eval()
     for dtype, size in (("float32", 4), ("bfloat16", 2), ("int8", 1)):
         fast = mode.compile_cached(model, dtype=dtype)
         expert_bytes = sum(b.moe.experts.w_in.numel() + b.moe.experts.w_out.numel()
                            for b in model.blocks) * size
-        # Packed experts + packed attention (4D^2 next to 48D^2) + per-step folds, and no copy
-        # per step or expert pair: within the 1.1x budget of the expert weights alone for fp32
-        # and bf16. int8 measures 1.12x: the fp32 folds, biases and row scales do not shrink.
+        # Packed experts + packed attention (4D^2 next to 48D^2) + per-step folds + the step's
+        # embedding, head and noise tokens, and no copy per step or expert pair: within the 1.1x
+        # budget of the expert weights alone for fp32 and bf16 (1.091 and 1.099 measured on the
+        # small preset). int8 measures 1.127: the fp32 folds, biases and row scales do not shrink.
         budget = 1.1 if dtype != "int8" else 1.15
         assert expert_bytes < fast.nbytes <= budget * expert_bytes

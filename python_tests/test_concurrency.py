@@ -77,9 +77,8 @@ def spy_threads(fast) -> list[int]:
         def __getattr__(self, name):
             return getattr(self.impl, name)
 
-    den = fast.fast.denoiser
-    for k in list(den.native) + list(den.packed.values()):
-        k._impl = Spy(k._impl)
+    step = fast.fast.denoiser.step_kernel          # one native call per denoising step
+    step._impl = Spy(step._impl)
     return seen
 
 
@@ -123,9 +122,8 @@ def test_a_starved_caller_drops_to_one_thread_and_gets_the_same_actions(tmp_path
                                             window_s=0.005, probe_after=64)
         seen = spy_threads(fast)
         got = fast.predict_action_chunk(obs, noise=noise)
-        # The first step (action embedding, blocks, head) ran on 2; after its window, 1.
-        n_first = len(fast.fast.denoiser.native) + 2
-        assert seen[:n_first] == [2] * n_first and set(seen[n_first:]) == {1}
+        # The first step ran on 2; after its window, 1.
+        assert seen[0] == 2 and set(seen[1:]) == {1}
         assert fast.fast.governor.switches == 1 and torch.get_num_threads() == 2
         assert torch.equal(got, free)                # the count never changes the result
     finally:

@@ -14,20 +14,6 @@ void require(bool ok, const std::string& what) {
   if (!ok) throw std::invalid_argument(what);
 }
 
-// y[r] = x[r] / max(rms(x[r]), eps) * gain (+ shift), the RMSNorm of the PyTorch model.
-void rms_norm(const float* x, int64_t rows, int64_t dim, const float* gain, const float* shift,
-              float eps, float* y) {
-  for (int64_t r = 0; r < rows; ++r) {
-    const float* xr = x + r * dim;
-    float ms = 0.0f;
-#pragma omp simd reduction(+ : ms)
-    for (int64_t d = 0; d < dim; ++d) ms += xr[d] * xr[d];
-    const float inv = 1.0f / std::sqrt(std::max(ms / dim, eps * eps));
-    float* yr = y + r * dim;
-    for (int64_t d = 0; d < dim; ++d) yr[d] = xr[d] * inv * gain[d] + (shift ? shift[d] : 0.0f);
-  }
-}
-
 // Causal softmax attention with qk-norm over the few tokens of each sample.
 // qkv: [batch * tokens, 3, heads, hd]; y: [batch * tokens, heads * hd].
 void causal_attention(const float* qkv, int64_t batch, int64_t tokens, int64_t heads, int64_t hd,
@@ -72,6 +58,20 @@ void causal_attention(const float* qkv, int64_t batch, int64_t tokens, int64_t h
 }
 
 }  // namespace
+
+// y[r] = x[r] / max(rms(x[r]), eps) * gain (+ shift), the RMSNorm of the PyTorch model.
+void rms_norm(const float* x, int64_t rows, int64_t dim, const float* gain, const float* shift,
+              float eps, float* y) {
+  for (int64_t r = 0; r < rows; ++r) {
+    const float* xr = x + r * dim;
+    float ms = 0.0f;
+#pragma omp simd reduction(+ : ms)
+    for (int64_t d = 0; d < dim; ++d) ms += xr[d] * xr[d];
+    const float inv = 1.0f / std::sqrt(std::max(ms / dim, eps * eps));
+    float* yr = y + r * dim;
+    for (int64_t d = 0; d < dim; ++d) yr[d] = xr[d] * inv * gain[d] + (shift ? shift[d] : 0.0f);
+  }
+}
 
 CachedBlock::CachedBlock(BlockConstants c, PackedMatrix qkv, PackedMatrix proj,
                          std::unique_ptr<PackedExperts> experts,

@@ -16,6 +16,10 @@
 
 namespace mode {
 
+// y[r] = x[r] / max(rms(x[r]), eps) * gain (+ shift) for rows x[r] of length dim: the model's RMSNorm.
+void rms_norm(const float* x, int64_t rows, int64_t dim, const float* gain, const float* shift,
+              float eps, float* y);
+
 struct BlockConstants {
   int64_t steps = 0, dim = 0, n_heads = 0, k = 0;
   float eps = 1e-6f;

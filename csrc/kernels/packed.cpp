@@ -108,10 +108,15 @@ __attribute__((target("avx2,fma"))) inline __m256 load8(const int8_t* p) {
   return _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(q));
 }
 
-template <int MR, typename W>
-__attribute__((target("avx2,fma"))) void tile_avx2(const float* x, int64_t ldx, const W* w,
-                                                   int64_t K, float* acc, bool accumulate,
-                                                   const float* scale) {
+// Rows of the panel prefetched ahead by the first tile. Measured on the small preset's 10-step
+// chunk (weights of all steps 29 MB against an 8 MB L3): 41.3 ms without, 39.0-39.8 at 16-256
+// rows, best at 32-64; 0 (a prefetch of the row being read) costs its issue slots and gains nothing.
+constexpr int64_t kPrefetch = 64;
+
+template <int MR, bool Prefetch, typename W>
+__attribute__((target("avx2,fma"))) void tile_avx2_body(const float* x, int64_t ldx, const W* w,
+                                                        int64_t K, float* acc, bool accumulate,
+                                                        const float* scale) {
   // Accumulators start at zero and the previous partial sums are added at the end, so GCC keeps
   // all 2*MR of them in registers (a conditional initial load made it spill them every k).
   __m256 c0[MR], c1[MR];
@@ -119,6 +124,10 @@ __attribute__((target("avx2,fma"))) void tile_avx2(const float* x, int64_t ldx, 
   for (int r = 0; r < MR; ++r) c0[r] = c1[r] = _mm256_setzero_ps();
   for (int64_t k = 0; k < K; ++k) {
     const __m256 w0 = load8(w + k * kPanel), w1 = load8(w + k * kPanel + 8);
+    // The first tile over a panel reads it from memory: ask for the bytes kPrefetch rows ahead
+    // (into the next panel at the end: panels are contiguous, and a prefetch cannot fault).
+    if (Prefetch) _mm_prefetch(reinterpret_cast<const char*>(w + (k + kPrefetch) * kPanel),
+                               _MM_HINT_T0);
 #pragma GCC unroll 8
     for (int r = 0; r < MR; ++r) {
       const __m256 a = _mm256_broadcast_ss(x + r * ldx + k);
@@ -145,6 +154,14 @@ __attribute__((target("avx2,fma"))) void tile_avx2(const float* x, int64_t ldx, 
   }
 }
 
+template <int MR, typename W>
+__attribute__((target("avx2,fma"))) void tile_avx2(bool prefetch, const float* x, int64_t ldx,
+                                                   const W* w, int64_t K, float* acc,
+                                                   bool accumulate, const float* scale) {
+  if (prefetch) return tile_avx2_body<MR, true>(x, ldx, w, K, acc, accumulate, scale);
+  tile_avx2_body<MR, false>(x, ldx, w, K, acc, accumulate, scale);
+}
+
 // K is cut into blocks whose slice of the panel (16 x 256 fp32 = 16 KB) stays in L1 while every
 // 6-token tile passes over it; only the first tile pays for the read from memory.
 constexpr int64_t kBlockK = 256;
@@ -160,15 +177,16 @@ __attribute__((target("avx2,fma"))) void panel_avx2(const float* x, int64_t m, i
     const W* wk = w + k0 * kPanel;
     int64_t r = 0;
     for (; r + 6 <= m; r += 6)
-      tile_avx2<6>(xk + r * ldx, ldx, wk, kc, acc + r * kPanel, acc_in, sc);
+      tile_avx2<6>(r == 0, xk + r * ldx, ldx, wk, kc, acc + r * kPanel, acc_in, sc);
     float* a = acc + r * kPanel;
     const float* xr = xk + r * ldx;
+    const bool first = r == 0;
     switch (m - r) {
-      case 5: tile_avx2<5>(xr, ldx, wk, kc, a, acc_in, sc); break;
-      case 4: tile_avx2<4>(xr, ldx, wk, kc, a, acc_in, sc); break;
-      case 3: tile_avx2<3>(xr, ldx, wk, kc, a, acc_in, sc); break;
-      case 2: tile_avx2<2>(xr, ldx, wk, kc, a, acc_in, sc); break;
-      case 1: tile_avx2<1>(xr, ldx, wk, kc, a, acc_in, sc); break;
+      case 5: tile_avx2<5>(first, xr, ldx, wk, kc, a, acc_in, sc); break;
+      case 4: tile_avx2<4>(first, xr, ldx, wk, kc, a, acc_in, sc); break;
+      case 3: tile_avx2<3>(first, xr, ldx, wk, kc, a, acc_in, sc); break;
+      case 2: tile_avx2<2>(first, xr, ldx, wk, kc, a, acc_in, sc); break;
+      case 1: tile_avx2<1>(first, xr, ldx, wk, kc, a, acc_in, sc); break;
       default: break;
     }
   }
