@@ -244,9 +244,9 @@ class CachedDenoiser:
         def f32(t: Tensor, name: str) -> np.ndarray:
             return _cpu_view(t.detach().float().contiguous(), name, torch.float32)
 
-        self._blocks = list(blocks)          # the native blocks outlive their wrappers anyway
+        # The native step shares the blocks (reference-counted), so it never outlives them.
         self._impl = _C.CachedDenoiser(
-            [b._impl for b in self._blocks], f32(action_w, "action_w"), f32(head_w, "head_w"),
+            [b._impl for b in blocks], f32(action_w, "action_w"), f32(head_w, "head_w"),
             f32(head_b, "head_b"), None if noise_token is None else f32(noise_token, "noise_token"),
             f32(action_pos, "action_pos"), f32(norm_gain, "norm_gain"), f32(c_skip, "c_skip"),
             f32(c_out, "c_out"), f32(c_in, "c_in"), int(n_cond), float(eps))
