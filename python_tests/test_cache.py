@@ -1,5 +1,7 @@
 """compile_cached equals the uncached eval-mode reference; the route table follows the weights."""
 
+import gc
+
 import pytest
 import torch
 
@@ -225,6 +227,11 @@ def test_native_step_rejects_bad_calls():
                                 steps=3).layers
     with pytest.raises(ValueError, match="every block must have dim 32"):
         mode.kernels.CachedDenoiser(**{**args, "blocks": blocks + other})
+    kernel = mode.kernels.CachedDenoiser(**args)
+    expected = kernel(x, cond, 1)
+    del args, blocks, fast, other
+    gc.collect()                            # the native step keeps its blocks alive
+    assert torch.equal(kernel(x, cond, 1), expected)
 
 
 @pytest.mark.parametrize("overrides", [dict(), dict(noise_conditioning="attention"),
