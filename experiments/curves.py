@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from report import label
+
 HERE = Path(__file__).parent
 
 
@@ -25,7 +27,7 @@ def curves(runs: Path, setup: str, names: list[str] | None, window: int,
     by: dict[str, list[np.ndarray]] = {}
     for result_file in sorted(runs.glob("**/result.json")):
         result = json.loads(result_file.read_text())
-        name = result.get("label", result["run"])          # <run>_<steps>steps when not 1500
+        name = label(result)                              # <run>_<steps>steps when not 1500
         trained = result.get("train", {}).get("steps", 1500)
         if (result.get("setup", "mt10") != setup or (names and name not in names)
                 or (steps and trained != steps)):

@@ -208,7 +208,7 @@ class NativeCachedDenoiser(CachedDenoiser):
                 threads: int | None = None) -> Tensor:
         if torch.compiler.is_compiling():
             return super().forward(x, cond_tokens, step, threads)
-        return self.step_kernel(x, cond_tokens, step, threads).to(x.dtype)
+        return self.step_kernel(x, cond_tokens, step, threads)
 
     def blocks(self, h: Tensor, step: int, threads: int | None) -> Tensor:
         for block in self.native:

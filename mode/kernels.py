@@ -42,6 +42,11 @@ def _cpu_view(t: Tensor, name: str, dtype: torch.dtype) -> np.ndarray:
     return t.detach().numpy()
 
 
+def _f32(t: Tensor, name: str) -> np.ndarray:
+    """A constant (weight, gain, table) as a contiguous float32 numpy array for packing."""
+    return _cpu_view(t.detach().float().contiguous(), name, torch.float32)
+
+
 def _threads(threads: int | None) -> int:
     return torch.get_num_threads() if threads is None else int(threads)
 
@@ -200,18 +205,15 @@ class CachedBlock(_Handled):
                  attn_gain: Tensor, qkv_bias: Tensor, mlp_gain: Tensor, mlp_shift: Tensor | None,
                  ids: Tensor, weights: Tensor, n_heads: int, eps: float, prenorm: bool,
                  dtype: str = "float32"):
-        def f32(t: Tensor, name: str) -> np.ndarray:
-            return _cpu_view(t.detach().float().contiguous(), name, torch.float32)
-
         def bank(b, name):
-            return None if b is None else tuple(f32(t, f"{name}[{i}]") for i, t in enumerate(b))
+            return None if b is None else tuple(_f32(t, f"{name}[{i}]") for i, t in enumerate(b))
 
         self._impl = _C.CachedBlock(
-            f32(qkv_w, "qkv_w"), f32(proj_w, "proj_w"), bank(experts, "experts"),
-            bank(shared, "shared"), f32(q_gain, "q_gain"), f32(k_gain, "k_gain"),
-            f32(attn_gain, "attn_gain"), f32(qkv_bias, "qkv_bias"), f32(mlp_gain, "mlp_gain"),
-            None if mlp_shift is None else f32(mlp_shift, "mlp_shift"),
-            _cpu_view(ids.contiguous(), "ids", torch.int64), f32(weights, "weights"),
+            _f32(qkv_w, "qkv_w"), _f32(proj_w, "proj_w"), bank(experts, "experts"),
+            bank(shared, "shared"), _f32(q_gain, "q_gain"), _f32(k_gain, "k_gain"),
+            _f32(attn_gain, "attn_gain"), _f32(qkv_bias, "qkv_bias"), _f32(mlp_gain, "mlp_gain"),
+            None if mlp_shift is None else _f32(mlp_shift, "mlp_shift"),
+            _cpu_view(ids.contiguous(), "ids", torch.int64), _f32(weights, "weights"),
             int(n_heads), float(eps), bool(prenorm), dtype)
         self.nbytes = self._impl.nbytes
         self._register()
@@ -241,15 +243,13 @@ class CachedDenoiser:
                  head_b: Tensor, noise_token: Tensor | None, action_pos: Tensor,
                  norm_gain: Tensor, c_skip: Tensor, c_out: Tensor, c_in: Tensor, n_cond: int,
                  eps: float):
-        def f32(t: Tensor, name: str) -> np.ndarray:
-            return _cpu_view(t.detach().float().contiguous(), name, torch.float32)
-
         # The native step shares the blocks (reference-counted), so it never outlives them.
         self._impl = _C.CachedDenoiser(
-            [b._impl for b in blocks], f32(action_w, "action_w"), f32(head_w, "head_w"),
-            f32(head_b, "head_b"), None if noise_token is None else f32(noise_token, "noise_token"),
-            f32(action_pos, "action_pos"), f32(norm_gain, "norm_gain"), f32(c_skip, "c_skip"),
-            f32(c_out, "c_out"), f32(c_in, "c_in"), int(n_cond), float(eps))
+            [b._impl for b in blocks], _f32(action_w, "action_w"), _f32(head_w, "head_w"),
+            _f32(head_b, "head_b"),
+            None if noise_token is None else _f32(noise_token, "noise_token"),
+            _f32(action_pos, "action_pos"), _f32(norm_gain, "norm_gain"), _f32(c_skip, "c_skip"),
+            _f32(c_out, "c_out"), _f32(c_in, "c_in"), int(n_cond), float(eps))
         self.nbytes = self._impl.nbytes
 
     def __call__(self, x: Tensor, cond_tokens: Tensor, step: int, threads: int | None = None
