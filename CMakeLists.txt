@@ -37,11 +37,17 @@ if(MODE_SANITIZE)
   add_link_options(-fsanitize=address,undefined)
 endif()
 
+# One file per job: ISA detection, a scalar reference and one file per SIMD ISA (each function
+# carries its own target attribute: no global -m flags, so the library runs on any x86-64 CPU),
+# packing, the block and the denoiser step.
 add_library(mode_kernels STATIC
   csrc/kernels/swiglu_ref.cpp
+  csrc/kernels/isa.cpp
+  csrc/kernels/microkernel_generic.cpp
+  csrc/kernels/microkernel_avx2.cpp
   csrc/kernels/packed.cpp
   csrc/kernels/cached_block.cpp
-  csrc/kernels/cached_denoiser.cpp
+  csrc/kernels/denoiser_step.cpp
   csrc/build_info.cpp)
 target_include_directories(mode_kernels PUBLIC csrc)
 target_link_libraries(mode_kernels PUBLIC Eigen3::Eigen OpenMP::OpenMP_CXX)

@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 import mode
-from mode.nn.denoisers import build_denoiser, preset
+from mode.nn.registry import build_denoiser, preset
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_inference import step_and_chunk, timed  # noqa: E402

@@ -35,7 +35,7 @@ import torch
 
 import mode
 from mode.diffusion import get_sigmas
-from mode.evaluate import memory_mb
+from mode.eval import memory_mb
 
 METHODS = ["uncached_eager", "cached_torch_fp32", "compiled_fp32", "compiled_bf16",
            "cached_torch_bf16", "native_fp32", "native_bf16", "native_int8", "dense_active_eager",
@@ -344,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
             rows += run_case(preset, batch, methods, args, peaks)
     result = {"machine": {"python": sys.version.split()[0], "torch": torch.__version__,
                           "threads": torch.get_num_threads(), "cpu": platform.processor(),
-                          "build": mode.build_info(), "kernel_isa": mode.kernels.kernel_isa(),
+                          "build": mode.build_info(), "kernel_isa": mode.inference.native.kernel_isa(),
                           **peaks},
               "args": vars(args), "rows": rows, "ratios": ratios(rows),
               "flops_check": [flops_check(preset) for preset in args.presets.split(",")]}

@@ -21,7 +21,7 @@ import torch
 
 import mode
 from mode.envs.metaworld import MT10, MetaWorldTask
-from mode.evaluate import evaluate, memory_mb
+from mode.eval import evaluate, memory_mb
 
 
 def inferences(policy_dir: str, n: int) -> dict:

@@ -10,6 +10,7 @@
 
 #include "build_info.h"
 #include "kernels/cached_block.h"
+#include "kernels/isa.h"
 #include "kernels/packed.h"
 #include "kernels/swiglu_ref.h"
 

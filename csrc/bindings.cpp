@@ -13,7 +13,8 @@
 
 #include "build_info.h"
 #include "kernels/cached_block.h"
-#include "kernels/cached_denoiser.h"
+#include "kernels/denoiser_step.h"
+#include "kernels/isa.h"
 #include "kernels/packed.h"
 #include "kernels/swiglu_ref.h"
 
@@ -271,7 +272,7 @@ std::vector<float> finite_vector(const py::array& a, const char* name,
   return v;
 }
 
-std::unique_ptr<mode::CachedDenoiser> make_cached_denoiser(
+std::unique_ptr<mode::DenoiserStep> make_denoiser_step(
     const std::vector<std::shared_ptr<mode::CachedBlock>>& blocks, const py::array& action_w,
     const py::array& head_w, const py::array& head_b, const py::object& noise_token,
     const py::array& action_pos, const py::array& norm_gain, const py::array& c_skip,
@@ -308,14 +309,14 @@ std::unique_ptr<mode::CachedDenoiser> make_cached_denoiser(
   c.norm_gain = finite_vector(norm_gain, "norm_gain", {D});
   c.head_bias = finite_vector(head_b, "head_b", {A});
   std::vector<std::shared_ptr<const mode::CachedBlock>> owned(blocks.begin(), blocks.end());
-  return std::make_unique<mode::CachedDenoiser>(
+  return std::make_unique<mode::DenoiserStep>(
       std::move(c), mode::PackedMatrix(static_cast<const float*>(action_w.data()), D, A,
                                        mode::WeightType::kF32),
       mode::PackedMatrix(static_cast<const float*>(head_w.data()), A, D, mode::WeightType::kF32),
       std::move(owned));
 }
 
-py::array_t<float> cached_denoiser_forward(const mode::CachedDenoiser& self, const py::array& x,
+py::array_t<float> denoiser_step_forward(const mode::DenoiserStep& self, const py::array& x,
                                            const py::array& cond, int64_t step,
                                            int num_threads) {
   check_threads(num_threads);
@@ -395,18 +396,18 @@ PYBIND11_MODULE(_C, m) {
       .def_property_readonly("steps", &mode::CachedBlock::steps)
       .def_property_readonly("nbytes", &mode::CachedBlock::nbytes);
 
-  py::class_<mode::CachedDenoiser>(m, "CachedDenoiser")
-      .def(py::init(&make_cached_denoiser), py::arg("blocks"), py::arg("action_w"),
+  py::class_<mode::DenoiserStep>(m, "DenoiserStep")
+      .def(py::init(&make_denoiser_step), py::arg("blocks"), py::arg("action_w"),
            py::arg("head_w"), py::arg("head_b"), py::arg("noise_token"), py::arg("action_pos"),
            py::arg("norm_gain"), py::arg("c_skip"), py::arg("c_out"), py::arg("c_in"),
            py::arg("n_cond"), py::arg("eps"),
            "One denoising step of the cached model in one call: token embedding, the blocks "
            "(shared with their CachedBlock objects), final RMSNorm, head and EDM skip.")
-      .def("forward", &cached_denoiser_forward, py::arg("x"), py::arg("cond"), py::arg("step"),
+      .def("forward", &denoiser_step_forward, py::arg("x"), py::arg("cond"), py::arg("step"),
            py::arg("num_threads") = 0,
            "x [B, horizon, action_dim], cond [B, n_cond, dim] -> D(x; sigma_step) [B, horizon, "
            "action_dim].")
-      .def_property_readonly("steps", [](const mode::CachedDenoiser& d) { return d.constants().steps; })
-      .def_property_readonly("tokens", &mode::CachedDenoiser::tokens)
-      .def_property_readonly("nbytes", &mode::CachedDenoiser::nbytes);
+      .def_property_readonly("steps", [](const mode::DenoiserStep& d) { return d.constants().steps; })
+      .def_property_readonly("tokens", &mode::DenoiserStep::tokens)
+      .def_property_readonly("nbytes", &mode::DenoiserStep::nbytes);
 }

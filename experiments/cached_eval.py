@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from compare import cacheable, check_episodes
-from mode.evaluate import evaluate
+from mode.eval import evaluate
 
 PATHS = {"pytorch": (False, "float32"), "cached_fp32": (True, "float32"),
          "cached_bf16": (True, "bfloat16")}

@@ -23,7 +23,7 @@ import torch
 
 from compare import MODEL, SETUPS, git_commit, prepare
 from mode.envs.collect import collect_metaworld
-from mode.evaluate import evaluate
+from mode.eval import evaluate
 from mode.train import Trainer
 
 

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from compare import DEFAULT_STEPS, RUNS, SETUPS, cacheable, check_episodes, git_commit, run_label
-from mode.evaluate import evaluate
+from mode.eval import evaluate
 
 
 def long_eval(run_dir: Path, episodes: int, workers: int) -> dict:

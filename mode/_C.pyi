@@ -61,7 +61,7 @@ class CachedBlock:
     steps: int
     nbytes: int
 
-class CachedDenoiser:
+class DenoiserStep:
     def __init__(
         self, blocks: list[CachedBlock], action_w: npt.NDArray[np.float32],
         head_w: npt.NDArray[np.float32], head_b: npt.NDArray[np.float32],

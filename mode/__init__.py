@@ -1,20 +1,18 @@
 """mode: Mixture-of-Denoising-Experts (MoDE) diffusion policies.
 
 Public API: MoDEConfig, MoDE, EDM, sample, count_parameters (the denoiser); compile_cached,
-RouteTable (expert caching); MoDEPolicy, PolicyConfig, DemoDataset, NormStats, write_demos
-(policies and data); build_info.
+CachedMoDE, RouteTable (expert caching); MoDEPolicy, PolicyConfig, CachedPolicy, DemoDataset,
+NormStats, write_demos (policies and data); build_info.
 """
 
 import torch  # noqa: F401  (loads torch's libgomp first, so the extension shares it)
 
-from .config import MoDEConfig
-from .diffusion import EDM, get_sigmas, sample
-from .kernels import build_info
-from .nn import MoDE, count_parameters
-from .route_table import NotCacheableError, RouteTable
-from .cache import CachedMoDE, compile_cached
 from .data import DemoDataset, NormStats, write_demos
-from .policy import CachedPolicy, MoDEPolicy, PolicyConfig
+from .diffusion import EDM, get_sigmas, sample
+from .inference import CachedMoDE, CachedPolicy, NotCacheableError, RouteTable, compile_cached
+from .inference.native import build_info
+from .nn import MoDE, MoDEConfig, count_parameters
+from .policy import MoDEPolicy, PolicyConfig
 
 __version__ = "0.1.0"
 

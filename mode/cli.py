@@ -1,4 +1,4 @@
-"""The `mode` command line: info, collect, train, eval, demo (bench runs from a checkout)."""
+"""The `mode` command line: info, collect, train, eval, demo, bench."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import os
 import sys
 from pathlib import Path
 from typing import Any
+
 
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:
     """key=value pairs; values parsed as JSON when they parse (numbers, booleans), else strings."""
@@ -74,17 +75,17 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from mode.evaluate import evaluate, format_table
+    from mode.eval import evaluate, format_table
 
     out = args.out or str(Path(args.policy) / "eval")
     if args.benchmark.startswith("libero"):
-        from mode.envs.libero import evaluate_libero
+        from mode.eval.libero import evaluate_libero
         if args.policy == "expert":
             raise SystemExit("mode eval: LIBERO ships no scripted expert; pass --policy DIR")
         try:
             info = evaluate_libero(args.policy, args.benchmark, args.episodes_per_task,
                                    args.seeds, out=out, workers=args.workers,
-                                   compiled=args.compiled, dtype=args.dtype,
+                                   compiled=args.compiled, weights=args.weights,
                                    timeout_s=args.episode_timeout)
         except (ValueError, ImportError) as err:
             raise SystemExit(f"mode eval: {err}") from None
@@ -93,7 +94,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     try:
         info = evaluate(None if args.policy == "expert" else args.policy, args.benchmark,
                         args.episodes_per_task, args.seeds, out=out, workers=args.workers,
-                        compiled=args.compiled, dtype=args.dtype, videos=args.videos,
+                        compiled=args.compiled, weights=args.weights, videos=args.videos,
                         timeout_s=args.episode_timeout)
     except ValueError as err:
         raise SystemExit(f"mode eval: {err}") from None
@@ -166,7 +167,10 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--episodes-per-task", type=positive(int), default=10)
     ev.add_argument("--seeds", type=int, nargs="+", default=[0], help="evaluation seeds")
     ev.add_argument("--compiled", action="store_true", help="run through mode.compile_cached")
-    ev.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    ev.add_argument("--weights", "--dtype", dest="weights", default="float32",
+                    choices=["float32", "bfloat16", "int8"],
+                    help="with --compiled: the weight format of compile_cached (--dtype is an "
+                         "alias)")
     ev.add_argument("--videos", type=int, default=0, help="MP4 videos per task (first seed)")
     ev.add_argument("--workers", type=int, default=2, help="simulator processes")
     ev.add_argument("--episode-timeout", type=positive(float), default=600.0,
@@ -185,9 +189,10 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.command == "info":
         import mode
+        from mode.inference.native import kernel_isa
 
         print(json.dumps({"version": mode.__version__, **mode.build_info(),
-                          "kernel_isa": mode.kernels.kernel_isa()}, indent=2))
+                          "kernel_isa": kernel_isa()}, indent=2))
         return 0
     if args.command == "train":
         return cmd_train(args)

@@ -60,10 +60,10 @@ def chunk_latency(policy: Any, fast: Any, obs: dict[str, Any], repeats: int = 20
 def run_demo(out: str | Path = "mode-demo", tasks: str = "mt10", demos_per_task: int = 25,
              train_minutes: float = 6.0, eval_episodes: int = 5, eval_seeds: tuple[int, ...] = (0,),
              workers: int = 2, fresh: bool = False) -> dict[str, Any]:
-    from . import compile_cached
+    from .inference import compile_cached
     from .envs.collect import collect_metaworld
     from .envs.metaworld import MetaWorldTask, policy_obs, resolve_tasks
-    from .evaluate import evaluate, format_table
+    from .eval import evaluate, format_table
     from .policy import MoDEPolicy
     from .train import Trainer, TrainConfig, prepare_run
 

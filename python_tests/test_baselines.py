@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import mode
-from mode.nn.denoisers import build_denoiser, preset
+from mode.nn.registry import build_denoiser, preset
 from policy_fixtures import make_file, tiny_policy
 
 
@@ -122,7 +122,7 @@ def dataset(tmp_path_factory):
     ("dp-cnn", dict(down_dims=[16, 32], n_groups=8, noise_embed_dim=16)),
     ("dp-t", dict(embed_dim=32, n_layers=2, n_heads=4, dropout=0.0))])
 def test_baseline_policies_round_trip_and_refuse_caching(dataset, tmp_path, arch, overrides):
-    from mode.policy import collate
+    from mode.data import collate
     policy = tiny_policy(dataset, architecture=arch, model_overrides=overrides,
                          replace_model_overrides=True)
     assert policy.config.architecture == arch

@@ -82,8 +82,14 @@ def test_token_routing_is_refused():
 
 def test_bad_arguments():
     model = mode.MoDE(tiny_config()).eval()
-    with pytest.raises(ValueError, match="dtype"):
-        mode.compile_cached(model, dtype="float8")
+    with pytest.raises(ValueError, match="weights='float8'"):
+        mode.compile_cached(model, dtype="float8")          # dtype: an alias of weights
+    with pytest.raises(ValueError, match="weights='float8'"):
+        mode.compile_cached(model, weights="float8")
+    with pytest.raises(ValueError, match="disagree"):
+        mode.compile_cached(model, weights="int8", dtype="bfloat16")
+    with pytest.raises(ValueError, match="native backend only"):
+        mode.compile_cached(model, weights="int8", backend="torch")
     with pytest.raises(ValueError, match="backend"):
         mode.compile_cached(model, backend="gpu")
     fast = mode.compile_cached(model)
@@ -161,7 +167,7 @@ def test_int8_weights_are_close_and_native_only():
 
 def test_generic_kernels_give_the_same_sampling():
     """The fallback for CPUs without AVX2 runs the same packed layout."""
-    from mode import kernels
+    from mode.inference import native as kernels
     cfg = tiny_config(n_layers=2, shared_expert=True)
     model = trained_like(mode.MoDE(cfg))
     cond = random_cond(cfg, 2)
@@ -213,7 +219,7 @@ def test_native_step_rejects_bad_calls():
                 head_b=torch.zeros(A), noise_token=torch.zeros(S, D), action_pos=torch.zeros(H, D),
                 norm_gain=torch.ones(D), c_skip=torch.ones(S), c_out=torch.ones(S),
                 c_in=torch.ones(S), n_cond=3, eps=1e-6)
-    assert mode.kernels.CachedDenoiser(**args)(x, cond, 2).shape == x.shape
+    assert mode.inference.native.DenoiserStep(**args)(x, cond, 2).shape == x.shape
     for change, match in ((dict(c_skip=torch.ones(S + 1)), "c_skip: dimension 0 must be 3"),
                           (dict(c_out=torch.tensor([1.0, float("nan"), 1.0])), "c_out: must be finite"),
                           (dict(noise_token=torch.zeros(S, D + 1)), "noise_token: dimension 1"),
@@ -222,12 +228,12 @@ def test_native_step_rejects_bad_calls():
                           (dict(n_cond=-1), "n_cond must be >= 0"),
                           (dict(eps=0.0), "eps must be positive")):
         with pytest.raises(ValueError, match=match):
-            mode.kernels.CachedDenoiser(**{**args, **change})
+            mode.inference.native.DenoiserStep(**{**args, **change})
     other = mode.compile_cached(mode.MoDE(tiny_config(n_layers=1, embed_dim=16, n_heads=2)).eval(),
                                 steps=3).layers
     with pytest.raises(ValueError, match="every block must have dim 32"):
-        mode.kernels.CachedDenoiser(**{**args, "blocks": blocks + other})
-    kernel = mode.kernels.CachedDenoiser(**args)
+        mode.inference.native.DenoiserStep(**{**args, "blocks": blocks + other})
+    kernel = mode.inference.native.DenoiserStep(**args)
     expected = kernel(x, cond, 1)
     del args, blocks, fast, other
     gc.collect()                            # the native step keeps its blocks alive

@@ -12,7 +12,7 @@ import threading
 import torch
 
 import mode
-from mode.threads import ThreadGovernor
+from mode.inference.threads import ThreadGovernor
 from policy_fixtures import make_file, tiny_policy
 
 

@@ -76,7 +76,7 @@ def test_derived_token_layout():
     (dict(sigma_data=float("inf")), "sigma_data"),
 ])
 def test_every_denoiser_checks_the_token_layout_alike(arch, name, overrides, field):
-    from mode.nn.denoisers import preset
+    from mode.nn.registry import preset
     with pytest.raises(ValueError, match=rf"{name}\.{field}="):
         preset(arch, "small", **overrides)
     assert preset(arch, "small", sigma_data=1).sigma_data == 1.0      # stored as a float
@@ -99,6 +99,6 @@ def test_policy_config_refuses_a_bad_sampler_at_load_time(key, value, match):
 
 
 def test_dp_t_config_refuses_a_non_number():
-    from mode.nn.denoisers import preset
+    from mode.nn.registry import preset
     with pytest.raises(ValueError, match=r"DPTConfig\.dropout='0.1'"):
         preset("dp-t", "small", dropout="0.1")

@@ -13,7 +13,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from mode.draws import BatchDraws
+from mode.utils.draws import BatchDraws
 from policy_fixtures import make_file
 
 

@@ -16,7 +16,7 @@ import mode  # noqa: E402
 from mode.cli import main  # noqa: E402
 from mode.envs.collect import collect_metaworld  # noqa: E402
 from mode.envs.runner import WorkerStartError  # noqa: E402
-from mode.evaluate import FORMAT, evaluate  # noqa: E402
+from mode.eval import FORMAT, evaluate  # noqa: E402
 
 TINY = dict(embed_dim=32, n_layers=2, n_heads=4, attn_dropout=0.0, resid_dropout=0.0,
             mlp_dropout=0.0)

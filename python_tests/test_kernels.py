@@ -7,7 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import mode
-from mode import _C, kernels
+from mode import _C
+from mode.inference import native as kernels
 from mode.nn import SwiGLUExperts, swiglu_reference
 
 
@@ -234,7 +235,7 @@ def test_packed_kernels_reject_bad_input():
         lin(torch.randn(3, 5))
     with pytest.raises(ValueError, match="bias: dimension 0 must be 8"):
         lin(torch.randn(3, 4), torch.randn(7))
-    with pytest.raises(ValueError, match="weight dtype must be"):
+    with pytest.raises(ValueError, match="weight format must be"):
         kernels.PackedLinear(torch.randn(8, 4), "float16")
     with pytest.raises(ValueError, match="both dimensions must be positive"):
         kernels.PackedLinear(torch.randn(0, 4))

@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from mode.language import FrozenTextEncoder, TaskTable
+from mode.policy.language import FrozenTextEncoder, TaskTable
 
 
 def test_task_table_embeds_known_instructions_and_rejects_others():

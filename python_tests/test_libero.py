@@ -17,7 +17,7 @@ import torch  # noqa: E402
 import mode  # noqa: E402
 from mode.envs.libero import quat_to_axis_angle, require_libero, state_vector  # noqa: E402
 from mode.data.hdf5 import DatasetError  # noqa: E402
-from mode.policy import collate  # noqa: E402
+from mode.data import collate  # noqa: E402
 from mode.train import prepare_run  # noqa: E402
 
 INSTRUCTION = "put the bowl on the plate"

@@ -18,7 +18,7 @@ import mode  # noqa: E402
 from mode.envs import INSTRUCTIONS, MT10, MT50, MetaWorldTask, ScriptedExpert, resolve_tasks  # noqa: E402
 from mode.envs.collect import collect_metaworld, collect_seed  # noqa: E402
 from mode.envs.metaworld import policy_obs  # noqa: E402
-from mode.evaluate import FORMAT, eval_seed, evaluate  # noqa: E402
+from mode.eval import FORMAT, eval_seed, evaluate  # noqa: E402
 
 
 def test_an_instruction_for_every_metaworld_task():

@@ -6,7 +6,8 @@ import torch
 
 import mode
 from mode.nn.encoders import FiLMResNet, random_shift
-from mode.policy import CheckpointError, collate
+from mode.data import collate
+from mode.policy import CheckpointError
 from policy_fixtures import TASKS, make_file, tiny_policy
 
 

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from mode.threads import ThreadGovernor
+from mode.inference.threads import ThreadGovernor
 
 
 @pytest.fixture

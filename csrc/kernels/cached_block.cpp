@@ -4,15 +4,12 @@
 
 #include <algorithm>
 #include <cmath>
-#include <stdexcept>
 #include <string>
+
+#include "kernels/check.h"
 
 namespace mode {
 namespace {
-
-void require(bool ok, const std::string& what) {
-  if (!ok) throw std::invalid_argument(what);
-}
 
 // Causal softmax attention with qk-norm over the few tokens of each sample.
 // qkv: [batch * tokens, 3, heads, hd]; y: [batch * tokens, heads * hd].

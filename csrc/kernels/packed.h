@@ -22,10 +22,6 @@ constexpr int64_t kPanel = 16;
 WeightType parse_weight_type(const std::string& name);  // "float32" | "bfloat16" | "int8"
 std::string weight_type_name(WeightType t);
 
-// Which micro-kernel runs: "avx2" (AVX2 + FMA, chosen when the CPU has them) or "generic".
-std::string kernel_isa();
-void set_kernel_isa(const std::string& isa);  // "auto", "avx2" or "generic"; throws if unsupported
-
 class PackedMatrix {
  public:
   // src: W [n, k] row-major fp32. rows: for each packed row, the source row index or -1 for a zero

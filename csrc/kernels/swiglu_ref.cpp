@@ -4,9 +4,10 @@
 
 #include <Eigen/Core>
 #include <cmath>
-#include <stdexcept>
 #include <string>
 #include <vector>
+
+#include "kernels/check.h"
 
 namespace mode {
 namespace {
@@ -15,10 +16,6 @@ using RowMat = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMa
 using ConstMap = Eigen::Map<const RowMat>;
 using ConstStridedMap = Eigen::Map<const RowMat, 0, Eigen::OuterStride<>>;
 using ConstRowVec = Eigen::Map<const Eigen::RowVectorXf>;
-
-void require(bool ok, const std::string& what) {
-  if (!ok) throw std::invalid_argument(what);
-}
 
 }  // namespace
 

@@ -8,7 +8,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..draws import BatchDraws, as_draws
+from ..utils.draws import BatchDraws, as_draws
 
 DENSITIES = ("loglogistic", "lognormal", "loguniform")
 
@@ -94,7 +94,7 @@ class EDM:
         x = a + sigma n; the network regresses (a - c_skip x) / c_out with plain MSE (EDM's
         weighting 1/c_out^2 on ||D - a||^2). `mask` [B, chunk] (1 = real action, 0 = padding)
         excludes padded steps. Returns (mse + lb_weight * lb_loss, {"mse", "lb_loss", "sigma"}).
-        `generator` may be a mode.draws.BatchDraws (one data-parallel shard); `mask_total`, the
+        `generator` may be a mode.utils.draws.BatchDraws (one data-parallel shard); `mask_total`, the
         number of real steps over all shards, makes the shards' losses sum to the global mean.
         `dim_mask` [B, A] (dataset mixtures) averages each step's error over real action
         dimensions only.

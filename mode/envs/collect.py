@@ -5,7 +5,7 @@ MAX_STEPS steps). Only successful episodes are kept; a task whose expert fails g
 attempts on new seeds (up to `max_attempts` per demonstration asked for), and the expert's success
 rate is reported. Episodes are streamed into the file as they finish, so image datasets never
 sit in memory whole. Layout seeds: task index (in MT50 order) * 1,000,000 + attempt number, far
-from the evaluation seeds (see mode.evaluate).
+from the evaluation seeds (see mode.eval.metaworld).
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ def collect_metaworld(tasks: str | list[str], episodes: int, out: str | Path,
         report[task]["attempts"] = episodes
     bar = None
     if progress:
-        from ..progress import progress_bar
+        from ..utils.progress import progress_bar
         bar = progress_bar(episodes * len(names), "collect")
 
     def stream() -> Iterator[dict[str, Any]]:

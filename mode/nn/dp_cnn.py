@@ -18,9 +18,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..config import TokenLayout, check_ints
+from ..utils.validation import check_ints
 from .embeddings import NoiseEmbedding
-from .transformer import DenoiserOutput, check_denoiser_inputs
+from .denoiser import DenoiserOutput, TokenLayout, check_denoiser_inputs
 
 
 @dataclass

@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from ..config import TokenLayout, check_finite_numbers, check_ints
+from ..utils.validation import check_finite_numbers, check_ints
 from .embeddings import NoiseEmbedding
-from .transformer import DenoiserOutput, check_denoiser_inputs
+from .denoiser import DenoiserOutput, TokenLayout, check_denoiser_inputs
 
 
 @dataclass

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 from torch import Tensor, nn
 
-from ..config import MoDEConfig
+from .config import MoDEConfig
 from .experts import SwiGLUExperts
 from .router import Router, Routing, load_balancing_loss, select_experts
 
@@ -22,11 +24,13 @@ class MoELayer(nn.Module):
         D, H = cfg.embed_dim, cfg.expert_hidden
         self.experts = SwiGLUExperts(cfg.n_routed_experts, D, H, cfg.mlp_dropout)
         self.shared = SwiGLUExperts(1, D, H, cfg.mlp_dropout) if cfg.shared_expert else None
-        self.router = Router(D, cfg.n_routed_experts, cfg.router_init_std) if cfg.has_router else None
+        self.router = (Router(D, cfg.n_routed_experts, cfg.router_init_std, cfg.router)
+                       if cfg.has_router else None)
         # False when fine-tuning with frozen routers: training then routes like evaluation.
         self.sample_routing = True
-        # Set by data-parallel training: averages the load-balancing fractions over shards.
-        self.reduce_fraction = None
+        # Set by data-parallel training (MoDE.set_fraction_reducer): averages the
+        # load-balancing fractions over shards.
+        self.reduce_fraction: Callable[[Tensor], Tensor] | None = None
 
     def route(self, x: Tensor, noise_emb: Tensor,
               generator: torch.Generator | None = None) -> Routing | None:

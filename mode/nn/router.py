@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..draws import BatchDraws, as_draws
+from ..utils.draws import BatchDraws, as_draws
 
 
 class Routing(NamedTuple):
@@ -23,13 +23,28 @@ class Routing(NamedTuple):
     probs: Tensor    # [B, T, E] full router softmax
 
 
-class Router(nn.Module):
-    """Linear(D, 2D) -> GELU -> Linear(2D, E), weights truncated-normal(0.02), zero biases."""
+ROUTER_NETS = ("mlp", "linear")
 
-    def __init__(self, dim: int, n_experts: int, init_std: float):
+
+class Router(nn.Module):
+    """Router probabilities softmax(net(x)); weights truncated-normal(init_std), zero biases.
+
+    net "mlp" (default): Linear(D, 2D) -> GELU -> Linear(2D, E), as in the authors' code.
+    net "linear": one Linear(D, E), the paper's formula softmax(phi W_R) (plus a bias).
+    """
+
+    def __init__(self, dim: int, n_experts: int, init_std: float, net: str = "mlp"):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, n_experts))
-        for layer in (self.net[0], self.net[2]):
+        if net not in ROUTER_NETS:
+            raise ValueError(f"Router: net={net!r} must be one of {ROUTER_NETS}")
+        if net == "mlp":
+            self.net = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(),
+                                     nn.Linear(2 * dim, n_experts))
+        else:
+            self.net = nn.Sequential(nn.Linear(dim, n_experts))
+        for layer in self.net:
+            if not isinstance(layer, nn.Linear):
+                continue
             nn.init.trunc_normal_(layer.weight, std=init_std, a=-2 * init_std, b=2 * init_std)
             nn.init.zeros_(layer.bias)
 
@@ -47,7 +62,7 @@ def select_experts(probs: Tensor, k: int, sample: bool,
 
     sample=True: k draws without replacement from probs (training), by the Gumbel-top-k trick:
     the top k of log p + Gumbel noise are distributed exactly as k sequential draws without
-    replacement, and the uniforms are drawn per sample (mode.draws), so data-parallel shards draw
+    replacement, and the uniforms are drawn per sample (mode.utils.draws), so data-parallel shards draw
     what one process would. sample=False: deterministic top-k. The weights are gathered from
     probs, so gradients reach the router through them.
     """

@@ -2,56 +2,18 @@
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Callable
 
 import torch
 from torch import Tensor, nn
 
-from ..config import MoDEConfig
 from .attention import CausalSelfAttention
+from .config import MoDEConfig
+from .denoiser import DenoiserOutput, check_denoiser_inputs
 from .embeddings import NoiseEmbedding
 from .moe import MoELayer
 from .norm import RMSNorm
 from .router import Routing
-
-
-class DenoiserOutput(NamedTuple):
-    out: Tensor                    # [B, chunk, action_dim] raw network output F
-    lb_loss: Tensor                # scalar: load-balancing loss averaged over layers
-    routing: list[Routing | None]  # one entry per block (None where a layer has no router)
-
-
-def check_denoiser_inputs(cfg: Any, x: Tensor, c_noise: Tensor, cond: dict[str, Tensor]) -> None:
-    """The input contract every denoiser shares; raises ValueError naming the offending input
-    (shape, dtype, unknown key). `cfg` has action_horizon, action_dim, goal_dim, n_obs_tokens,
-    obs_dim."""
-    if not isinstance(x, Tensor) or x.dim() != 3 or x.shape[1:] != (cfg.action_horizon,
-                                                                     cfg.action_dim):
-        raise ValueError(f"x: expected [B, {cfg.action_horizon}, {cfg.action_dim}], got "
-                         f"{tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__}")
-    if not x.is_floating_point():
-        raise ValueError(f"x: expected a floating dtype, got {x.dtype}")
-    B = x.shape[0]
-    if not isinstance(c_noise, Tensor) or c_noise.shape != (B,):
-        raise ValueError(f"c_noise: expected shape [{B}], got "
-                         f"{tuple(c_noise.shape) if isinstance(c_noise, Tensor) else c_noise}")
-    if not isinstance(cond, dict):
-        raise ValueError(f"cond: expected a dict of tensors, got {type(cond).__name__}")
-    expected = {"goal": (B, cfg.goal_dim)}
-    if cfg.n_obs_tokens:
-        expected["obs"] = (B, cfg.n_obs_tokens, cfg.obs_dim)
-    unknown = sorted(set(cond) - set(expected))
-    missing = sorted(set(expected) - set(cond))
-    if unknown or missing:
-        raise ValueError(f"cond: missing keys {missing}, unknown keys {unknown}; "
-                         f"expected {sorted(expected)}")
-    for key, shape in expected.items():
-        t = cond[key]
-        if not isinstance(t, Tensor) or tuple(t.shape) != shape:
-            raise ValueError(f"cond[{key!r}]: expected shape {list(shape)}, got "
-                             f"{tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__}")
-        if not t.is_floating_point():
-            raise ValueError(f"cond[{key!r}]: expected a floating dtype, got {t.dtype}")
 
 
 class Block(nn.Module):
@@ -129,6 +91,21 @@ class MoDE(nn.Module):
             if lin is not None:
                 nn.init.normal_(lin.weight, std=0.02)
         nn.init.zeros_(self.head.bias)
+
+    def freeze_routers(self) -> None:
+        """Fine-tuning as in the paper: routers frozen and deterministic (top-k in training
+        too), load-balancing loss off (lb_weight 0)."""
+        for block in self.blocks:
+            if block.moe.router is not None:
+                block.moe.router.requires_grad_(False)
+            block.moe.sample_routing = False
+        self.cfg.lb_weight = 0.0
+
+    def set_fraction_reducer(self, reduce: Callable[[Tensor], Tensor] | None) -> None:
+        """Data-parallel training: `reduce` averages each layer's load-balancing fractions f_i
+        over the shards (None: this process's batch alone)."""
+        for block in self.blocks:
+            block.moe.reduce_fraction = reduce
 
     def check_inputs(self, x: Tensor, c_noise: Tensor, cond: dict[str, Tensor]) -> None:
         """Raise ValueError naming the offending input (shape, dtype, unknown key)."""

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .diffusion import EDM
-from .nn import MoDE, select_experts
+from ..diffusion import EDM
+from ..nn import MoDE, select_experts
 
 
 class NotCacheableError(ValueError):

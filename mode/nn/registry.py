@@ -1,8 +1,7 @@
 """The denoiser architectures a policy can use, by name: MoDE and the paper's two baselines.
 
-Every denoiser takes forward(x [B, chunk, A], c_noise [B], cond {"goal", "obs"}) and returns a
-DenoiserOutput, so EDM, the sampler, the policy and the trainer treat them alike. Presets:
-"paper" (the paper's sizes) and "small" (for a CPU) for each architecture.
+Each follows the contract of nn/denoiser.py. Presets: "paper" (the paper's sizes) and "small"
+(for a CPU) for each architecture.
 """
 
 from __future__ import annotations
@@ -11,7 +10,7 @@ from typing import Any, Union
 
 from torch import nn
 
-from ..config import MoDEConfig
+from .config import MoDEConfig
 from .dp_cnn import DPCNN, DPCNNConfig
 from .dp_transformer import DPTConfig, DPTransformer
 from .transformer import MoDE

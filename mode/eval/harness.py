@@ -1,15 +1,13 @@
-"""Evaluation in simulation: parallel rollouts on held-out layouts, eval_info.json, plots, videos.
+"""The rollout harness every benchmark driver shares: episodes in an EpisodePool, failures
+recorded with their errors, per-task / per-seed summaries, eval_info.json.
 
-For each evaluation seed s, task and episode k the layout is drawn from
-eval_seed(s, task, k) = 10^9 + s * 10^6 + task index * 10^3 + k, disjoint from every collection
-seed (< 5 * 10^7, mode.envs.collect). The sampler's noise is seeded from the same number, so a
-rollout is reproducible. Success is averaged per task and over tasks for each seed; the spread is
-the standard deviation over seeds. An episode whose simulator raises, crashes or hangs past
-`timeout_s` is recorded as a failure with its error, and the evaluation goes on.
+An episode whose simulator raises, crashes or hangs past `timeout_s` is recorded as a failure with
+its error, and the evaluation goes on. Success is averaged per task and over tasks for each seed;
+the spread is the standard deviation over seeds.
 
 eval_info.json (format "mode-eval/1"):
-  {"format", "benchmark", "policy", "agent", "compiled", "dtype", "tasks", "seeds",
-   "episodes_per_task",
+  {"format", "benchmark", "policy", "agent", "compiled", "dtype" (the weight format), "tasks",
+   "seeds", "episodes_per_task",
    "episodes": [{"task", "seed", "episode", "layout_seed", "success", "length", "wall_s",
                  "step_ms_mean", "replans", "replan_ms_median", "error", "video"}],
    "per_task": {task: {"success_mean", "success_std", "per_seed", "mean_length", "episodes"}},
@@ -30,20 +28,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .envs.metaworld import MT50, MetaWorldTask, ScriptedExpert, resolve_tasks
-from .envs.runner import EpisodePool
+from ..envs.runner import EpisodePool
+from ..inference import compile_cached
+from ..policy import MoDEPolicy
+from .plots import plot_success
 
 FORMAT = "mode-eval/1"
-EVAL_SEED_BASE = 1_000_000_000
-MAX_EPISODES_PER_TASK = 1000
-
-
-def eval_seed(seed: int, task: str, episode: int) -> int:
-    if not 0 <= episode < MAX_EPISODES_PER_TASK:
-        raise ValueError(f"episode {episode}: at most {MAX_EPISODES_PER_TASK} per task and seed")
-    if not 0 <= seed < 1000:
-        raise ValueError(f"evaluation seed {seed}: must be in [0, 1000)")
-    return EVAL_SEED_BASE + seed * 1_000_000 + MT50.index(task) * 1000 + episode
 
 
 def rollout(env: Any, agent: Any, layout_seed: int, video: str | None = None,
@@ -93,45 +83,18 @@ def write_video(path: str, frames: list[np.ndarray], fps: int = 30) -> str | Non
         return f"not written: {type(err).__name__}: {err}"
 
 
-def load_agent(policy: str, compiled: bool, dtype: str) -> Any:
-    """A saved instruction-conditioned policy, optionally through compile_cached."""
-    from .cache import compile_cached
-    from .policy import MoDEPolicy
+def load_agent(policy: str, compiled: bool, weights: str) -> Any:
+    """A saved instruction-conditioned policy, optionally through compile_cached in the weight
+    format `weights`."""
     agent = MoDEPolicy.from_pretrained(policy)
     if agent.config.goal != "task":
         raise ValueError(f"{policy}: a goal-state policy needs goal states; simulation "
                          "evaluation runs instruction-conditioned policies (goal='task')")
-    return compile_cached(agent, dtype=dtype) if compiled else agent
+    return compile_cached(agent, weights=weights) if compiled else agent
 
 
 def policy_config(agent: Any) -> Any:
     return getattr(agent, "policy", agent).config
-
-
-def make_agent_episode(policy: str | None, compiled: bool = False, dtype: str = "float32",
-                       video_camera: str = "corner", video_size: int = 224
-                       ) -> Callable[[dict], dict]:
-    """Episode factory for EpisodePool. policy=None drives Meta-World's scripted expert."""
-    agent = None
-    cameras: tuple[str, ...] = ()
-    size, state = 128, True
-    if policy is not None:
-        agent = load_agent(policy, compiled, dtype)
-        cfg = policy_config(agent)
-        if cfg.state_key is not None and cfg.state_dim != 39:
-            raise ValueError(f"{policy}: state_dim {cfg.state_dim}, Meta-World states are 39-d")
-        cameras, size, state = tuple(cfg.cameras), cfg.image_size, cfg.state_key is not None
-    envs: dict[str, MetaWorldTask] = {}
-
-    def episode(job: dict) -> dict:
-        task = job["task"]
-        if task not in envs:
-            envs[task] = MetaWorldTask(task, cameras, size, state)
-        out = rollout(envs[task], agent if agent is not None else ScriptedExpert(task),
-                      job["layout_seed"], job.get("video"), video_camera, video_size)
-        return {**out, "worker_pid": os.getpid(), "worker_rss_mb": memory_mb()[0]}
-
-    return episode
 
 
 def memory_mb() -> tuple[float, float] | tuple[None, None]:
@@ -183,36 +146,6 @@ def summarize(episodes: list[dict], tasks: list[str], seeds: list[int]) -> dict[
     return {"per_task": per_task, "per_seed": per_seed, "aggregate": aggregate}
 
 
-def evaluate(policy: str | None, tasks: str | list[str] = "mt10", episodes_per_task: int = 10,
-             seeds: list[int] | tuple[int, ...] = (0,), out: str | Path | None = None,
-             workers: int = 2, compiled: bool = False, dtype: str = "float32", videos: int = 0,
-             timeout_s: float = 600.0, progress: bool = True) -> dict[str, Any]:
-    """Roll out `policy` (a saved policy directory; None = the scripted expert) on Meta-World and
-    return the eval_info dict (also written to out/eval_info.json with out/success.png when
-    `out` is set)."""
-    names = resolve_tasks(tasks)
-    seeds = check_seeds(seeds, episodes_per_task, policy)
-    out = Path(out) if out is not None else None
-    jobs = []
-    for s in seeds:
-        for task in names:
-            for k in range(episodes_per_task):
-                job = {"task": task, "seed": s, "episode": k,
-                       "layout_seed": eval_seed(s, task, k)}
-                if out is not None and s == seeds[0] and k < videos:
-                    job["video"] = str(out / "videos" / f"{task}_seed{s}_ep{k}.mp4")
-                jobs.append(job)
-    return run_evaluation("mode.evaluate:make_agent_episode",
-                          {"policy": None if policy is None else str(policy),
-                           "compiled": compiled, "dtype": dtype},
-                          jobs, names, seeds, out, workers, timeout_s, progress,
-                          {"benchmark": "metaworld", "policy": None if policy is None else
-                           str(policy), "agent": "scripted-expert" if policy is None else
-                           "policy", "compiled": compiled,
-                           "dtype": dtype if compiled else "float32",
-                           "episodes_per_task": episodes_per_task})
-
-
 def check_seeds(seeds: Any, episodes_per_task: int, policy: str | None) -> list[int]:
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
@@ -236,7 +169,7 @@ def run_evaluation(factory: str, factory_args: dict[str, Any], jobs: list[dict],
         pool.submit(job)
     bar = None
     if progress:
-        from .progress import progress_bar
+        from ..utils.progress import progress_bar
         bar = progress_bar(len(jobs), "eval")
     t0 = time.perf_counter()
     episodes = []
@@ -270,42 +203,3 @@ def run_evaluation(factory: str, factory_args: dict[str, Any], jobs: list[dict],
     return info
 
 
-def plot_success(info: dict[str, Any], path: Path) -> str | None:
-    """Bar chart of per-task success (mean over seeds, spread as error bars)."""
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return None
-    tasks = info["tasks"]
-    means = [info["per_task"][t]["success_mean"] for t in tasks]
-    stds = [info["per_task"][t]["success_std"] for t in tasks]
-    fig, ax = plt.subplots(figsize=(max(6, 0.45 * len(tasks) + 2), 4))
-    ax.bar(range(len(tasks)), means, yerr=stds, color="#4C72B0", capsize=3)
-    ax.set_xticks(range(len(tasks)), [t.removesuffix("-v3") for t in tasks], rotation=60,
-                  ha="right", fontsize=8)
-    ax.set_ylim(0, 1.05)
-    ax.set_ylabel("success rate")
-    agg = info["aggregate"]
-    ax.set_title(f"{info['agent']}: mean {agg['success_mean']:.2f} +- {agg['success_std']:.2f} "
-                 f"over seeds {info['seeds']}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return str(path)
-
-
-def format_table(info: dict[str, Any]) -> str:
-    rows = [f"{'task':<30} {'success':>8} {'+-':>6} {'length':>7}"]
-    for task in info["tasks"]:
-        t = info["per_task"][task]
-        rows.append(f"{task:<30} {t['success_mean']:>8.2f} {t['success_std']:>6.2f} "
-                    f"{t['mean_length']:>7.1f}")
-    a = info["aggregate"]
-    rows.append(f"{'mean':<30} {a['success_mean']:>8.2f} {a['success_std']:>6.2f}")
-    lat = (f"; replan latency median {a['replan_ms_median']:.1f} ms, p95 "
-           f"{a['replan_ms_p95']:.1f} ms" if a["replan_ms_median"] is not None else "")
-    rows.append(f"{a['episodes']} episodes ({a['failed_with_error']} with errors) in "
-                f"{a['wall_s']:.1f} s; mean step latency {a['step_ms_mean'] or 0:.2f} ms{lat}")
-    return "\n".join(rows)

@@ -1,5 +1,4 @@
-"""Training a MoDEPolicy on demonstrations: AdamW, warm-up/hold/cosine schedule, EMA, atomic
-checkpoints and exact resume.
+"""Training a MoDEPolicy on demonstrations: the loop, atomic checkpoints and exact resume.
 
 Checkpoints live in <out>/checkpoints/step_<n>/ (policy weights, EMA weights, normalisation,
 config as safetensors/JSON; optimizer, RNG and data-order state in train_state.pt, read back with
@@ -17,126 +16,28 @@ import math
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Callable, Iterator
 
 import torch
-from torch import nn
 
-from .atomic import atomic_write
-from .config import check_finite_numbers, check_ints
-from .data import DemoDataset
-from .data.mixture import MixtureDataset
+from ..data import DemoDataset, collate
+from ..data.mixture import MixtureDataset
+from ..nn import MoDE
+from ..policy import MoDEPolicy
+from ..utils.atomic import atomic_write
+from ..utils.draws import BatchDraws
+from .config import TrainConfig
 from .distributed import DataParallel
-from .draws import BatchDraws
-from .policy import MoDEPolicy, collate
-
-
-@dataclass
-class TrainConfig:
-    steps: int = 2000
-    batch_size: int = 64
-    lr: float = 1e-4
-    beta1: float = 0.9
-    beta2: float = 0.95
-    weight_decay: float = 0.05
-    """Applied to matrices and conv kernels only; biases, norm gains, positional and task
-    embeddings are exempt (decaying them only shrinks offsets and scales)."""
-    warmup_frac: float = 0.02
-    """Linear warm-up from 0.1x lr over this fraction of the steps, then hold_frac at lr, then
-    cosine to 0 (MODE_FACTS section 6)."""
-    hold_frac: float = 0.08
-    ema: bool = True
-    ema_max: float = 0.9999
-    grad_accum: int = 1
-    bf16: bool = False
-    """bf16 autocast for the forward pass (weights and optimizer stay fp32)."""
-    seed: int = 0
-    ckpt_every: int = 500
-    log_every: int = 50
-    num_workers: int = 0
-    val_every: int = 0
-    """Every this many steps (0 = never): action MSE of sampled chunks on the validation set,
-    with the EMA weights, and the rollout hook."""
-    val_windows: int = 256
-    freeze_routers: bool = False
-    """Fine-tuning: routers frozen and deterministic, load-balancing loss off (the paper)."""
-    progress: bool = True
-    tensorboard: bool = False
-    """Write loss, lr and validation figures to <out>/tensorboard (needs `pip install
-    tensorboard`; refused with that hint when it is missing)."""
-
-    def __post_init__(self) -> None:
-        check_ints(self, ("steps", "batch_size", "grad_accum", "ckpt_every", "log_every"))
-        check_ints(self, ("seed", "num_workers", "val_every", "val_windows"), minimum=0)
-        check_finite_numbers(self, ("lr", "beta1", "beta2", "weight_decay", "warmup_frac",
-                                    "hold_frac", "ema_max"))
-        if not self.lr > 0:
-            raise ValueError(f"TrainConfig.lr={self.lr!r}: must be > 0")
-        if self.weight_decay < 0:
-            raise ValueError(f"TrainConfig.weight_decay={self.weight_decay!r}: must be >= 0")
-        for name in ("beta1", "beta2", "ema_max"):
-            if not 0 <= getattr(self, name) < 1:
-                raise ValueError(f"TrainConfig.{name}={getattr(self, name)!r}: must be in [0, 1)")
-        if min(self.warmup_frac, self.hold_frac) < 0 or self.warmup_frac + self.hold_frac > 1:
-            raise ValueError("TrainConfig.warmup_frac and hold_frac must be >= 0 with a sum "
-                             f"<= 1, got {self.warmup_frac} and {self.hold_frac}")
-
-
-def lr_factor(step: int, total: int, warmup_frac: float, hold_frac: float) -> float:
-    """Multiplier of the base lr at optimizer step `step` (0-based)."""
-    warm, hold = int(warmup_frac * total), int(hold_frac * total)
-    if step < warm:
-        return 0.1 + 0.9 * step / max(warm, 1)
-    if step < warm + hold:
-        return 1.0
-    rest = max(total - warm - hold, 1)
-    return 0.5 * (1 + math.cos(math.pi * min(step - warm - hold, rest) / rest))
-
-
-class EMA:
-    """Exponential moving average of the trainable weights; decay warms up as
-    1 - (1 + step)^(-2/3), capped at `max_decay`."""
-
-    def __init__(self, model: nn.Module, max_decay: float = 0.9999):
-        self.max_decay = max_decay
-        self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items()}
-
-    def decay(self, step: int) -> float:
-        return min(1 - (1 + step) ** (-2 / 3), self.max_decay)
-
-    @torch.no_grad()
-    def update(self, model: nn.Module, step: int) -> None:
-        d = self.decay(step)
-        for k, v in model.state_dict().items():
-            if v.is_floating_point():
-                self.shadow[k].mul_(d).add_(v.detach(), alpha=1 - d)
-            else:
-                self.shadow[k].copy_(v)
-
-
-def param_groups(policy: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
-    decay, no_decay = [], []
-    for name, p in policy.named_parameters():
-        if not p.requires_grad:
-            continue
-        exempt = p.dim() < 2 or name.endswith(("pos_emb", "table.weight"))
-        (no_decay if exempt else decay).append(p)
-    return [{"params": decay, "weight_decay": weight_decay},
-            {"params": no_decay, "weight_decay": 0.0}]
+from .optim import EMA, lr_factor, param_groups
 
 
 def freeze_routers(policy: MoDEPolicy) -> None:
     """Fine-tuning as in the paper: routers frozen (and deterministic), no balance loss."""
     if policy.config.architecture != "mode":
         raise ValueError(f"freeze_routers: a {policy.config.architecture} policy has no routers")
-    for block in policy.model.blocks:
-        router = block.moe.router
-        if router is not None:
-            router.requires_grad_(False)
-        block.moe.sample_routing = False
-    policy.model.cfg.lb_weight = 0.0
+    policy.model.freeze_routers()
 
 
 def batches(n: int, batch_size: int, seed: int, epoch: int, pos: int) -> Iterator[tuple[list[int], int, int]]:
@@ -182,11 +83,8 @@ class Trainer:
                 raise ImportError("TrainConfig.tensorboard=True needs the tensorboard package "
                                   f"(pip install tensorboard): {err}") from None
             self.writer = SummaryWriter(str(self.out / "tensorboard"))
-        if self.dp.active:
-            from .nn.moe import MoELayer
-            for module in policy.modules():
-                if isinstance(module, MoELayer):
-                    module.reduce_fraction = self.dp.mean
+        if self.dp.active and isinstance(policy.model, MoDE):
+            policy.model.set_fraction_reducer(self.dp.mean)
         self.gen = torch.Generator().manual_seed(config.seed)      # EDM sigma and noise draws
         self.step = 0
         self.epoch, self.pos = 0, 0
@@ -252,7 +150,7 @@ class Trainer:
                                                self.epoch, self.pos)
         bar = None
         if cfg.progress and self.dp.is_main:
-            from .progress import progress_bar
+            from ..utils.progress import progress_bar
             bar = progress_bar(cfg.steps, "train", initial=self.step)
         lo, hi = self.dp.shard(cfg.batch_size)
         policy.train()
@@ -363,117 +261,3 @@ def action_mse(policy: MoDEPolicy, dataset: DemoDataset, n: int = 256, seed: int
         total += float(err.sum())
         count += float(batch["action_mask"].sum())
     return total / max(count, 1.0)
-
-
-@dataclass
-class PreparedRun:
-    policy: MoDEPolicy
-    dataset: DemoDataset
-    train_config: TrainConfig
-    resolved: dict[str, Any]
-
-
-def prepare_run(data: "str | Path | list", out: str | Path, preset: str = "small",
-                state_key: str | None = "state", cameras: list[str] | None = None,
-                goal: str = "task", chunk: int = 10, overrides: dict[str, Any] | None = None,
-                architecture: str = "mode", init_from: str | Path | None = None,
-                member: int | None = None) -> PreparedRun:
-    """Dataset, normalisation statistics, policy and TrainConfig for a run directory.
-
-    `data`: one HDF5 path, or a list of paths / (path, weight) pairs for a dataset mixture
-    (per-member statistics, padded sizes, sampling by weight; see mode.data.mixture).
-    `init_from`: a saved policy to start from (fine-tuning) instead of a new one; its config and
-    normalisation statistics are kept, and for a mixture policy `member` names the member the
-    data trains as. `overrides` maps field names of TrainConfig, PolicyConfig or the
-    architecture's denoiser config (MoDEConfig, DPCNNConfig, DPTConfig) to values; an unknown
-    name raises. The resolved configuration is written to <out>/resolved_config.json."""
-    from dataclasses import fields
-
-    from .data import NormStats
-    from .nn.denoisers import preset as denoiser_preset
-    from .nn import count_parameters
-    from .policy import PolicyConfig
-
-    overrides = dict(overrides or {})
-    cameras = list(cameras or [])
-    state_key = state_key or None
-    specs = [(d, 1.0) if not isinstance(d, (tuple, list)) else (d[0], float(d[1]))
-             for d in (data if isinstance(data, list) else [data])]
-    train_keys = {f.name for f in fields(TrainConfig)}
-    policy_keys = {f.name for f in fields(PolicyConfig)} - {"model", "state_dim", "action_dim"}
-    model_keys = {f.name for f in fields(denoiser_preset(architecture, preset))} - {"architecture"}
-    # A plain key goes to the first config that has it, in the order TrainConfig, PolicyConfig,
-    # denoiser config: "steps" is the number of optimizer steps, "policy.steps" the number of
-    # DDIM sampling steps. "train.", "policy." and "model." prefixes route explicitly.
-    groups = {"train": train_keys, "policy": set() if init_from is not None else policy_keys,
-              "model": set() if init_from is not None else model_keys}
-    routed: dict[str, dict[str, Any]] = {"train": {}, "policy": {}, "model": {}}
-    unknown = []
-    for key, value in overrides.items():
-        prefix, dot, name = key.partition(".")
-        if dot and prefix in groups:
-            target = prefix if name in groups[prefix] else None
-        else:
-            name = key
-            target = next((g for g, keys in groups.items() if key in keys), None)
-        if target is None:
-            unknown.append(key)
-        else:
-            routed[target][name] = value
-    if unknown:
-        raise ValueError(f"unknown override(s) {sorted(unknown)}" + (
-            " (a fine-tuning run keeps the saved policy's config; only TrainConfig fields)"
-            if init_from is not None else ""))
-    train_cfg = TrainConfig(**routed["train"])
-    torch.manual_seed(train_cfg.seed)          # the same seed gives the same initial weights
-    if init_from is not None:
-        policy = MoDEPolicy.from_pretrained(init_from)
-        config, stats = policy.config, policy.stats
-        obs_keys = ([config.state_key] if config.state_key else []) + \
-            [f"{c}_image" for c in config.cameras]
-        members = [DemoDataset(p, obs_keys, chunk=config.model.action_horizon,
-                               goal_key=config.state_key if config.goal == "state" else None)
-                   for p, _ in specs]
-        if stats.is_mixture:
-            if member is None or len(members) != 1:
-                raise ValueError(f"{init_from} was trained on a mixture of {stats.n_members} "
-                                 "datasets: fine-tune on one --data with --member K")
-            pad = {"actions": config.action_dim}
-            if config.state_key:
-                pad[config.state_key] = config.state_dim
-            dataset = MixtureDataset(members, ids=[member], pad_to=pad)
-        elif len(members) == 1:
-            dataset = members[0]
-        else:
-            raise ValueError(f"{init_from} was trained on one dataset; fine-tune it on one")
-        policy.train()
-    else:
-        obs_keys = ([state_key] if state_key else []) + [f"{c}_image" for c in cameras]
-        members = [DemoDataset(p, obs_keys, chunk=chunk,
-                               goal_key=state_key if goal == "state" else None)
-                   for p, _ in specs]
-        if len(members) == 1:
-            dataset = members[0]
-            stats = NormStats.compute(dataset, [state_key] if state_key else [])
-        else:
-            dataset = MixtureDataset(members, [w for _, w in specs])
-            stats = dataset.stats([state_key] if state_key else [])
-        policy_fields = dict(routed["policy"])
-        policy_fields.setdefault("task_vocab", sorted(set(dataset.instructions.values())))
-        state_dim = dataset.obs_shapes[state_key][0] if state_key else 0
-        config = PolicyConfig.create(
-            preset, state_dim=state_dim, action_dim=dataset.action_dim, chunk=chunk,
-            state_key=state_key, cameras=cameras, goal=goal, architecture=architecture,
-            model_overrides=routed["model"],
-            **policy_fields)
-        policy = MoDEPolicy(config, stats)
-    resolved = {"policy": config.to_dict(), "train": asdict(train_cfg),
-                "data": [{"path": str(p), "weight": w} for p, w in specs],
-                "init_from": None if init_from is None else str(init_from), "member": member,
-                "windows": len(dataset), "parameters": count_parameters(policy.model)}
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    if int(os.environ.get("RANK", "0")) == 0:          # one writer under torchrun
-        atomic_write(out / "resolved_config.json",
-                     lambda p: p.write_text(json.dumps(resolved, indent=2) + "\n"))
-    return PreparedRun(policy, dataset, train_cfg, resolved)

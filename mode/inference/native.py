@@ -1,7 +1,11 @@
 """Thin, checked wrappers around the native kernels of mode._C, one per kernel:
 swiglu_experts_ref (the fp32 Eigen oracle), PackedLinear, PackedExperts, CachedBlock and
-CachedDenoiser (packed weights, AVX2/FMA or generic micro-kernels chosen at run time), plus build
+DenoiserStep (packed weights, AVX2/FMA or generic micro-kernels chosen at run time), plus build
 and ISA queries.
+
+Weight formats (`weights=`): "float32", "bfloat16" (round to nearest even) and "int8" (symmetric
+per-row scales) name how packed weights are stored; the string is passed unchanged to C++.
+Activations and accumulation are fp32 in every format.
 
 The wrappers take torch tensors, check device and dtype, and pass zero-copy numpy views to C++.
 The bindings re-check everything themselves, so a wrong call raises instead of crashing. The
@@ -19,7 +23,7 @@ import torch
 from torch import Tensor
 
 try:
-    from . import _C
+    from .. import _C
 except ImportError as err:  # a source checkout on sys.path shadows the installed package
     raise ImportError(
         f"mode._C is not built next to {__file__}: install the package with `pip install .` and "
@@ -99,12 +103,12 @@ def _(x: Tensor, handle: int, bias: Tensor | None) -> Tensor:
 
 
 @torch.library.custom_op("mode::packed_experts", mutates_args=())
-def _packed_experts_op(x: Tensor, handle: int, ids: Tensor, weights: Tensor) -> Tensor:
-    return _lookup(handle)._run(x, ids, weights)
+def _packed_experts_op(x: Tensor, handle: int, ids: Tensor, route_weights: Tensor) -> Tensor:
+    return _lookup(handle)._run(x, ids, route_weights)
 
 
 @_packed_experts_op.register_fake
-def _(x: Tensor, handle: int, ids: Tensor, weights: Tensor) -> Tensor:
+def _(x: Tensor, handle: int, ids: Tensor, route_weights: Tensor) -> Tensor:
     return torch.empty_like(x)
 
 
@@ -136,11 +140,11 @@ class PackedLinear(_Handled):
     or "int8" with per-row scales; narrow weights are widened in registers, activations and
     accumulation stay fp32)."""
 
-    def __init__(self, weight: Tensor, dtype: str = "float32"):
+    def __init__(self, weight: Tensor, weights: str = "float32"):
         self._impl = _C.PackedLinear(_cpu_view(weight.detach().contiguous(), "weight",
-                                               torch.float32), dtype)
+                                               torch.float32), weights)
         self.out_features, self.in_features = self._impl.shape
-        self.dtype = dtype
+        self.weights = weights
         self.nbytes = self._impl.nbytes
         self._register()
 
@@ -161,26 +165,27 @@ class PackedExperts(_Handled):
     """An MoE layer's SwiGLU experts packed once; calling it runs the chosen experts fused:
     value/gate GEMM, SiLU * value * router weight in registers, one accumulated down-projection."""
 
-    def __init__(self, w_in: Tensor, b_in: Tensor, w_out: Tensor, dtype: str = "float32"):
+    def __init__(self, w_in: Tensor, b_in: Tensor, w_out: Tensor, weights: str = "float32"):
         self._impl = _C.PackedExperts(*(_cpu_view(t.detach().contiguous(), name, torch.float32)
                                         for t, name in ((w_in, "w_in"), (b_in, "b_in"),
-                                                        (w_out, "w_out"))), dtype)
-        self.dtype = dtype
+                                                        (w_out, "w_out"))), weights)
+        self.weights = weights
         self.nbytes = self._impl.nbytes
         self._register()
 
-    def __call__(self, x: Tensor, ids: Tensor, weights: Tensor, threads: int | None = None
-                 ) -> Tensor:
-        """x [..., D], ids int64 [k], weights float32 [k] -> [..., D]; threads as for
+    def __call__(self, x: Tensor, ids: Tensor, route_weights: Tensor,
+                 threads: int | None = None) -> Tensor:
+        """x [..., D], ids int64 [k], route_weights float32 [k] -> [..., D]; threads as for
         PackedLinear."""
         if torch.compiler.is_compiling():
-            return _packed_experts_op(x, self._handle, ids, weights)
-        return self._run(x, ids, weights, threads)
+            return _packed_experts_op(x, self._handle, ids, route_weights)
+        return self._run(x, ids, route_weights, threads)
 
-    def _run(self, x: Tensor, ids: Tensor, weights: Tensor, threads: int | None = None
+    def _run(self, x: Tensor, ids: Tensor, route_weights: Tensor, threads: int | None = None
              ) -> Tensor:
         y = self._impl.forward(_rows(x, "x"), _cpu_view(ids.contiguous(), "ids", torch.int64),
-                               _cpu_view(weights.contiguous(), "weights", torch.float32),
+                               _cpu_view(route_weights.contiguous(), "route_weights",
+                                         torch.float32),
                                _threads(threads))
         return torch.from_numpy(y).view(x.shape)
 
@@ -198,13 +203,14 @@ def set_kernel_isa(isa: str) -> None:
 class CachedBlock(_Handled):
     """One transformer block compiled for a schedule (see csrc/kernels/cached_block.h): packed
     q/k/v, output and expert weights plus per-step folded gains, q/k/v bias, MLP shift and route
-    table rows. Calling it advances the residual stream of one denoising step in place."""
+    table rows (route_ids int64 [S, k], route_weights [S, k]); `weights` is the storage format of
+    its packed matrices. Calling it advances the residual stream of one denoising step in place."""
 
     def __init__(self, *, qkv_w: Tensor, proj_w: Tensor, experts: tuple[Tensor, Tensor, Tensor],
                  shared: tuple[Tensor, Tensor, Tensor] | None, q_gain: Tensor, k_gain: Tensor,
                  attn_gain: Tensor, qkv_bias: Tensor, mlp_gain: Tensor, mlp_shift: Tensor | None,
-                 ids: Tensor, weights: Tensor, n_heads: int, eps: float, prenorm: bool,
-                 dtype: str = "float32"):
+                 route_ids: Tensor, route_weights: Tensor, n_heads: int, eps: float, prenorm: bool,
+                 weights: str = "float32"):
         def bank(b, name):
             return None if b is None else tuple(_f32(t, f"{name}[{i}]") for i, t in enumerate(b))
 
@@ -213,8 +219,9 @@ class CachedBlock(_Handled):
             bank(shared, "shared"), _f32(q_gain, "q_gain"), _f32(k_gain, "k_gain"),
             _f32(attn_gain, "attn_gain"), _f32(qkv_bias, "qkv_bias"), _f32(mlp_gain, "mlp_gain"),
             None if mlp_shift is None else _f32(mlp_shift, "mlp_shift"),
-            _cpu_view(ids.contiguous(), "ids", torch.int64), _f32(weights, "weights"),
-            int(n_heads), float(eps), bool(prenorm), dtype)
+            _cpu_view(route_ids.contiguous(), "route_ids", torch.int64),
+            _f32(route_weights, "route_weights"),
+            int(n_heads), float(eps), bool(prenorm), weights)
         self.nbytes = self._impl.nbytes
         self._register()
 
@@ -233,9 +240,9 @@ class CachedBlock(_Handled):
                            _threads(threads))
 
 
-class CachedDenoiser:
+class DenoiserStep:
     """A whole denoising step of the cached model in one native call (see
-    csrc/kernels/cached_denoiser.h): c_in scaling, action embedding and positions, the noise and
+    csrc/kernels/denoiser_step.h): c_in scaling, action embedding and positions, the noise and
     conditioning tokens, the CachedBlocks (shared, not copied), final RMSNorm, head and EDM skip.
     Eager only: under torch.compile the caller composes the traceable CachedBlock ops instead."""
 
@@ -244,7 +251,7 @@ class CachedDenoiser:
                  norm_gain: Tensor, c_skip: Tensor, c_out: Tensor, c_in: Tensor, n_cond: int,
                  eps: float):
         # The native step shares the blocks (reference-counted), so it never outlives them.
-        self._impl = _C.CachedDenoiser(
+        self._impl = _C.DenoiserStep(
             [b._impl for b in blocks], _f32(action_w, "action_w"), _f32(head_w, "head_w"),
             _f32(head_b, "head_b"),
             None if noise_token is None else _f32(noise_token, "noise_token"),

@@ -12,12 +12,13 @@ The paper's ablations are values of this config, never forks of the model class:
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from ..utils.validation import check_finite_numbers, check_ints
+from .denoiser import TokenLayout
 
 ROUTINGS = ("noise", "token")
 ROUTER_SAMPLING = ("sample", "token")
@@ -25,6 +26,7 @@ NOISE_CONDITIONING = ("token+attention", "token", "attention", "film")
 NOISE_EMBEDDINGS = ("affine", "fourier")
 BLOCK_STYLES = ("prenorm", "authors")
 LB_PROBS = ("softmax", "topk")
+ROUTER_NETS = ("mlp", "linear")
 
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper's CALVIN / LIBERO model (hyperparameter table of the appendix).
@@ -32,66 +34,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     # A CPU-friendly model with the same token layout.
     "small": dict(embed_dim=256, n_layers=4, n_heads=4, n_experts=4, top_k=2),
 }
-
-
-class DictConfig:
-    """from_dict / to_dict for a config dataclass: unknown keys raise, naming them."""
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> Any:
-        if not isinstance(data, dict):
-            raise ValueError(f"{cls.__name__}.from_dict: expected a dict, got "
-                             f"{type(data).__name__}")
-        unknown = sorted(set(data) - {f.name for f in fields(cls)})
-        if unknown:
-            raise ValueError(f"{cls.__name__}: unknown field(s) {unknown}")
-        return cls(**data)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
-def check_ints(cfg: Any, names: tuple[str, ...], minimum: int = 1) -> None:
-    """Refuse a bool, a non-integer or a value below `minimum` in each field."""
-    for name in names:
-        value = getattr(cfg, name)
-        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-            what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
-            raise ValueError(f"{type(cfg).__name__}.{name}={value!r}: must be {what}")
-
-
-def check_finite_numbers(cfg: Any, names: tuple[str, ...]) -> None:
-    """Refuse a bool, a non-number, NaN or inf in each field; store the rest as float (JSON
-    gives ints for whole numbers)."""
-    for name in names:
-        value = getattr(cfg, name)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                or not math.isfinite(value):
-            raise ValueError(f"{type(cfg).__name__}.{name}={value!r}: must be a finite number")
-        setattr(cfg, name, float(value))
-
-
-@dataclass
-class TokenLayout(DictConfig):
-    """What every denoiser (MoDE, DP-T, DP-CNN) reads and predicts: the action chunk and the
-    conditioning tokens. PolicyConfig.create derives these fields from the observation spec."""
-
-    action_dim: int = 7
-    action_horizon: int = 10
-    """Chunk length: number of action tokens predicted per sampling."""
-    goal_dim: int = 512
-    obs_dim: int = 512
-    n_obs_tokens: int = 2
-    sigma_data: float = 0.5
-    """EDM's data standard deviation; stored with the model because sampling must use the value
-    the model was trained with."""
-
-    def __post_init__(self) -> None:
-        check_ints(self, ("action_dim", "action_horizon", "goal_dim", "obs_dim"))
-        check_ints(self, ("n_obs_tokens",), minimum=0)
-        check_finite_numbers(self, ("sigma_data",))
-        if self.sigma_data <= 0:
-            raise ValueError(f"{type(self).__name__}.sigma_data={self.sigma_data!r}: must be > 0")
 
 
 @dataclass
@@ -116,6 +58,9 @@ class MoDEConfig(TokenLayout):
     """Expert hidden width as a multiple of D (SwiGLU hidden 4D in the paper)."""
     routing: str = "noise"
     """"noise": the router sees only the noise embedding (MoDE); "token": the token's hidden state."""
+    router: str = "mlp"
+    """The router network on the noise embedding: "mlp" (Linear(D, 2D) -> GELU -> Linear(2D, E),
+    the authors' code; default) or "linear" (softmax(e W_R), the paper's formula)."""
     router_sampling: str = "sample"
     """Training-time expert draws under noise routing: "sample" draws once per sample (all tokens of
     a sample share the experts, exactly as at inference; default), "token" draws per token (the
@@ -151,7 +96,8 @@ class MoDEConfig(TokenLayout):
                           "mlp_ratio"))
         if not isinstance(self.shared_expert, bool):
             fail("shared_expert", "must be a bool")
-        for name, allowed in (("routing", ROUTINGS), ("router_sampling", ROUTER_SAMPLING),
+        for name, allowed in (("routing", ROUTINGS), ("router", ROUTER_NETS),
+                              ("router_sampling", ROUTER_SAMPLING),
                               ("noise_conditioning", NOISE_CONDITIONING),
                               ("noise_embedding", NOISE_EMBEDDINGS),
                               ("block_style", BLOCK_STYLES), ("lb_probs", LB_PROBS)):

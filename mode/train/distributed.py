@@ -3,7 +3,7 @@
 `torchrun --nproc_per_node N $(which mode) train ...` (CPU: gloo; CUDA: NCCL, one GPU per
 process). Each step's global batch (TrainConfig.batch_size, divisible by the world size) is cut
 into equal shards; sigma, noise and expert draws are made per sample of the global batch
-(mode.draws), the masked loss is normalised by the global number of real steps and the
+(mode.utils.draws), the masked loss is normalised by the global number of real steps and the
 load-balancing fractions are averaged over shards, so N processes compute the gradient one
 process would at the same global batch (exactly, up to float reduction order, with dropout off:
 dropout masks come from each process's own RNG).

@@ -28,9 +28,9 @@ struct DenoiserConstants {
   std::vector<float> head_bias;            // [action_dim]
 };
 
-class CachedDenoiser {
+class DenoiserStep {
  public:
-  CachedDenoiser(DenoiserConstants c, PackedMatrix action, PackedMatrix head,
+  DenoiserStep(DenoiserConstants c, PackedMatrix action, PackedMatrix head,
                  std::vector<std::shared_ptr<const CachedBlock>> blocks);
   // x: [batch, horizon, action_dim], cond: [batch, n_cond, dim], out: [batch, horizon,
   // action_dim], all row-major. Throws std::invalid_argument on a bad step or batch.

@@ -1,57 +1,51 @@
-#include "kernels/cached_denoiser.h"
+#include "kernels/denoiser_step.h"
 
 #include <omp.h>
 
 #include <algorithm>
 #include <cstring>
-#include <stdexcept>
 #include <string>
 
+#include "kernels/check.h"
+
 namespace mode {
-namespace {
 
-void require(bool ok, const std::string& what) {
-  if (!ok) throw std::invalid_argument(what);
-}
-
-}  // namespace
-
-CachedDenoiser::CachedDenoiser(DenoiserConstants c, PackedMatrix action, PackedMatrix head,
+DenoiserStep::DenoiserStep(DenoiserConstants c, PackedMatrix action, PackedMatrix head,
                                std::vector<std::shared_ptr<const CachedBlock>> blocks)
     : c_(std::move(c)), action_(std::move(action)), head_(std::move(head)),
       blocks_(std::move(blocks)) {
   const int64_t S = c_.steps, D = c_.dim, A = c_.action_dim, H = c_.horizon;
-  require(S > 0 && D > 0 && A > 0 && H > 0 && c_.n_cond >= 0, "CachedDenoiser: bad sizes");
+  require(S > 0 && D > 0 && A > 0 && H > 0 && c_.n_cond >= 0, "DenoiserStep: bad sizes");
   require(c_.c_skip.size() == size_t(S) && c_.c_out.size() == size_t(S) &&
-              c_.c_in.size() == size_t(S), "CachedDenoiser: scalings must be [steps]");
+              c_.c_in.size() == size_t(S), "DenoiserStep: scalings must be [steps]");
   require(c_.noise_token.empty() || c_.noise_token.size() == size_t(S * D),
-          "CachedDenoiser: noise_token must be [steps, dim]");
-  require(c_.action_pos.size() == size_t(H * D), "CachedDenoiser: action_pos must be [horizon, dim]");
-  require(c_.norm_gain.size() == size_t(D), "CachedDenoiser: norm_gain must be [dim]");
-  require(c_.head_bias.size() == size_t(A), "CachedDenoiser: head_bias must be [action_dim]");
+          "DenoiserStep: noise_token must be [steps, dim]");
+  require(c_.action_pos.size() == size_t(H * D), "DenoiserStep: action_pos must be [horizon, dim]");
+  require(c_.norm_gain.size() == size_t(D), "DenoiserStep: norm_gain must be [dim]");
+  require(c_.head_bias.size() == size_t(A), "DenoiserStep: head_bias must be [action_dim]");
   require(action_.rows() == D && action_.cols() == A,
-          "CachedDenoiser: action weight must be [dim, action_dim]");
+          "DenoiserStep: action weight must be [dim, action_dim]");
   require(head_.rows() == A && head_.cols() == D,
-          "CachedDenoiser: head weight must be [action_dim, dim]");
-  require(!blocks_.empty(), "CachedDenoiser: needs at least one block");
+          "DenoiserStep: head weight must be [action_dim, dim]");
+  require(!blocks_.empty(), "DenoiserStep: needs at least one block");
   for (const auto& b : blocks_)
     require(b && b->dim() == D && b->steps() == S,
-            "CachedDenoiser: every block must have dim " + std::to_string(D) + " and " +
+            "DenoiserStep: every block must have dim " + std::to_string(D) + " and " +
                 std::to_string(S) + " steps");
 }
 
-size_t CachedDenoiser::nbytes() const {
+size_t DenoiserStep::nbytes() const {
   size_t n = action_.nbytes() + head_.nbytes();
   for (const auto& b : blocks_) n += b->nbytes();
   return n + sizeof(float) * (c_.noise_token.size() + c_.action_pos.size() +
                               c_.norm_gain.size() + c_.head_bias.size() + 3 * c_.c_in.size());
 }
 
-void CachedDenoiser::forward(const float* x, const float* cond, int64_t batch, int64_t step,
+void DenoiserStep::forward(const float* x, const float* cond, int64_t batch, int64_t step,
                              float* out, int num_threads) const {
-  require(step >= 0 && step < c_.steps, "CachedDenoiser: step " + std::to_string(step) +
+  require(step >= 0 && step < c_.steps, "DenoiserStep: step " + std::to_string(step) +
                                             " outside [0, " + std::to_string(c_.steps) + ")");
-  require(batch >= 0, "CachedDenoiser: negative batch");
+  require(batch >= 0, "DenoiserStep: negative batch");
   if (batch == 0) return;
   const int64_t D = c_.dim, A = c_.action_dim, H = c_.horizon, T = tokens();
   const int64_t lead = T - H;                     // noise token + conditioning tokens

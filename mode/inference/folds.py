@@ -1,6 +1,6 @@
 """The cached MoDE denoiser D(x; sigma_i) for step i of a fixed schedule, with every fold applied.
 
-Exact folds, all plain algebra (see cache.py for when they are rebuilt):
+Exact folds, all plain algebra (see compile.py for when they are rebuilt):
 - the noise embedding e_i is constant per step, so the noise token is a per-step constant and the
   noise term of attention, (RMSNorm(x) + e_i) W + b, becomes RMSNorm(x) W + (e_i W + b): a
   per-(step, layer) q/k/v bias;
@@ -9,9 +9,9 @@ Exact folds, all plain algebra (see cache.py for when they are rebuilt):
 - the router is gone: each (step, layer) runs its table row's experts, fused.
 
 Two implementations: TorchCachedDenoiser (plain PyTorch on views of the model's weights, an
-nn.Module that torch.compile can freeze) and NativeCachedDenoiser (one mode._C call per denoising
-step, embedding and head included, on weights packed once; under torch.compile it composes the
-blocks' custom ops with the PyTorch embedding and output code of the base class instead).
+nn.Module that torch.compile can freeze) and NativeCachedDenoiser (one native.DenoiserStep call per
+denoising step, embedding and head included, on weights packed once; under torch.compile it
+composes the blocks' custom ops with the PyTorch embedding and output code of the base class).
 """
 
 from __future__ import annotations
@@ -22,10 +22,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from . import kernels
-from .diffusion import EDM
-from .nn import MoDE
-from .nn.norm import rms_normalize as rms
+from ..diffusion import EDM
+from ..nn import MoDE
+from ..nn.norm import rms_normalize as rms
+from . import native
 from .route_table import RouteTable
 
 
@@ -174,29 +174,30 @@ class TorchCachedDenoiser(CachedDenoiser):
 
 
 class NativeCachedDenoiser(CachedDenoiser):
-    """A whole step is one mode._C call (kernels.CachedDenoiser) over blocks packed once (fp32,
-    bf16 or int8 storage); activations and accumulation stay fp32. Under torch.compile the step is
-    composed in Python around the blocks' custom ops instead (the same computation)."""
+    """A whole step is one native call (native.DenoiserStep) over blocks packed once in the
+    weight format `weights` ("float32", "bfloat16" or "int8" storage); activations and
+    accumulation stay fp32. Under torch.compile the step is composed in Python around the blocks'
+    custom ops instead (the same computation)."""
 
-    def __init__(self, model: MoDE, table: RouteTable, dtype: torch.dtype):
+    def __init__(self, model: MoDE, table: RouteTable, weights: str):
         super().__init__(model, table, torch.float32)
-        name = {torch.float32: "float32", torch.bfloat16: "bfloat16", torch.int8: "int8"}[dtype]
         bank = lambda b: (b.w_in, b.b_in, b.w_out)  # noqa: E731
         self.native = []
         for l, (block, f) in enumerate(zip(model.blocks, self.folds)):
             moe = block.moe
-            self.native.append(kernels.CachedBlock(
+            self.native.append(native.CachedBlock(
                 qkv_w=block.attn.qkv.weight, proj_w=block.attn.proj.weight,
                 experts=bank(moe.experts), shared=None if moe.shared is None else bank(moe.shared),
                 q_gain=block.attn.q_norm.weight, k_gain=block.attn.k_norm.weight,
                 attn_gain=f.attn_gain, qkv_bias=f.qkv_bias, mlp_gain=f.mlp_gain,
-                mlp_shift=f.mlp_shift, ids=table.ids[:, l], weights=table.weights[:, l],
+                mlp_shift=f.mlp_shift, route_ids=table.ids[:, l],
+                route_weights=table.weights[:, l],
                 n_heads=self.cfg.n_heads, eps=self.cfg.norm_eps,
-                prenorm=self.cfg.block_style == "prenorm", dtype=name))
+                prenorm=self.cfg.block_style == "prenorm", weights=weights))
         self.folds = []                     # baked into the native blocks; drop the copies
         cfg = self.cfg
         scalings = torch.tensor(self.scalings, dtype=torch.float32)      # [S, (skip, out, in)]
-        self.step_kernel = kernels.CachedDenoiser(
+        self.step_kernel = native.DenoiserStep(
             blocks=self.native, action_w=self.action_w, head_w=self.head_w, head_b=self.head_b,
             noise_token=self.noise_token if cfg.has_noise_token else None,
             action_pos=self.pos[-cfg.action_horizon:], norm_gain=self.norm_gain,

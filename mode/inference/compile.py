@@ -1,0 +1,188 @@
+"""compile_cached: MoDE inference with the router removed and per-step constants folded.
+
+For a fixed sampling schedule the route table gives every (step, layer) its experts and weights;
+folds.py applies the exact folds and runs the blocks. The compiled object follows the
+model's weights: when any parameter changes (an optimizer step, load_state_dict, an EMA swap) the
+table, folds and packed weights are rebuilt before the next sampling.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Protocol, runtime_checkable
+
+import torch
+from torch import Tensor
+
+from ..diffusion import ddim_steps, get_sigmas
+from ..diffusion.sampling import check_noise
+from ..nn import MoDE
+from .action_queue import ActionQueue
+from .folds import CachedDenoiser, NativeCachedDenoiser, TorchCachedDenoiser
+from .route_table import RouteTable, check_cacheable
+from .threads import ThreadGovernor
+
+BACKENDS = ("native", "torch")
+WEIGHT_FORMATS = ("float32", "bfloat16", "int8")
+# The torch backend computes in its weights' dtype (PyTorch has no mixed path); int8 is native.
+TORCH_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+def resolve_weights(weights: str | None, dtype: str | None) -> str:
+    """The weight format from `weights=` or its alias `dtype=` (default "float32")."""
+    if weights is not None and dtype is not None and weights != dtype:
+        raise ValueError(f"weights={weights!r} and dtype={dtype!r} disagree; dtype is an alias "
+                         "of weights, give one")
+    fmt = weights if weights is not None else (dtype if dtype is not None else "float32")
+    if fmt not in WEIGHT_FORMATS:
+        raise ValueError(f"weights={fmt!r}: must be one of {list(WEIGHT_FORMATS)}")
+    return fmt
+
+
+class CachedMoDE:
+    """A MoDE model compiled for one sampling schedule; `.sample(cond, noise)` equals
+    `mode.sample(model.eval(), cond, noise, ...)` with the same schedule.
+
+    weights: the storage format of the weights, "float32", "bfloat16" or "int8" (`dtype` is an
+    alias). backend "native": one native call per denoising step on weights packed once in that
+    format (int8 with per-row scales), the folds baked in; activations and accumulation are fp32
+    in every format. "torch": the same folded computation in PyTorch eager on weight views (the
+    paper's cached MLP in PyTorch), computed in the weights' dtype (float32 or bfloat16; int8 is
+    native only); its `denoiser` is an nn.Module that torch.compile can freeze.
+
+    threads (native): "auto" runs the kernels on torch.get_num_threads() threads while the calling
+    thread gets its CPU and on one while other processes starve it (mode.inference.threads); an int pins
+    the count. The count never changes the result. The torch backend uses torch's threads.
+    """
+
+    def __init__(self, model: MoDE, steps: int = 10, schedule: str = "exponential",
+                 sigma_min: float = 1e-3, sigma_max: float = 80.0, weights: str | None = None,
+                 backend: str = "native", threads: int | str = "auto", dtype: str | None = None):
+        check_cacheable(model)
+        weights = resolve_weights(weights, dtype)
+        if backend not in BACKENDS:
+            raise ValueError(f"backend={backend!r}: must be one of {BACKENDS}")
+        if weights == "int8" and backend != "native":
+            raise ValueError("weights='int8' (int8 weights, fp32 activations) runs on the native "
+                             "backend only")
+        if backend != "native" and threads != "auto":
+            raise ValueError(f"threads={threads!r} applies to the native backend; backend "
+                             "'torch' follows torch.set_num_threads")
+        if next(model.parameters()).device.type != "cpu":
+            raise ValueError("compile_cached targets the CPU; move the model with .cpu() first")
+        self.model = model
+        self.cfg = model.cfg
+        self.weights = weights
+        self.backend = backend
+        self.schedule = (schedule, steps, sigma_min, sigma_max)
+        self.sigmas = get_sigmas(schedule, steps, sigma_min, sigma_max)
+        self.rebuilds = 0
+        self.governor = ThreadGovernor(threads) if backend == "native" else None
+        self._build()
+
+    def _weights_fingerprint(self) -> tuple:
+        # _version bumps on every in-place write (optimizer step, load_state_dict's copy_);
+        # data_ptr changes when a tensor's storage is swapped (EMA swap, .data = ...). Buffers
+        # count too: a buffer a fold reads must rebuild the compiled object when it changes.
+        tensors = [*self.model.parameters(), *self.model.buffers()]
+        return tuple((t.data_ptr(), t._version) for t in tensors)
+
+    def _build(self) -> None:
+        self.table = RouteTable.build(self.model, self.sigmas)
+        if self.backend == "native":
+            self.denoiser: CachedDenoiser = NativeCachedDenoiser(self.model, self.table,
+                                                                 self.weights)
+        else:
+            self.denoiser = TorchCachedDenoiser(self.model, self.table,
+                                                TORCH_DTYPES[self.weights])
+        self.nbytes = getattr(self.denoiser, "nbytes", 0)   # bytes of packed native weights
+        self._fingerprint = self._weights_fingerprint()
+
+    def refresh(self) -> bool:
+        """Rebuild the table and folds if the model's weights changed; True when rebuilt."""
+        if self._weights_fingerprint() == self._fingerprint:
+            return False
+        self._build()
+        self.rebuilds += 1
+        return True
+
+    @property
+    def layers(self) -> list[Any]:
+        """The native blocks (backend "native"), one callable per transformer block."""
+        return getattr(self.denoiser, "native", [])
+
+    def sample(self, cond: dict[str, Tensor], noise: Tensor) -> Tensor:
+        """noise: standard normal [B, chunk, action_dim] -> actions [B, chunk, action_dim]."""
+        check_noise(self.cfg, noise)
+        self.model.check_inputs(noise, torch.zeros(noise.shape[0]), cond)
+        self.refresh()
+        with torch.inference_mode():
+            cond_tokens = self.denoiser.cond_tokens(cond)
+            return ddim_steps(lambda x, i: self._step(x, cond_tokens, i),
+                              noise * self.sigmas[0].item(), self.sigmas)
+
+    def _step(self, x: Tensor, cond_tokens: Tensor, i: int) -> Tensor:
+        """D(x; sigma_i) on the governor's thread count (native) or torch's (torch backend)."""
+        if self.governor is None:
+            return self.denoiser(x, cond_tokens, i)
+        with self.governor.measure() as n:
+            return self.denoiser(x, cond_tokens, i, n)
+
+    def __repr__(self) -> str:
+        name, steps, lo, hi = self.schedule
+        return (f"CachedMoDE(schedule={name!r}, steps={steps}, sigma=[{lo}, {hi}], "
+                f"weights={self.weights!r}, backend={self.backend!r})")
+
+
+@runtime_checkable
+class ChunkPolicy(Protocol):
+    """What compile_cached needs of a policy (MoDEPolicy has it): the denoiser, a config with
+    the sampling settings (steps, schedule, sigma_min, sigma_max, n_action_steps), and
+    predict_with(obs, noise, sampler), which encodes, samples with `sampler` and un-normalises."""
+
+    model: Any
+    config: Any
+
+    def predict_with(self, obs: dict[str, Any], noise: Tensor | None,
+                     sampler: Callable[[dict[str, Tensor], Tensor], Tensor]) -> Tensor: ...
+
+
+class CachedPolicy(ActionQueue):
+    """compile_cached(policy): the policy's encoders with the cached denoiser; the schedule
+    defaults to the policy's own sampling settings."""
+
+    def __init__(self, policy: ChunkPolicy, **kwargs: Any):
+        cfg = policy.config
+        kwargs = {"steps": cfg.steps, "schedule": cfg.schedule, "sigma_min": cfg.sigma_min,
+                  "sigma_max": cfg.sigma_max, **{k: v for k, v in kwargs.items() if v is not None}}
+        self.policy = policy
+        self.fast = CachedMoDE(policy.model, **kwargs)
+        self.n_action_steps = cfg.n_action_steps
+        self.reset()
+
+    def predict_action_chunk(self, obs: dict[str, Any], noise: Tensor | None = None) -> Tensor:
+        return self.policy.predict_with(obs, noise, self.fast.sample)
+
+
+def compile_cached(model: Any, steps: int | None = None, schedule: str | None = None,
+                   sigma_min: float | None = None, sigma_max: float | None = None,
+                   weights: str | None = None, backend: str = "native",
+                   threads: int | str = "auto", dtype: str | None = None) -> Any:
+    """Precompute the experts of every denoising step and return a fast inference object.
+
+    For a MoDE model: a CachedMoDE (schedule defaults: 10 steps, exponential, sigma in
+    [1e-3, 80]). For a policy (a ChunkPolicy, e.g. MoDEPolicy): a CachedPolicy with the same
+    predict_action_chunk / select_action, whose schedule defaults to the policy's own sampling
+    settings. `weights`: "float32" (default), "bfloat16" or "int8" storage (see CachedMoDE;
+    `dtype` is an alias). Raises NotCacheableError (a ValueError) for token routing and the
+    baselines instead of silently falling back.
+    """
+    weights = resolve_weights(weights, dtype)
+    if not isinstance(model, MoDE) and isinstance(model, ChunkPolicy):
+        return CachedPolicy(model, steps=steps, schedule=schedule, sigma_min=sigma_min,
+                            sigma_max=sigma_max, weights=weights, backend=backend,
+                            threads=threads)
+    return CachedMoDE(model, steps=10 if steps is None else steps,
+                      schedule=schedule or "exponential",
+                      sigma_min=1e-3 if sigma_min is None else sigma_min,
+                      sigma_max=80.0 if sigma_max is None else sigma_max,
+                      weights=weights, backend=backend, threads=threads)

@@ -1,0 +1,77 @@
+"""Policy checkpoints on disk: config.json + model.safetensors + normalization.safetensors.
+
+Each file is written atomically; reading never executes code from the directory (JSON and
+safetensors only) and names the file and the problem when one is missing, corrupt or made for
+another architecture.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from torch import Tensor
+
+from ..data.normalize import NormStats
+from ..utils.atomic import atomic_write
+from .config import FORMAT_VERSION, PolicyConfig
+
+FILES = ("config.json", "model.safetensors", "normalization.safetensors")
+
+
+class CheckpointError(ValueError):
+    """A policy directory that is missing files, corrupt, or made for another architecture."""
+
+
+def write_checkpoint(directory: str | Path, config: PolicyConfig, stats: NormStats,
+                     weights: dict[str, Tensor]) -> None:
+    """Write the three files of a policy directory, each atomically."""
+    from safetensors.torch import save_file
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    weights = {k: v.detach().contiguous() for k, v in weights.items()}
+    atomic_write(directory / "model.safetensors",
+                 lambda p: save_file(weights, str(p), metadata={"format": "pt"}))
+    atomic_write(directory / "normalization.safetensors",
+                 lambda p: save_file(stats.to_tensors(), str(p)))
+    atomic_write(directory / "config.json",
+                 lambda p: p.write_text(json.dumps(config.to_dict(), indent=2) + "\n"))
+
+
+def read_checkpoint(directory: str | Path) -> tuple[PolicyConfig, NormStats, dict[str, Tensor]]:
+    """(config, stats, weights) of a policy directory; CheckpointError naming the problem."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+    directory = Path(directory)
+    for name in FILES:
+        if not (directory / name).is_file():
+            raise CheckpointError(f"{directory}: missing {name}")
+    try:
+        raw = json.loads((directory / "config.json").read_text())
+    except json.JSONDecodeError as err:
+        raise CheckpointError(f"{directory}/config.json: invalid JSON ({err})") from None
+    if raw.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{directory}: format_version {raw.get('format_version')!r}, "
+                              f"this mode reads {FORMAT_VERSION}")
+    try:
+        config = PolicyConfig.from_dict(raw)
+        stats = NormStats.from_tensors(load_file(str(directory / "normalization.safetensors")))
+        weights = load_file(str(directory / "model.safetensors"))
+    except (SafetensorError, OSError) as err:
+        raise CheckpointError(f"{directory}: corrupt or truncated file ({err})") from None
+    except ValueError as err:
+        raise CheckpointError(f"{directory}: {err}") from None
+    return config, stats, weights
+
+
+def check_weights(directory: str | Path, expected: dict[str, Tensor],
+                  weights: dict[str, Tensor]) -> None:
+    """Refuse weights whose names or shapes differ from the policy the config builds."""
+    missing = sorted(set(expected) - set(weights))
+    unexpected = sorted(set(weights) - set(expected))
+    wrong = sorted(k for k in set(expected) & set(weights)
+                   if expected[k].shape != weights[k].shape)
+    if missing or unexpected or wrong:
+        raise CheckpointError(f"{directory}: weights do not match the config (missing "
+                              f"{missing[:5]}, unexpected {unexpected[:5]}, wrong shape "
+                              f"{wrong[:5]})")

@@ -1,0 +1,133 @@
+"""PolicyConfig: what a policy observes, its denoiser and how it samples (validated, JSON)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from ..diffusion import get_sigmas
+from ..nn.registry import DenoiserConfig, architecture_of, config_from_dict
+from ..nn.registry import preset as denoiser_preset
+from ..utils.validation import DictConfig, check_finite_numbers, check_ints
+from .language import FrozenTextEncoder
+
+FORMAT_VERSION = 1
+GOALS = ("task", "state")
+
+
+@dataclass
+class PolicyConfig(DictConfig):
+    """What the policy observes and how it samples; `model` is the denoiser's config (MoDEConfig,
+    or DPCNNConfig / DPTConfig for the paper's baselines).
+
+    Built with PolicyConfig.create, which derives the denoiser's token layout (goal_dim, obs_dim,
+    n_obs_tokens, action sizes) from the observation spec.
+    """
+
+    model: DenoiserConfig
+    state_dim: int
+    action_dim: int
+    state_key: str | None = "state"
+    """Dataset obs key of the low-dimensional state (None: images only)."""
+    cameras: list[str] = field(default_factory=list)
+    """Camera names; dataset key "<camera>_image" [T, H, W, 3] uint8."""
+    image_size: int = 128
+    resnet_depth: int = 18
+    goal: str = "task"
+    """"task": instructions through goal_encoder; "state": a goal state (normalised like the state)."""
+    goal_encoder: str = "task-table"
+    task_dim: int = 512
+    task_vocab: list[str] = field(default_factory=list)
+    steps: int = 10
+    schedule: str = "exponential"
+    sigma_min: float = 1e-3
+    sigma_max: float = 80.0
+    n_action_steps: int = 10
+    """Actions executed from each predicted chunk before replanning (the paper: the whole chunk)."""
+    shift_pad: int = 4
+    """DrQ random-shift padding in training (0 disables)."""
+    format_version: int = FORMAT_VERSION
+
+    def __post_init__(self) -> None:
+        if isinstance(self.model, dict):
+            self.model = config_from_dict(self.model)
+
+        def fail(name: str, why: str) -> None:
+            raise ValueError(f"PolicyConfig.{name}={getattr(self, name)!r}: {why}")
+
+        check_ints(self, ("action_dim", "image_size", "task_dim", "steps", "n_action_steps",
+                          "format_version"))
+        check_ints(self, ("state_dim", "shift_pad"), minimum=0)
+        check_finite_numbers(self, ("sigma_min", "sigma_max"))
+        try:                  # the sampler's own checks, at load time rather than first use
+            get_sigmas(self.schedule, self.steps, self.sigma_min, self.sigma_max)
+        except ValueError as e:
+            raise ValueError(f"PolicyConfig: {e}") from None
+        if self.goal not in GOALS:
+            fail("goal", f"must be one of {GOALS}")
+        if self.state_key is None and not self.cameras:
+            fail("cameras", "a policy needs a state or at least one camera")
+        if self.resnet_depth not in (18, 50):
+            fail("resnet_depth", "must be 18 or 50")
+        if self.goal == "state" and self.state_key is None:
+            fail("goal", "goal='state' needs a state_key")
+        if not 1 <= self.n_action_steps <= self.model.action_horizon:
+            fail("n_action_steps", f"must be in [1, action_horizon={self.model.action_horizon}]")
+        m = self.model
+        expected = dict(action_dim=self.action_dim, goal_dim=self.goal_dim,
+                        obs_dim=self.obs_dim, n_obs_tokens=self.n_obs_tokens)
+        for key, value in expected.items():
+            if getattr(m, key) != value:
+                raise ValueError(f"PolicyConfig.model.{key}={getattr(m, key)} does not match the "
+                                 f"observation spec ({value}); build it with PolicyConfig.create")
+        if self.format_version != FORMAT_VERSION:
+            fail("format_version", f"this mode reads version {FORMAT_VERSION}")
+
+    @property
+    def architecture(self) -> str:
+        return architecture_of(self.model)
+
+    @property
+    def image_feature_dim(self) -> int:
+        return 512 if self.resnet_depth == 18 else 2048
+
+    @property
+    def obs_dim(self) -> int:
+        return self.image_feature_dim if self.cameras else self.state_dim
+
+    @property
+    def n_obs_tokens(self) -> int:
+        return len(self.cameras) + int(self.state_key is not None)
+
+    @property
+    def goal_dim(self) -> int:
+        if self.goal == "state":
+            return self.state_dim
+        if self.goal_encoder == "task-table":
+            return self.task_dim
+        if self.goal_encoder == "minilm":
+            return 384
+        return FrozenTextEncoder(self.goal_encoder).dim        # a local CLIP: read its config
+
+    @classmethod
+    def create(cls, preset: str = "small", *, state_dim: int, action_dim: int,
+               chunk: int = 10, model_overrides: dict[str, Any] | None = None,
+               architecture: str = "mode", **fields_: Any) -> "PolicyConfig":
+        """A policy config whose denoiser comes from a preset ("small", "paper") of
+        `architecture` ("mode", "dp-cnn", "dp-t") plus overrides."""
+        probe = cls.__new__(cls)                  # derive sizes before validation
+        probe.__dict__.update(state_dim=state_dim, action_dim=action_dim,
+                              **{f: fields_.get(f, d) for f, d in (
+                                  ("state_key", "state"), ("cameras", []), ("resnet_depth", 18),
+                                  ("goal", "task"), ("goal_encoder", "task-table"),
+                                  ("task_dim", 512))})
+        model = denoiser_preset(architecture, preset, action_dim=action_dim, action_horizon=chunk,
+                                goal_dim=probe.goal_dim, obs_dim=probe.obs_dim,
+                                n_obs_tokens=probe.n_obs_tokens, **(model_overrides or {}))
+        fields_.setdefault("n_action_steps", chunk)
+        return cls(model=model, state_dim=state_dim, action_dim=action_dim, **fields_)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["model"] = self.model.to_dict()
+        return d

@@ -1,0 +1,218 @@
+"""MoDEPolicy: observation encoders + normalisation + a denoiser + the DDIM sampler.
+
+Observations use LeRobot's keys: "observation.state" [B, state_dim] float32,
+"observation.images.<camera>" [B, 3, H, W] (uint8 or float in [0, 1]), and the goal as "task"
+(a list of B instruction strings) or "observation.goal" [B, state_dim] (a goal state).
+Actions leave the policy in the environment's units (un-normalised).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from torch import Tensor, nn
+
+from ..data.normalize import NormStats
+from ..diffusion import EDM, sample
+from ..inference import ActionQueue
+from ..nn.encoders import FiLMResNet, random_shift
+from ..nn.registry import build_denoiser
+from .checkpoint import check_weights, read_checkpoint, write_checkpoint
+from .config import PolicyConfig
+from .language import FrozenTextEncoder, TaskTable
+
+
+class MoDEPolicy(ActionQueue, nn.Module):
+    """reset / select_action (action queue) / predict_action_chunk / forward -> (loss, info)."""
+
+    def __init__(self, config: PolicyConfig, stats: NormStats):
+        super().__init__()
+        if stats is None:
+            raise ValueError("MoDEPolicy needs normalisation statistics (NormStats.compute)")
+        self.config = config
+        self.stats = stats
+        self._check_stats(stats)
+        self.model = build_denoiser(config.model)
+        self.edm = EDM.for_model(self.model)
+        self.image_encoders = nn.ModuleDict(
+            {cam: FiLMResNet(config.resnet_depth, config.goal_dim) for cam in config.cameras})
+        self.state_proj = (nn.Linear(config.state_dim, config.obs_dim)
+                           if config.cameras and config.state_key else None)
+        self.task_table = None
+        self.text_encoder = None
+        if config.goal == "task":
+            if config.goal_encoder == "task-table":
+                self.task_table = TaskTable(config.task_vocab, config.task_dim)
+            else:
+                # Frozen and not part of the state dict: it is rebuilt from its own package.
+                object.__setattr__(self, "text_encoder", FrozenTextEncoder(config.goal_encoder))
+        self.n_action_steps = config.n_action_steps
+        self.reset()
+
+    def _check_stats(self, stats: NormStats) -> None:
+        cfg = self.config
+        if stats.action_min.shape[-1] != cfg.action_dim:
+            raise ValueError(f"normalisation statistics are for {tuple(stats.action_min.shape)} "
+                             f"actions, the policy has action_dim={cfg.action_dim}")
+        if cfg.state_key is not None:
+            mean = stats.state_mean.get(cfg.state_key)
+            if mean is None or mean.shape[-1] != cfg.state_dim:
+                raise ValueError(f"normalisation statistics lack state {cfg.state_key!r} of size "
+                                 f"{cfg.state_dim}")
+
+    # ---- observations -------------------------------------------------------------------
+    def check_observation(self, obs: dict[str, Any]) -> int:
+        """Raise ValueError naming the problem; returns the batch size."""
+        cfg = self.config
+        if not isinstance(obs, dict):
+            raise ValueError(f"observation: expected a dict, got {type(obs).__name__}")
+        need = ([("observation.state", (cfg.state_dim,))] if cfg.state_key else []) + \
+            [(f"observation.images.{c}", (3, cfg.image_size, cfg.image_size)) for c in cfg.cameras]
+        goal_key = "task" if cfg.goal == "task" else "observation.goal"
+        missing = [k for k, _ in need if k not in obs] + ([goal_key] if goal_key not in obs else [])
+        allowed = {k for k, _ in need} | {goal_key, "action", "action_mask", "dataset_id"}
+        unknown = sorted(k for k in obs if k not in allowed and k.startswith(("observation", "task")))
+        if missing or unknown:
+            raise ValueError(f"observation: missing keys {missing}, unknown keys {unknown}")
+        B = None
+        for key, shape in need + ([("observation.goal", (cfg.state_dim,))] if cfg.goal == "state" else []):
+            t = obs[key]
+            if not isinstance(t, Tensor):
+                raise ValueError(f"{key}: expected a torch.Tensor, got {type(t).__name__}")
+            # A mixture member's smaller state is zero-padded to the common size in encode.
+            short = self.stats.is_mixture and len(shape) == 1 and t.dim() == 2 and \
+                0 < t.shape[1] <= shape[0]
+            if not short and (t.dim() != len(shape) + 1 or tuple(t.shape[1:]) != shape):
+                raise ValueError(f"{key}: expected shape [B, {', '.join(map(str, shape))}], got "
+                                 f"{list(t.shape)}")
+            if key.startswith("observation.images."):
+                if t.dtype not in (torch.uint8, torch.float32):
+                    raise ValueError(f"{key}: expected uint8 or float32 in [0, 1], got {t.dtype}")
+            elif t.dtype != torch.float32:
+                raise ValueError(f"{key}: expected float32, got {t.dtype}")
+            if t.is_floating_point() and not torch.isfinite(t).all():
+                raise ValueError(f"{key}: contains NaN or inf")
+            if B is not None and t.shape[0] != B:
+                raise ValueError(f"{key}: batch {t.shape[0]} differs from {B}")
+            B = t.shape[0]
+        if cfg.goal == "task":
+            tasks = obs["task"]
+            if not isinstance(tasks, (list, tuple)) or not all(isinstance(s, str) for s in tasks):
+                raise ValueError("task: expected a list of instruction strings")
+            if B is not None and len(tasks) != B:
+                raise ValueError(f"task: {len(tasks)} instructions for a batch of {B}")
+            B = len(tasks) if B is None else B
+        if self.stats.is_mixture:
+            if "dataset_id" not in obs:
+                raise ValueError(f"dataset_id: this policy was trained on a mixture of "
+                                 f"{self.stats.n_members} datasets; name the dataset of each "
+                                 "sample (an int or [B] ints)")
+            ids = torch.as_tensor(obs["dataset_id"])
+            if ids.dim() > 1 or (ids.dim() == 1 and len(ids) != B) or ids.is_floating_point():
+                raise ValueError(f"dataset_id: expected an int or [{B}] ints, got {obs['dataset_id']!r}")
+            if ids.min() < 0 or ids.max() >= self.stats.n_members:
+                raise ValueError(f"dataset_id {ids.tolist()}: outside the "
+                                 f"{self.stats.n_members} datasets")
+        return B
+
+    def _member(self, obs: dict[str, Any]) -> Tensor | None:
+        return torch.as_tensor(obs["dataset_id"]) if self.stats.is_mixture else None
+
+    def _state(self, obs: dict[str, Any], key: str) -> Tensor:
+        x = obs[key]
+        if x.shape[-1] < self.config.state_dim:
+            x = torch.nn.functional.pad(x, (0, self.config.state_dim - x.shape[-1]))
+        return self.stats.normalize_state(self.config.state_key, x, self._member(obs))
+
+    def goal_embedding(self, obs: dict[str, Any]) -> Tensor:
+        cfg = self.config
+        if cfg.goal == "state":
+            return self._state(obs, "observation.goal")
+        encoder = self.task_table if self.task_table is not None else self.text_encoder
+        return encoder(list(obs["task"])).float()
+
+    def encode(self, obs: dict[str, Any]) -> dict[str, Tensor]:
+        """Observation dict -> the denoiser's conditioning {"goal", "obs"}."""
+        cfg = self.config
+        goal = self.goal_embedding(obs)
+        tokens = []
+        for cam, encoder in self.image_encoders.items():
+            img = obs[f"observation.images.{cam}"]
+            img = img.float() / 255.0 if img.dtype == torch.uint8 else img
+            if self.training and cfg.shift_pad:
+                img = random_shift(img, cfg.shift_pad)
+            tokens.append(encoder(img, goal))
+        if cfg.state_key:
+            state = self._state(obs, "observation.state")
+            tokens.append(state if self.state_proj is None else self.state_proj(state))
+        return {"goal": goal, "obs": torch.stack(tokens, dim=1)}
+
+    # ---- training and inference ----------------------------------------------------------
+    def forward(self, batch: dict[str, Any], generator: Any = None,
+                mask_total: Tensor | float | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+        """batch: observation keys + "action" [B, chunk, A] (+ "action_mask" [B, chunk]).
+
+        `generator`: a torch.Generator or a mode.utils.draws.BatchDraws (a data-parallel shard);
+        `mask_total`: real action steps over all shards (see EDM.loss)."""
+        B = self.check_observation(batch)
+        actions = batch.get("action")
+        shape = (B, self.config.model.action_horizon, self.config.action_dim)
+        if not isinstance(actions, Tensor) or tuple(actions.shape) != shape:
+            raise ValueError(f"action: expected shape {list(shape)}, got "
+                             f"{list(actions.shape) if isinstance(actions, Tensor) else actions}")
+        if not torch.isfinite(actions).all():
+            raise ValueError("action: contains NaN or inf")
+        cond = self.encode(batch)
+        member = self._member(batch)
+        return self.edm.loss(self.model, self.stats.normalize_actions(actions, member), cond,
+                             mask=batch.get("action_mask"), generator=generator,
+                             mask_total=mask_total,
+                             dim_mask=self.stats.action_dim_mask(member, B))
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: dict[str, Any], noise: Tensor | None = None) -> Tensor:
+        """[B, chunk, action_dim] actions in environment units; `noise` makes it deterministic."""
+        cfg = self.config
+        return self.predict_with(obs, noise, lambda cond, n: sample(
+            self.model, cond, n, steps=cfg.steps, schedule=cfg.schedule,
+            sigma_min=cfg.sigma_min, sigma_max=cfg.sigma_max, edm=self.edm))
+
+    @torch.no_grad()
+    def predict_with(self, obs: dict[str, Any], noise: Tensor | None,
+                     sampler: Callable[[dict[str, Tensor], Tensor], Tensor]) -> Tensor:
+        """Encode (in eval mode), sample normalised actions with `sampler`, un-normalise."""
+        B = self.check_observation(obs)
+        cfg = self.config
+        if noise is None:
+            noise = torch.randn(B, cfg.model.action_horizon, cfg.action_dim,
+                                device=next(self.model.parameters()).device)
+        was_training = self.training
+        self.eval()
+        try:
+            out = sampler(self.encode(obs), noise)
+        finally:
+            self.train(was_training)
+        member = self._member(obs)
+        actions = self.stats.unnormalize_actions(out, member)
+        if member is not None and bool((member == member.reshape(-1)[0]).all()):
+            actions = actions[..., : int(self.stats.action_dims[member.reshape(-1)[0]])]
+        return actions
+
+    # ---- persistence ---------------------------------------------------------------------
+    def save_pretrained(self, directory: str | Path, state_dict: dict[str, Tensor] | None = None
+                        ) -> None:
+        """config.json + model.safetensors + normalization.safetensors (each written atomically).
+
+        `state_dict` overrides the weights saved (e.g. the EMA weights)."""
+        write_checkpoint(directory, self.config, self.stats, state_dict or self.state_dict())
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path) -> "MoDEPolicy":
+        """Load a saved policy. Never executes code from the directory (JSON + safetensors)."""
+        config, stats, weights = read_checkpoint(directory)
+        policy = cls(config, stats)
+        check_weights(directory, policy.state_dict(), weights)
+        policy.load_state_dict(weights)
+        return policy.eval()
