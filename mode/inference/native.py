@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 try:
-    from .. import _C
+    import mode._C as _C
 except ImportError as err:  # a source checkout on sys.path shadows the installed package
     raise ImportError(
         f"mode._C is not built next to {__file__}: install the package with `pip install .` and "

@@ -64,7 +64,8 @@ def select_experts(probs: Tensor, k: int, sample: bool,
     the top k of log p + Gumbel noise are distributed exactly as k sequential draws without
     replacement, and the uniforms are drawn per sample (mode.utils.draws), so data-parallel shards draw
     what one process would. sample=False: deterministic top-k. The weights are gathered from
-    probs, so gradients reach the router through them.
+    probs, so gradients reach the router through them, except at k = 1, where the renormalised
+    weight is exactly 1: a top-1 (or shared + top-1) router learns through the balance loss only.
     """
     flat = probs.reshape(-1, probs.shape[-1])
     if sample:

@@ -4,7 +4,8 @@ import pytest
 import torch
 
 import mode
-from mode.train import EMA, Trainer, TrainConfig, action_mse, batches, freeze_routers, lr_factor
+from mode.train import (EMA, Trainer, TrainConfig, action_mse, batches, freeze_routers, lr_factor,
+                        param_groups)
 from policy_fixtures import make_file, tiny_policy
 
 
@@ -230,3 +231,18 @@ def test_steps_means_training_steps_and_policy_steps_the_sampler(dataset, tmp_pa
     assert run.policy.config.model.embed_dim == 32
     with pytest.raises(ValueError, match="unknown override"):
         prepare_run(dataset.path, tmp_path / "c", chunk=5, overrides={"policy.lr": 1.0})
+
+
+def test_weight_decay_spares_biases_norm_gains_and_embeddings():
+    model = mode.MoDE(mode.MoDEConfig.preset("small", n_layers=1, shared_expert=True))
+    decay, no_decay = param_groups(model, 0.05)
+    names = {id(p): n for n, p in model.named_parameters()}
+    decayed = {names[id(p)] for p in decay["params"]}
+    exempt = {names[id(p)] for p in no_decay["params"]}
+    assert decay["weight_decay"] == 0.05 and no_decay["weight_decay"] == 0.0
+    # The experts' stacked biases are [E, 2H] matrices by shape but biases by role.
+    assert "blocks.0.moe.experts.b_in" in exempt and "blocks.0.moe.shared.b_in" in exempt
+    assert {"pos_emb", "norm.weight", "head.bias", "blocks.0.attn.qkv.bias"} <= exempt
+    assert {"blocks.0.moe.experts.w_in", "blocks.0.moe.experts.w_out", "blocks.0.attn.qkv.weight",
+            "head.weight"} <= decayed
+    assert decayed | exempt == set(names.values()) and not decayed & exempt

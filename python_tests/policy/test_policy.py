@@ -185,7 +185,7 @@ def test_the_committed_version_1_policy_still_loads_and_acts_the_same():
     from pathlib import Path
 
     from safetensors.torch import load_file
-    here = Path(__file__).parent / "fixtures" / "policy_v1"
+    here = Path(__file__).parents[1] / "fixtures" / "policy_v1"
     policy = mode.MoDEPolicy.from_pretrained(here)
     expected = load_file(str(here / "expected_actions.safetensors"))
     g = torch.Generator().manual_seed(1)

@@ -18,6 +18,7 @@ VARIANTS = [
     dict(block_style="authors"),
     dict(router_sampling="token"),
     dict(lb_probs="topk"),
+    dict(router="linear"),                            # the paper's softmax(e W_R)
     dict(n_obs_tokens=0),
 ]
 
@@ -35,14 +36,63 @@ def test_every_variant_trains_and_samples(overrides):
     loss, info = mode.EDM.for_model(model).loss(model.train(), actions, cond)
     loss.backward()
     assert torch.isfinite(loss)
-    grads = [p.grad for p in model.parameters() if p.requires_grad]
-    assert all(g is not None for g in grads) or cfg.top_k < cfg.n_experts
     out = mode.sample(model.eval(), cond, torch.randn(3, cfg.action_horizon, cfg.action_dim), steps=3)
     assert out.shape == (3, cfg.action_horizon, cfg.action_dim) and torch.isfinite(out).all()
     if cfg.has_router:
         assert info["lb_loss"] > 0
     else:
         assert info["lb_loss"] == 0
+
+
+@pytest.mark.parametrize("overrides", VARIANTS, ids=lambda d: ",".join(f"{k}={v}" for k, v in d.items()) or "mode")
+def test_gradient_reaches_the_router_and_exactly_the_chosen_experts(overrides):
+    cfg = tiny_config(**overrides, attn_dropout=0.0, resid_dropout=0.0, mlp_dropout=0.0)
+    model = mode.MoDE(cfg).train()
+    x = torch.randn(2, cfg.action_horizon, cfg.action_dim)
+    out = model(x, torch.randn(2), random_cond(cfg, 2), torch.Generator().manual_seed(1))
+    out.out.square().mean().backward()          # no balance loss: the router learns from F
+    for block, routing in zip(model.blocks, out.routing):
+        moe = block.moe
+        if moe.router is None:
+            assert routing is None
+        elif cfg.routed_top_k == 1:
+            # One routed expert renormalised to weight 1: F carries no router gradient (top-1
+            # and shared-expert routers learn through the balance loss alone; see select_experts).
+            assert all(p.grad is None or p.grad.abs().max() < 1e-9     # rounding only
+                       for p in moe.router.parameters())
+        else:
+            assert all(p.grad is not None and p.grad.abs().sum() > 0
+                       for p in moe.router.parameters())
+        chosen = set(range(moe.experts.n_experts)) if routing is None else \
+            set(routing.ids.unique().tolist())
+        for name in ("w_in", "b_in", "w_out"):
+            grad = getattr(moe.experts, name).grad
+            for e in range(moe.experts.n_experts):
+                assert (grad[e].abs().sum() > 0) == (e in chosen), (name, e, chosen)
+        if moe.shared is not None:
+            assert moe.shared.w_in.grad.abs().sum() > 0
+
+
+def test_linear_router_is_one_linear_map_of_the_noise_embedding():
+    model = mode.MoDE(tiny_config(router="linear"))
+    router = model.blocks[0].moe.router
+    assert [type(m) for m in router.net] == [torch.nn.Linear]
+    e = torch.randn(3, model.cfg.embed_dim)
+    expected = torch.softmax(e @ router.net[0].weight.T + router.net[0].bias, dim=-1)
+    torch.testing.assert_close(router(e), expected)
+    with pytest.raises(ValueError, match="MoDEConfig.router='conv'"):
+        tiny_config(router="conv")
+
+
+def test_freeze_routers_stops_router_gradients_and_the_balance_loss():
+    model = mode.MoDE(tiny_config())
+    model.freeze_routers()
+    assert model.cfg.lb_weight == 0.0
+    assert all(not p.requires_grad for b in model.blocks for p in b.moe.router.parameters())
+    model.train()
+    a = model(torch.randn(2, 5, 3), torch.zeros(2), random_cond(model.cfg, 2)).routing[0].ids
+    b = model(torch.randn(2, 5, 3), torch.zeros(2), random_cond(model.cfg, 2)).routing[0].ids
+    assert torch.equal(a, b)                    # deterministic top-k in training too
 
 
 @pytest.mark.parametrize("overrides", [dict(), dict(routing="token"), dict(noise_conditioning="film")])

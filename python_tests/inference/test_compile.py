@@ -12,7 +12,7 @@ from conftest import random_cond, tiny_config
 VARIANTS = [dict(), dict(top_k=1), dict(shared_expert=True), dict(n_experts=1, top_k=1),
             dict(noise_conditioning="film"), dict(noise_conditioning="token"),
             dict(noise_conditioning="attention"), dict(block_style="authors"),
-            dict(noise_embedding="fourier"), dict(n_obs_tokens=0)]
+            dict(noise_embedding="fourier"), dict(router="linear"), dict(n_obs_tokens=0)]
 
 
 def trained_like(model, seed=0):
@@ -23,7 +23,7 @@ def trained_like(model, seed=0):
             p.add_(0.05 * torch.randn(p.shape, generator=g))
         for block in model.blocks:
             if block.moe.router is not None:
-                block.moe.router.net[2].weight.mul_(40)
+                block.moe.router.net[-1].weight.mul_(40)
     return model.eval()
 
 
@@ -40,6 +40,9 @@ def test_fp32_cached_sampling_equals_the_reference(overrides, backend):
         fast = mode.compile_cached(model, steps=steps, schedule=schedule, backend=backend)
         got = fast.sample(cond, noise)
         assert (got - ref).abs().max() <= 1e-4
+        if cfg.has_router and schedule == "exponential":
+            # The routes really change along the schedule: a wrong step of the table would show.
+            assert len({tuple(r) for r in fast.table.ids.flatten(1).tolist()}) > 1
 
 
 def test_small_preset_cached_equals_reference_over_ten_steps():
@@ -132,6 +135,22 @@ def test_weight_changes_rebuild_the_table():
     assert fast.rebuilds == 3
     fast.sample(cond, noise)
     assert fast.rebuilds == 3
+
+
+def test_a_buffer_change_rebuilds_too():
+    """The Fourier noise features are a buffer, not a parameter: changing them changes every
+    step's noise embedding, and the compiled object must follow."""
+    cfg = tiny_config(n_layers=2, noise_embedding="fourier")
+    model = trained_like(mode.MoDE(cfg))
+    fast = mode.compile_cached(model)
+    cond = random_cond(cfg, 2)
+    noise = torch.randn(2, cfg.action_horizon, cfg.action_dim)
+    fast.sample(cond, noise)
+    with torch.no_grad():
+        model.noise_emb.freqs.mul_(0.5)
+    torch.testing.assert_close(fast.sample(cond, noise), mode.sample(model, cond, noise),
+                               atol=1e-4, rtol=0)
+    assert fast.rebuilds == 1
 
 
 @pytest.mark.parametrize("backend", ["native", "torch"])

@@ -1,0 +1,1 @@
+"""Helpers below every layer: config validation, atomic writes, per-sample draws, progress."""
