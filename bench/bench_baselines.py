@@ -25,10 +25,8 @@ from pathlib import Path
 import torch
 
 import mode
+from mode.bench import step_and_chunk, timed
 from mode.nn.registry import build_denoiser, preset
-
-sys.path.insert(0, str(Path(__file__).parent))
-from bench_inference import step_and_chunk, timed  # noqa: E402
 
 LAYOUT = dict(action_dim=7, action_horizon=10, goal_dim=512, obs_dim=512, n_obs_tokens=2)
 ARCHS = {"mode": "mode", "dp_cnn": "dp-cnn", "dp_t": "dp-t"}

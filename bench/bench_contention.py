@@ -28,9 +28,8 @@ from pathlib import Path
 import torch
 
 import mode
-
-sys.path.insert(0, str(Path(__file__).parent))
-from bench_inference import setup, step_and_chunk  # noqa: E402
+from mode.bench import bench_model as setup
+from mode.bench import step_and_chunk
 
 
 def hog(threads: int, stop) -> None:

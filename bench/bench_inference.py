@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
-import statistics
 import subprocess
 import sys
 import time
@@ -34,6 +32,8 @@ from pathlib import Path
 import torch
 
 import mode
+from mode.bench import bench_model as setup
+from mode.bench import cpu_info, machine_peaks, step_and_chunk, timed, torch_compiled
 from mode.diffusion import get_sigmas
 from mode.eval import memory_mb
 
@@ -41,32 +41,6 @@ METHODS = ["uncached_eager", "cached_torch_fp32", "compiled_fp32", "compiled_bf1
            "cached_torch_bf16", "native_fp32", "native_bf16", "native_int8", "dense_active_eager",
            "dense_active_native", "dense_total_eager", "dense_total_native"]
 STEP = 5  # the repeated single step (a mid-schedule noise level)
-
-
-def timed(fn, repeats: int, budget_s: float) -> dict:
-    fn()                                                # warm-up (and compile)
-    times = []
-    start = time.perf_counter()
-    while len(times) < repeats and (len(times) < 2 or time.perf_counter() - start < budget_s):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    q = statistics.quantiles(times, n=4) if len(times) >= 2 else [times[0]] * 3
-    return {"median_s": statistics.median(times), "p25_s": q[0], "p75_s": q[2], "n": len(times)}
-
-
-def machine_peaks() -> dict:
-    """Read bandwidth and GEMM throughput measured in this run, with torch's threads."""
-    x = torch.ones(2**28)                               # 1 GiB fp32
-    read = timed(lambda: x.sum(), 5, 10)["median_s"]
-    x = None                                            # free the GiB before the GEMMs
-    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
-    fp32 = timed(lambda: a @ b, 5, 10)["median_s"]
-    # bf16 at 1024^3: without AVX512-BF16/AMX torch's bf16 GEMM can be ~1 GFLOP/s.
-    ab, bb = a[:1024, :1024].bfloat16(), b[:1024, :1024].bfloat16()
-    bf16 = timed(lambda: ab @ bb, 3, 20)["median_s"]
-    return {"read_GBps": 2**30 / read / 1e9, "gemm_fp32_GFLOPs": 2 * 2048**3 / fp32 / 1e9,
-            "gemm_bf16_GFLOPs": 2 * 1024**3 / bf16 / 1e9}
 
 
 def analytic(cfg: mode.MoDEConfig, batch: int) -> dict:
@@ -103,15 +77,6 @@ def dense_twin(cfg: mode.MoDEConfig, which: str) -> mode.MoDE:
                                                 "mlp_ratio": ratio, "shared_expert": False}))
 
 
-def compiled(model: mode.MoDE, dtype: str) -> mode.CachedMoDE:
-    import torch._inductor.config as inductor_config
-    inductor_config.freezing = True
-    torch._dynamo.config.cache_size_limit = 256
-    fast = mode.compile_cached(model, backend="torch", dtype=dtype)
-    fast.denoiser = torch.compile(fast.denoiser, dynamic=False)
-    return fast
-
-
 def build(method: str, model: mode.MoDE, dense: dict) -> tuple[object, mode.MoDE]:
     if method == "uncached_eager":
         return None, model
@@ -120,7 +85,7 @@ def build(method: str, model: mode.MoDE, dense: dict) -> tuple[object, mode.MoDE
         twin = dense[which]
         return (None if kind == "eager" else mode.compile_cached(twin, threads=pinned())), twin
     if method.startswith("compiled_"):
-        return compiled(model, "float32" if method.endswith("fp32") else "bfloat16"), model
+        return torch_compiled(model, "float32" if method.endswith("fp32") else "bfloat16"), model
     backend = "torch" if method.startswith("cached_torch") else "native"
     dtype = {"fp32": "float32", "bf16": "bfloat16", "int8": "int8"}[method.rsplit("_", 1)[1]]
     return mode.compile_cached(model, backend=backend, dtype=dtype,
@@ -131,47 +96,6 @@ def pinned() -> int:
     """The native kernels run on torch's count throughout: the bench measures the kernels, not
     the thread governor's reaction to whatever else runs on the machine."""
     return torch.get_num_threads()
-
-
-def step_and_chunk(net, fast, cond: dict, noise, step: int, sigma: float):
-    """Closures timing one denoiser forward at schedule index `step` (noise level `sigma`) and
-    one full sampling of a chunk: through PyTorch when `fast` is None, else through `fast` (a
-    compile_cached object of `net`)."""
-    x = noise * sigma
-    if fast is None:
-        edm, s = mode.EDM.for_model(net), torch.full((noise.shape[0],), sigma)
-
-        def one_step():
-            with torch.inference_mode():
-                edm.denoise(net, x, s, cond)
-
-        def chunk():
-            return mode.sample(net, cond, noise)
-    else:
-        with torch.inference_mode():
-            ct = fast.denoiser.cond_tokens(cond)
-
-        def one_step():
-            with torch.inference_mode():
-                fast.denoiser(x, ct, step)
-
-        def chunk():
-            return fast.sample(cond, noise)
-    return one_step, chunk
-
-
-def setup(preset: str, batch: int):
-    torch.manual_seed(0)
-    cfg = mode.MoDEConfig.preset(preset)
-    model = mode.MoDE(cfg).eval()
-    with torch.no_grad():           # spread the routers so routes change along the schedule
-        for block in model.blocks:
-            block.moe.router.net[2].weight.mul_(50)
-    g = torch.Generator().manual_seed(1)
-    cond = {"goal": torch.randn(batch, cfg.goal_dim, generator=g),
-            "obs": torch.randn(batch, cfg.n_obs_tokens, cfg.obs_dim, generator=g)}
-    noise = torch.randn(batch, cfg.action_horizon, cfg.action_dim, generator=g)
-    return cfg, model, cond, noise
 
 
 def measure(preset: str, batch: int, method: str, args, peaks: dict) -> dict:
@@ -343,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
         for batch in (int(b) for b in args.batches.split(",")):
             rows += run_case(preset, batch, methods, args, peaks)
     result = {"machine": {"python": sys.version.split()[0], "torch": torch.__version__,
-                          "threads": torch.get_num_threads(), "cpu": platform.processor(),
+                          "threads": torch.get_num_threads(), "cpu": cpu_info(),
                           "build": mode.build_info(), "kernel_isa": mode.inference.native.kernel_isa(),
                           **peaks},
               "args": vars(args), "rows": rows, "ratios": ratios(rows),

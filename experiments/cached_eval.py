@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-from compare import cacheable, check_episodes
+from common import cacheable, check_episodes
 from mode.eval import evaluate
 
 PATHS = {"pytorch": (False, "float32"), "cached_fp32": (True, "float32"),

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from report import label
+from common import label
 
 HERE = Path(__file__).parent
 

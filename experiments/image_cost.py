@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from compare import MODEL, SETUPS, git_commit, prepare
+from common import MODEL, SETUPS, git_commit, prepare
 from mode.envs.collect import collect_metaworld
 from mode.eval import evaluate
 from mode.train import Trainer

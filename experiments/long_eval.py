@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from compare import DEFAULT_STEPS, RUNS, SETUPS, cacheable, check_episodes, git_commit, run_label
+from common import DEFAULT_STEPS, RUNS, SETUPS, cacheable, check_episodes, git_commit, run_label
 from mode.eval import evaluate
 
 

@@ -19,6 +19,8 @@ import statistics
 import sys
 from pathlib import Path
 
+from common import label
+
 HERE = Path(__file__).parent
 
 
@@ -37,12 +39,6 @@ def final_mse(result_file: Path) -> float | None:
 
 def setup_of(record: dict) -> str:
     return record.get("setup", "mt10")      # the first runs were written before there were setups
-
-
-def label(record: dict) -> str:
-    """The run's row: its name, with the steps when they differ from the comparisons' default
-    (compare.run_label; the first runs were written before there were labels)."""
-    return record.get("label", record["run"])
 
 
 def grouped(records: list[dict]) -> dict[str, list[dict]]:

@@ -184,7 +184,17 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--eval-episodes", type=positive(int), default=5)
     demo.add_argument("--workers", type=int, default=2)
     demo.add_argument("--fresh", action="store_true", help="recollect even if demos exist")
-    sub.add_parser("bench", help="inference benchmarks (runs bench/bench_inference.py)")
+    bench = sub.add_parser("bench", help="a one-minute side-by-side of MoDE inference on this "
+                                         "CPU: PyTorch against compile_cached in each format")
+    bench.add_argument("--presets", default="small,paper", help="comma-separated presets")
+    bench.add_argument("--batch", type=positive(int), default=1)
+    bench.add_argument("--seconds", type=positive(float), default=60.0,
+                       help="time budget of all timings together (model builds and packing "
+                            "come on top)")
+    bench.add_argument("--torch-compile", action="store_true",
+                       help="add torch.compile bf16 of the cached model (compiling its 10 graphs "
+                            "takes minutes at the paper size)")
+    bench.add_argument("--out", default=None, help="write the rows as JSON to this file")
     args = parser.parse_args(argv)
 
     if args.command == "info":
@@ -197,9 +207,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "train":
         return cmd_train(args)
     if args.command == "bench":
-        print("mode bench: run `python bench/bench_inference.py` from a source checkout "
-              "(see bench/README.md)", file=sys.stderr)
-        return 2
+        from mode.bench import main as bench_main
+        try:
+            return bench_main(args.presets, args.batch, args.seconds, args.torch_compile,
+                              args.out)
+        except ValueError as err:
+            raise SystemExit(f"mode bench: {err}") from None
     if args.command in ("collect", "eval", "demo") and not (
             args.command == "eval" and args.benchmark.startswith("libero")):
         try:

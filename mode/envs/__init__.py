@@ -1,4 +1,4 @@
-"""Simulated benchmarks: Meta-World tasks and experts, demonstration collection, episode workers."""
+"""Simulator adapters: Meta-World and LIBERO tasks, scripted experts, collection, episode workers."""
 
 from .metaworld import INSTRUCTIONS, MT10, MT50, MetaWorldTask, ScriptedExpert, resolve_tasks
 

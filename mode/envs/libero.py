@@ -20,7 +20,8 @@ at success or after the suite's step limit (MAX_STEPS, LIBERO's evaluation setti
 from __future__ import annotations
 
 import os
-from typing import Any
+from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 

@@ -66,7 +66,7 @@ class CachedDenoiser(nn.Module):
 
     def __init__(self, model: MoDE, table: RouteTable, act_dtype: torch.dtype):
         super().__init__()
-        cfg = self.cfg = model.cfg
+        self.cfg = model.cfg
         self.act_dtype = act_dtype
         S = table.steps
         sigma = table.sigmas[:S].to(next(model.parameters()).dtype)
