@@ -45,6 +45,7 @@ add_library(mode_kernels STATIC
   csrc/kernels/isa.cpp
   csrc/kernels/microkernel_generic.cpp
   csrc/kernels/microkernel_avx2.cpp
+  csrc/kernels/microkernel_avx512.cpp
   csrc/kernels/packed.cpp
   csrc/kernels/cached_block.cpp
   csrc/kernels/denoiser_step.cpp
@@ -54,6 +55,10 @@ target_link_libraries(mode_kernels PUBLIC Eigen3::Eigen OpenMP::OpenMP_CXX)
 target_compile_definitions(mode_kernels PUBLIC EIGEN_DONT_PARALLELIZE
   MODE_COMPILER_ID="${CMAKE_CXX_COMPILER_ID} ${CMAKE_CXX_COMPILER_VERSION}")
 target_compile_options(mode_kernels PRIVATE -Wall -Wextra)
+# GCC 12's avx512fintrin.h initialises its undefined vectors from themselves (__Y = __Y), which
+# -Wmaybe-uninitialized reports at every widening load; the warning is about the header.
+set_source_files_properties(csrc/kernels/microkernel_avx512.cpp PROPERTIES
+  COMPILE_OPTIONS "-Wno-maybe-uninitialized")
 
 if(MODE_BUILD_PYTHON)
   execute_process(COMMAND "${Python_EXECUTABLE}" -c "import pybind11; print(pybind11.get_cmake_dir())"

@@ -8,6 +8,7 @@
 #include <cstring>
 #include <memory>
 #include <random>
+#include <string>
 #include <vector>
 
 #include "kernels/cached_block.h"
@@ -163,7 +164,7 @@ void run_block_case(mode::WeightType type, bool shared, bool prenorm, std::mt199
     r.s_out = stored(w.s_out, D, H, type);
   }
   const Vec h0 = randn(B * T * D, 1.0f, rng);
-  for (const char* isa : {"auto", "generic"}) {
+  for (const std::string& isa : mode::available_isas()) {
     mode::set_kernel_isa(isa);
     for (int64_t s = 0; s < S; ++s) {
       Vec got = h0;

@@ -6,6 +6,7 @@
 #include <cstdio>
 #include <random>
 #include <stdexcept>
+#include <string>
 #include <vector>
 
 #include "build_info.h"
@@ -134,7 +135,7 @@ void run_packed_case(const Case& c, mode::WeightType type, std::mt19937& rng) {
     int8_round_rows(w_out, E * D, H);
   }
   auto ref = naive(x, w_in, b_in, w_out, c);
-  for (const char* isa : {"auto", "generic"}) {
+  for (const std::string& isa : mode::available_isas()) {
     mode::set_kernel_isa(isa);
     std::vector<float> out(T * D, -1.0f);
     packed.forward(x.data(), T, c.ids.data(), c.weights.data(), static_cast<int64_t>(c.ids.size()),

@@ -342,7 +342,7 @@ py::array_t<float> denoiser_step_forward(const mode::DenoiserStep& self, const p
 }  // namespace
 
 PYBIND11_MODULE(_C, m) {
-  m.doc() = "mode's native kernels (CPU, no libtorch). Use them through mode.kernels.";
+  m.doc() = "mode's native kernels (CPU, no libtorch). Use them through mode.inference.native.";
   m.def("build_info", &mode::build_info,
         "Compiler, compiled ISA flags, detected CPU features and OpenMP threads.");
   m.def("swiglu_experts_ref", &swiglu_experts_ref, py::arg("x"), py::arg("w_in"),
@@ -352,7 +352,11 @@ PYBIND11_MODULE(_C, m) {
         "b_in [E, 2H], w_out [E, D, H], ids int64 [k], weights float32 [k] -> [T, D].");
   m.def("kernel_isa", &mode::kernel_isa, "The micro-kernel the packed kernels dispatch to.");
   m.def("set_kernel_isa", &mode::set_kernel_isa, py::arg("isa"),
-        "Force 'generic' or 'avx2' packed kernels ('auto' = detect); for tests and benchmarks.");
+        "Force 'generic', 'avx2' or 'avx512' packed kernels ('auto': the highest usable, or "
+        "MODE_KERNEL_ISA); a level this CPU cannot run raises ValueError.");
+  m.def("available_isas", &mode::available_isas,
+        "The kernel levels this CPU and OS can run, lowest first.");
+  m.def("compiled_isas", &mode::compiled_isas, "The kernel levels compiled into this build.");
 
   py::class_<PackedLinear>(m, "PackedLinear")
       .def(py::init<const py::array&, const std::string&>(), py::arg("weight"),

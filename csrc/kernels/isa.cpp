@@ -1,46 +1,156 @@
-// Run-time ISA selection: CPUID through the compiler's builtins, cached in an atomic.
+// Run-time ISA selection: CPUID and XGETBV read once, the choice cached in an atomic.
 #include "kernels/isa.h"
 
 #include <atomic>
+#include <cstdint>
+#include <cstdio>
+#include <cstdlib>
 
 #include "kernels/check.h"
+#include "kernels/microkernels.h"
+
+#ifdef MODE_X86
+#include <cpuid.h>
+#endif
 
 namespace mode {
 namespace {
+
 std::atomic<int> g_isa{-1};
+
+#ifdef MODE_X86
+uint64_t read_xcr0() {
+  uint32_t eax, edx;
+  __asm__ volatile("xgetbv" : "=a"(eax), "=d"(edx) : "c"(0));
+  return (static_cast<uint64_t>(edx) << 32) | eax;
+}
+#endif
+
+CpuFeatures detect() {
+  CpuFeatures f;
+#ifdef MODE_X86
+  unsigned a, b, c, d;
+  if (!__get_cpuid(1, &a, &b, &c, &d)) return f;
+  const bool osxsave = (c >> 27) & 1, fma = (c >> 12) & 1;
+  const uint64_t xcr0 = osxsave ? read_xcr0() : 0;
+  f.os_ymm = (xcr0 & 0x6) == 0x6;                      // SSE + AVX state
+  f.os_zmm = f.os_ymm && (xcr0 & 0xe0) == 0xe0;        // opmask, ZMM_Hi256, Hi16_ZMM
+  f.os_amx = (xcr0 & 0x60000) == 0x60000;              // XTILECFG + XTILEDATA
+  unsigned max_leaf = __get_cpuid_max(0, nullptr);
+  if (max_leaf < 7) return f;
+  __cpuid_count(7, 0, a, b, c, d);
+  f.fma = fma && f.os_ymm;
+  f.avx2 = ((b >> 5) & 1) && f.os_ymm;
+  f.avx512f = ((b >> 16) & 1) && f.os_zmm;
+  f.avx512dq = ((b >> 17) & 1) && f.os_zmm;
+  f.avx512bw = ((b >> 30) & 1) && f.os_zmm;
+  f.avx512vl = ((b >> 31) & 1) && f.os_zmm;
+  f.avx512_vnni = ((c >> 11) & 1) && f.os_zmm;
+  f.amx_bf16 = ((d >> 22) & 1) && f.os_amx;
+  f.amx_tile = ((d >> 24) & 1) && f.os_amx;
+  f.amx_int8 = ((d >> 25) & 1) && f.os_amx;
+  __cpuid_count(7, 1, a, b, c, d);
+  f.avx_vnni = ((a >> 4) & 1) && f.os_ymm;
+  f.avx512_bf16 = ((a >> 5) & 1) && f.os_zmm;
+#endif
+  return f;
+}
+
+bool compiled(Isa isa) {
+#ifdef MODE_X86
+  return isa == kGeneric || isa == kAvx2 || isa == kAvx512;
+#else
+  return isa == kGeneric;
+#endif
+}
+
+Isa parse(const std::string& name) {
+  if (name == "generic") return kGeneric;
+  if (name == "avx2") return kAvx2;
+  if (name == "avx512") return kAvx512;
+  throw std::invalid_argument("isa must be 'auto', 'avx512', 'avx2' or 'generic', got '" + name +
+                              "'");
+}
+
+Isa highest_usable() {
+  for (Isa isa : {kAvx512, kAvx2})
+    if (isa_usable(isa)) return isa;
+  return kGeneric;
+}
+
+Isa resolve(const std::string& name) {
+  if (name != "auto") {
+    const Isa isa = parse(name);
+    require(isa_usable(isa), std::string("this CPU (or this build) cannot run the ") + name +
+                                 " kernels; available: " +
+                                 [] {
+                                   std::string s;
+                                   for (const auto& n : available_isas()) s += n + " ";
+                                   return s;
+                                 }());
+    return isa;
+  }
+  const char* env = std::getenv("MODE_KERNEL_ISA");
+  if (env && *env && std::string(env) != "auto") return resolve(env);
+  return highest_usable();
+}
+
 }  // namespace
 
-bool cpu_has_avx2() {
-#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
-  __builtin_cpu_init();
-  return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
-#else
+const CpuFeatures& cpu_features() {
+  static const CpuFeatures features = detect();
+  return features;
+}
+
+bool isa_usable(Isa isa) {
+  if (!compiled(isa)) return false;
+  const CpuFeatures& f = cpu_features();
+  switch (isa) {
+    case kGeneric: return true;
+    case kAvx2: return f.avx2 && f.fma;
+    case kAvx512: return f.avx512f && f.avx512bw && f.avx512vl && f.avx512dq;
+  }
   return false;
-#endif
+}
+
+const char* isa_name(Isa isa) {
+  return isa == kAvx512 ? "avx512" : isa == kAvx2 ? "avx2" : "generic";
 }
 
 Isa active_isa() {
   int v = g_isa.load(std::memory_order_relaxed);
   if (v < 0) {
-    v = cpu_has_avx2() ? kAvx2 : kGeneric;
+    Isa isa;
+    try {
+      isa = resolve("auto");
+    } catch (const std::invalid_argument& err) {
+      // Kernels may ask first from inside a parallel region, where nothing may throw: say so
+      // and run the highest usable level (set_kernel_isa("auto") raises the same error).
+      std::fprintf(stderr, "mode: MODE_KERNEL_ISA ignored: %s\n", err.what());
+      isa = highest_usable();
+    }
+    v = isa;
     g_isa.store(v, std::memory_order_relaxed);
   }
   return static_cast<Isa>(v);
 }
 
-std::string kernel_isa() { return active_isa() == kAvx2 ? "avx2" : "generic"; }
-
-void set_kernel_isa(const std::string& isa) {
-  if (isa == "auto") {
-    g_isa.store(cpu_has_avx2() ? kAvx2 : kGeneric);
-  } else if (isa == "generic") {
-    g_isa.store(kGeneric);
-  } else if (isa == "avx2") {
-    require(cpu_has_avx2(), "this CPU lacks AVX2/FMA");
-    g_isa.store(kAvx2);
-  } else {
-    throw std::invalid_argument("isa must be 'auto', 'avx2' or 'generic', got '" + isa + "'");
-  }
+std::vector<std::string> compiled_isas() {
+  std::vector<std::string> out;
+  for (Isa isa : {kGeneric, kAvx2, kAvx512})
+    if (compiled(isa)) out.push_back(isa_name(isa));
+  return out;
 }
+
+std::vector<std::string> available_isas() {
+  std::vector<std::string> out;
+  for (Isa isa : {kGeneric, kAvx2, kAvx512})
+    if (isa_usable(isa)) out.push_back(isa_name(isa));
+  return out;
+}
+
+std::string kernel_isa() { return isa_name(active_isa()); }
+
+void set_kernel_isa(const std::string& isa) { g_isa.store(resolve(isa)); }
 
 }  // namespace mode

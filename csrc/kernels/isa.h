@@ -1,17 +1,41 @@
-// Which micro-kernels run: read from the CPU once, or forced (tests, benchmarks).
+// Which micro-kernels run: read from the CPU and the OS once, or forced (tests, benchmarks).
+//
+// A level is usable when the CPU reports its instructions (CPUID) and the OS saves the registers
+// they use (XGETBV: YMM for AVX2, opmask + ZMM for AVX-512). Levels, lowest first: "generic"
+// (scalar, any CPU), "avx2" (AVX2 + FMA), "avx512" (AVX-512 F/BW/VL, fp32 accumulate). The
+// active level is the highest usable one unless MODE_KERNEL_ISA or set_kernel_isa() names a
+// lower one; naming a level the CPU cannot run is an error, never a silent fallback.
 #pragma once
 
 #include <string>
+#include <vector>
 
 namespace mode {
 
-enum Isa : int { kGeneric = 0, kAvx2 = 1 };
+enum Isa : int { kGeneric = 0, kAvx2 = 1, kAvx512 = 2 };
 
-bool cpu_has_avx2();  // AVX2 and FMA
+// What this CPU and OS offer, each feature checked in CPUID and, where it needs register state,
+// in XCR0. Cached after the first call.
+struct CpuFeatures {
+  bool avx2 = false, fma = false;
+  bool avx512f = false, avx512bw = false, avx512vl = false, avx512dq = false;
+  bool avx512_vnni = false, avx512_bf16 = false, avx_vnni = false;
+  bool os_ymm = false, os_zmm = false, os_amx = false;
+  bool amx_tile = false, amx_bf16 = false, amx_int8 = false;
+};
+const CpuFeatures& cpu_features();
+
+bool isa_usable(Isa isa);
 Isa active_isa();
+const char* isa_name(Isa isa);
 
-// "avx2" (AVX2 + FMA, chosen when the CPU has them) or "generic".
-std::string kernel_isa();
-void set_kernel_isa(const std::string& isa);  // "auto", "avx2" or "generic"; throws if unsupported
+// The levels compiled into this build, lowest first, and those this CPU can run.
+std::vector<std::string> compiled_isas();
+std::vector<std::string> available_isas();
+
+std::string kernel_isa();                     // the active level's name
+// "auto" (the highest usable, or MODE_KERNEL_ISA when set) or a level's name; throws
+// std::invalid_argument for an unknown name or one this CPU cannot run.
+void set_kernel_isa(const std::string& isa);
 
 }  // namespace mode

@@ -31,6 +31,13 @@ void panel_avx2(const float* x, int64_t m, int64_t ldx, const int8_t* w, int64_t
                 bool accumulate, const float* scale);
 void swiglu_epilogue_avx2(const float* acc, int64_t m, const float* bias, float weight, float* dst,
                           int64_t ld);
+// AVX-512 (F, BW, VL, DQ): up to 14 tokens x 16 outputs per pass, one zmm accumulator per token.
+void panel_avx512(const float* x, int64_t m, int64_t ldx, const float* w, int64_t K, float* acc,
+                  bool accumulate, const float* scale);
+void panel_avx512(const float* x, int64_t m, int64_t ldx, const uint16_t* w, int64_t K,
+                  float* acc, bool accumulate, const float* scale);
+void panel_avx512(const float* x, int64_t m, int64_t ldx, const int8_t* w, int64_t K, float* acc,
+                  bool accumulate, const float* scale);
 #endif
 
 }  // namespace mode

@@ -22,7 +22,8 @@ size_t element_size(WeightType t) {
 void swiglu_epilogue(const float* acc, int64_t m, const float* bias, float weight, float* dst,
                      int64_t ld) {
 #ifdef MODE_X86
-  if (active_isa() == kAvx2) return swiglu_epilogue_avx2(acc, m, bias, weight, dst, ld);
+  // AVX-512 CPUs have AVX2: the 8-wide epilogue serves both (its [8 value | 8 gate] halves).
+  if (active_isa() >= kAvx2) return swiglu_epilogue_avx2(acc, m, bias, weight, dst, ld);
 #endif
   swiglu_epilogue_generic(acc, m, bias, weight, dst, ld);
 }
@@ -104,7 +105,15 @@ void panel_kernel(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w,
   const void* p = w.panel(panel);
   const float* sc = w.scales(panel);
 #ifdef MODE_X86
-  if (active_isa() == kAvx2) {
+  const Isa isa = active_isa();
+  if (isa == kAvx512) {
+    if (w.type() == WeightType::kF32)
+      return panel_avx512(x, m, ldx, static_cast<const float*>(p), K, acc, accumulate, sc);
+    if (w.type() == WeightType::kBF16)
+      return panel_avx512(x, m, ldx, static_cast<const uint16_t*>(p), K, acc, accumulate, sc);
+    return panel_avx512(x, m, ldx, static_cast<const int8_t*>(p), K, acc, accumulate, sc);
+  }
+  if (isa == kAvx2) {
     if (w.type() == WeightType::kF32)
       return panel_avx2(x, m, ldx, static_cast<const float*>(p), K, acc, accumulate, sc);
     if (w.type() == WeightType::kBF16)

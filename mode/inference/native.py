@@ -191,13 +191,25 @@ class PackedExperts(_Handled):
 
 
 def kernel_isa() -> str:
-    """The micro-kernel the packed kernels run on this CPU: "avx2" or "generic"."""
+    """The level the packed kernels run at: "avx512", "avx2" or "generic"."""
     return _C.kernel_isa()
 
 
 def set_kernel_isa(isa: str) -> None:
-    """Force "generic" or "avx2" packed kernels, or "auto"; for tests and benchmarks."""
+    """Run the packed kernels at level `isa` ("generic", "avx2", "avx512"), or "auto" (the
+    highest this CPU runs, or the MODE_KERNEL_ISA environment variable when set). A level the
+    CPU cannot run raises ValueError: there is no silent fallback."""
     _C.set_kernel_isa(isa)
+
+
+def available_isas() -> list[str]:
+    """The kernel levels this CPU and OS can run, lowest first (CPUID and XGETBV)."""
+    return list(_C.available_isas())
+
+
+def compiled_isas() -> list[str]:
+    """The kernel levels compiled into this build, lowest first."""
+    return list(_C.compiled_isas())
 
 
 class CachedBlock(_Handled):

@@ -7,6 +7,7 @@ import torch
 
 import mode
 from mode.diffusion import get_sigmas
+from mode.inference import native
 from conftest import random_cond, tiny_config
 
 VARIANTS = [dict(), dict(top_k=1), dict(shared_expert=True), dict(n_experts=1, top_k=1),
@@ -184,19 +185,19 @@ def test_int8_weights_are_close_and_native_only():
         mode.compile_cached(model, dtype="int8", backend="torch")
 
 
-def test_generic_kernels_give_the_same_sampling():
-    """The fallback for CPUs without AVX2 runs the same packed layout."""
-    from mode.inference import native as kernels
+@pytest.mark.parametrize("isa", native.available_isas())
+def test_every_kernel_level_gives_the_same_sampling(isa):
+    """Each ISA level this CPU runs (the generic fallback included) gives the reference."""
     cfg = tiny_config(n_layers=2, shared_expert=True)
     model = trained_like(mode.MoDE(cfg))
     cond = random_cond(cfg, 2)
     noise = torch.randn(2, cfg.action_horizon, cfg.action_dim)
     ref = mode.sample(model, cond, noise)
-    kernels.set_kernel_isa("generic")
+    native.set_kernel_isa(isa)
     try:
         got = mode.compile_cached(model).sample(cond, noise)
     finally:
-        kernels.set_kernel_isa("auto")
+        native.set_kernel_isa("auto")
     assert (got - ref).abs().max() <= 1e-4
 
 

@@ -160,7 +160,7 @@ def stored(t, dtype):
        threads=st.integers(1, 3))
 def test_packed_linear_equals_torch(M, N, K, dtype, bias, threads):
     old_threads = torch.get_num_threads()
-    for isa_name in ("auto", "generic"):
+    for isa_name in kernels.available_isas():
         kernels.set_kernel_isa(isa_name)
         try:
             w = torch.randn(N, K)
@@ -191,7 +191,7 @@ def test_packed_experts_equal_the_reference(T, D, H, E, dtype, threads, data):
     packed = kernels.PackedExperts(w_in, b_in, w_out, dtype)
     rounded = (stored(w_in, dtype), stored(w_out, dtype))
     ref = loop_reference(x, rounded[0], b_in, rounded[1], ids, weights)
-    for isa_name in ("auto", "generic"):
+    for isa_name in kernels.available_isas():
         kernels.set_kernel_isa(isa_name)
         try:
             got = packed(x, ids, weights, threads=threads)
@@ -248,7 +248,29 @@ def test_packed_kernels_reject_bad_input():
         experts(torch.randn(2, 8), torch.tensor([0, 1], dtype=torch.int32), torch.tensor([0.5, 0.5]))
     with pytest.raises(ValueError, match="isa must be"):
         kernels.set_kernel_isa("sse9")
-    assert kernels.kernel_isa() in ("avx2", "generic")
+    assert kernels.kernel_isa() == kernels.available_isas()[-1]      # the highest usable
+
+
+def test_isa_levels_and_dispatch():
+    """Every level compiled in is reported; the CPU's usable ones are a prefix of them; forcing a
+    level the CPU cannot run is an error, not a fallback; auto picks the highest usable."""
+    compiled, usable = kernels.compiled_isas(), kernels.available_isas()
+    assert compiled[0] == "generic" and usable == compiled[:len(usable)]
+    print(f"kernel levels compiled {compiled}, usable here {usable}; not runnable here: "
+          f"{[i for i in compiled if i not in usable] or 'none'}")
+    try:
+        for isa in usable:
+            kernels.set_kernel_isa(isa)
+            assert kernels.kernel_isa() == isa
+        for isa in (i for i in compiled if i not in usable):
+            with pytest.raises(ValueError, match=f"cannot run the {isa} kernels"):
+                kernels.set_kernel_isa(isa)
+    finally:
+        kernels.set_kernel_isa("auto")
+    assert kernels.kernel_isa() == usable[-1]
+    info = kernels.build_info()
+    assert info["kernel_isas_available"].split() == usable
+    assert info["compiled_isa"] == "baseline"          # no global -m flags: loads on any x86-64
 
 
 def test_packed_kernels_trace_under_torch_compile():
