@@ -46,6 +46,8 @@ add_library(mode_kernels STATIC
   csrc/kernels/microkernel_generic.cpp
   csrc/kernels/microkernel_avx2.cpp
   csrc/kernels/microkernel_avx512.cpp
+  csrc/kernels/microkernel_avx512_dot.cpp
+  csrc/kernels/microkernel_amx.cpp
   csrc/kernels/packed.cpp
   csrc/kernels/cached_block.cpp
   csrc/kernels/denoiser_step.cpp
@@ -54,11 +56,14 @@ target_include_directories(mode_kernels PUBLIC csrc)
 target_link_libraries(mode_kernels PUBLIC Eigen3::Eigen OpenMP::OpenMP_CXX)
 target_compile_definitions(mode_kernels PUBLIC EIGEN_DONT_PARALLELIZE
   MODE_COMPILER_ID="${CMAKE_CXX_COMPILER_ID} ${CMAKE_CXX_COMPILER_VERSION}")
-target_compile_options(mode_kernels PRIVATE -Wall -Wextra)
+# -ffp-contract=off: no implicit a * b + c fusion, so the int8 dot kernels' scaling epilogue gives
+# the same bits on every ISA as its scalar reference (the FMA kernels fuse explicitly).
+target_compile_options(mode_kernels PRIVATE -Wall -Wextra -ffp-contract=off)
 # GCC 12's avx512fintrin.h initialises its undefined vectors from themselves (__Y = __Y), which
 # -Wmaybe-uninitialized reports at every widening load; the warning is about the header.
-set_source_files_properties(csrc/kernels/microkernel_avx512.cpp PROPERTIES
-  COMPILE_OPTIONS "-Wno-maybe-uninitialized")
+set_source_files_properties(csrc/kernels/microkernel_avx512.cpp
+  csrc/kernels/microkernel_avx512_dot.cpp csrc/kernels/microkernel_amx.cpp PROPERTIES
+  COMPILE_OPTIONS "-Wno-maybe-uninitialized;-Wno-uninitialized")
 
 if(MODE_BUILD_PYTHON)
   execute_process(COMMAND "${Python_EXECUTABLE}" -c "import pybind11; print(pybind11.get_cmake_dir())"
@@ -77,4 +82,7 @@ if(MODE_BUILD_TESTS)
   add_executable(test_cached_block cpp_tests/test_cached_block.cpp)
   target_link_libraries(test_cached_block PRIVATE mode_kernels)
   add_test(NAME cached_block COMMAND test_cached_block)
+  add_executable(test_dot_kernels cpp_tests/test_dot_kernels.cpp)
+  target_link_libraries(test_dot_kernels PRIVATE mode_kernels)
+  add_test(NAME dot_kernels COMMAND test_dot_kernels)
 endif()

@@ -108,8 +108,8 @@ py::array_t<float> swiglu_experts_ref(const py::array& x, const py::array& w_in,
 // A Linear layer's weight packed once (fp32 or bf16); forward(x, bias) = x W^T + bias.
 class PackedLinear {
  public:
-  PackedLinear(const py::array& weight, const std::string& dtype)
-      : w_(make(weight, dtype)) {}
+  PackedLinear(const py::array& weight, const std::string& dtype, const std::string& compute)
+      : w_(make(weight, dtype, compute)) {}
   py::array_t<float> forward(const py::array& x, const py::object& bias, int num_threads) const {
     check_threads(num_threads);
     check_array<float>(x, "x", {-1, w_.cols()});
@@ -134,13 +134,15 @@ class PackedLinear {
   const mode::PackedMatrix& matrix() const { return w_; }
 
  private:
-  static mode::PackedMatrix make(const py::array& weight, const std::string& dtype) {
+  static mode::PackedMatrix make(const py::array& weight, const std::string& dtype,
+                                 const std::string& compute) {
     check_array<float>(weight, "weight", {-1, -1});
     if (weight.shape(0) == 0 || weight.shape(1) == 0)
       throw py::value_error("weight: both dimensions must be positive, got shape " +
                             shape_str(weight));
     return mode::PackedMatrix(static_cast<const float*>(weight.data()), weight.shape(0),
-                              weight.shape(1), mode::parse_weight_type(dtype));
+                              weight.shape(1), mode::parse_weight_type(dtype), {},
+                              mode::parse_compute(compute));
   }
   mode::PackedMatrix w_;
 };
@@ -148,7 +150,8 @@ class PackedLinear {
 std::unique_ptr<mode::PackedExperts> make_packed_experts(const py::array& w_in,
                                                          const py::array& b_in,
                                                          const py::array& w_out,
-                                                         const std::string& dtype) {
+                                                         const std::string& dtype,
+                                                         const std::string& compute) {
   check_array<float>(w_in, "w_in", {-1, -1, -1});
   const py::ssize_t E = w_in.shape(0), H2 = w_in.shape(1), D = w_in.shape(2);
   if (H2 % 2 != 0 || E == 0 || H2 == 0 || D == 0)
@@ -157,9 +160,11 @@ std::unique_ptr<mode::PackedExperts> make_packed_experts(const py::array& w_in,
   check_array<float>(b_in, "b_in", {E, H2});
   check_array<float>(w_out, "w_out", {E, D, H2 / 2});
   const auto type = mode::parse_weight_type(dtype);
+  const auto prec = mode::parse_compute(compute);
+  mode::layout_of(type, prec);                  // refuse a pair with no layout before packing
   return std::make_unique<mode::PackedExperts>(
       static_cast<const float*>(w_in.data()), static_cast<const float*>(b_in.data()),
-      static_cast<const float*>(w_out.data()), E, D, H2 / 2, type);
+      static_cast<const float*>(w_out.data()), E, D, H2 / 2, type, prec);
 }
 
 py::array_t<float> packed_experts_forward(const mode::PackedExperts& self, const py::array& x,
@@ -198,8 +203,10 @@ std::shared_ptr<mode::CachedBlock> make_cached_block(
     const py::object& shared, const py::array& q_gain, const py::array& k_gain,
     const py::array& attn_gain, const py::array& qkv_bias, const py::array& mlp_gain,
     const py::object& mlp_shift, const py::array& ids, const py::array& weights, int64_t n_heads,
-    float eps, bool prenorm, const std::string& dtype) {
+    float eps, bool prenorm, const std::string& dtype, const std::string& compute) {
   const auto type = mode::parse_weight_type(dtype);
+  const auto prec = mode::parse_compute(compute);
+  mode::layout_of(type, prec);
   check_array<float>(attn_gain, "attn_gain", {-1, -1});
   const py::ssize_t S = attn_gain.shape(0), D = attn_gain.shape(1);
   if (S == 0 || D == 0) throw py::value_error("attn_gain: expected [steps, dim] with positive sizes");
@@ -229,7 +236,7 @@ std::shared_ptr<mode::CachedBlock> make_cached_block(
   auto bank = [&](const py::tuple& t, const char* name) {
     if (t.size() != 3) throw py::value_error(std::string(name) + ": expected (w_in, b_in, w_out)");
     auto pe = make_packed_experts(t[0].cast<py::array>(), t[1].cast<py::array>(),
-                                  t[2].cast<py::array>(), dtype);
+                                  t[2].cast<py::array>(), dtype, compute);
     if (pe->dim() != D) throw py::value_error(std::string(name) + ": expert dim must be " + std::to_string(D));
     return pe;
   };
@@ -243,8 +250,9 @@ std::shared_ptr<mode::CachedBlock> make_cached_block(
   if (k > routed->n_experts()) throw py::value_error("ids: more experts per step than experts");
   return std::make_shared<mode::CachedBlock>(
       std::move(c),
-      mode::PackedMatrix(static_cast<const float*>(qkv_w.data()), 3 * D, D, type),
-      mode::PackedMatrix(static_cast<const float*>(proj_w.data()), D, D, type), std::move(routed),
+      mode::PackedMatrix(static_cast<const float*>(qkv_w.data()), 3 * D, D, type, {}, prec),
+      mode::PackedMatrix(static_cast<const float*>(proj_w.data()), D, D, type, {}, prec),
+      std::move(routed),
       std::move(shared_bank));
 }
 
@@ -352,16 +360,18 @@ PYBIND11_MODULE(_C, m) {
         "b_in [E, 2H], w_out [E, D, H], ids int64 [k], weights float32 [k] -> [T, D].");
   m.def("kernel_isa", &mode::kernel_isa, "The micro-kernel the packed kernels dispatch to.");
   m.def("set_kernel_isa", &mode::set_kernel_isa, py::arg("isa"),
-        "Force 'generic', 'avx2' or 'avx512' packed kernels ('auto': the highest usable, or "
+        "Force 'generic', 'avx2', 'avx512' or 'amx' packed kernels ('auto': the highest usable, or "
         "MODE_KERNEL_ISA); a level this CPU cannot run raises ValueError.");
   m.def("available_isas", &mode::available_isas,
         "The kernel levels this CPU and OS can run, lowest first.");
   m.def("compiled_isas", &mode::compiled_isas, "The kernel levels compiled into this build.");
 
   py::class_<PackedLinear>(m, "PackedLinear")
-      .def(py::init<const py::array&, const std::string&>(), py::arg("weight"),
-           py::arg("dtype") = "float32",
-           "Pack a Linear weight [N, K] (fp32) once, stored as 'float32', 'bfloat16' or 'int8' (per-row scales).")
+      .def(py::init<const py::array&, const std::string&, const std::string&>(),
+           py::arg("weight"), py::arg("dtype") = "float32", py::arg("compute") = "float32",
+           "Pack a Linear weight [N, K] (fp32) once, stored as 'float32', 'bfloat16' or 'int8' "
+           "(per-row scales); compute 'float32' (widened weights), 'bfloat16' (bf16 "
+           "activations, needs bfloat16 weights) or 'int8' (W8A8, needs int8 weights).")
       .def("forward", &PackedLinear::forward, py::arg("x"), py::arg("bias") = py::none(),
            py::arg("num_threads") = 0, "x [M, K] float32 (+ bias [N]) -> [M, N] float32.")
       .def_property_readonly("shape", [](const PackedLinear& p) {
@@ -370,11 +380,16 @@ PYBIND11_MODULE(_C, m) {
       .def_property_readonly("dtype", [](const PackedLinear& p) {
         return mode::weight_type_name(p.matrix().type());
       })
+      .def_property_readonly("layout", [](const PackedLinear& p) {
+        const auto l = p.matrix().layout();
+        return std::string(l == mode::Layout::kRows ? "rows" : l == mode::Layout::kPairs ? "pairs"
+                                                                                        : "quads");
+      })
       .def_property_readonly("nbytes", [](const PackedLinear& p) { return p.matrix().nbytes(); });
 
   py::class_<mode::PackedExperts>(m, "PackedExperts")
       .def(py::init(&make_packed_experts), py::arg("w_in"), py::arg("b_in"), py::arg("w_out"),
-           py::arg("dtype") = "float32",
+           py::arg("dtype") = "float32", py::arg("compute") = "float32",
            "Pack an expert bank (w_in [E, 2H, D], b_in [E, 2H], w_out [E, D, H]) once.")
       .def("forward", &packed_experts_forward, py::arg("x"), py::arg("ids"), py::arg("weights"),
            py::arg("num_threads") = 0,
@@ -392,7 +407,7 @@ PYBIND11_MODULE(_C, m) {
            py::arg("shared"), py::arg("q_gain"), py::arg("k_gain"), py::arg("attn_gain"),
            py::arg("qkv_bias"), py::arg("mlp_gain"), py::arg("mlp_shift"), py::arg("ids"),
            py::arg("weights"), py::arg("n_heads"), py::arg("eps"), py::arg("prenorm"),
-           py::arg("dtype") = "float32",
+           py::arg("dtype") = "float32", py::arg("compute") = "float32",
            "A transformer block compiled for a schedule: packed weights + per-step folds.")
       .def("forward", &cached_block_forward, py::arg("h"), py::arg("batch"), py::arg("tokens"),
            py::arg("step"), py::arg("num_threads") = 0,

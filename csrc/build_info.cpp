@@ -48,6 +48,7 @@ std::string cpu_feature_names() {
   add(f.amx_tile, "amx_tile");
   add(f.amx_bf16, "amx_bf16");
   add(f.amx_int8, "amx_int8");
+  add(f.amx_permission, "amx_permission");
   return on.empty() ? "none" : join(on);
 }
 

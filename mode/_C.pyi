@@ -19,7 +19,9 @@ def available_isas() -> list[str]: ...
 def compiled_isas() -> list[str]: ...
 
 class PackedLinear:
-    def __init__(self, weight: npt.NDArray[np.float32], dtype: str = "float32") -> None: ...
+    def __init__(
+        self, weight: npt.NDArray[np.float32], dtype: str = "float32", compute: str = "float32",
+    ) -> None: ...
     def forward(
         self, x: npt.NDArray[np.float32], bias: npt.NDArray[np.float32] | None = None,
         num_threads: int = 0,
@@ -29,12 +31,14 @@ class PackedLinear:
     @property
     def dtype(self) -> str: ...
     @property
+    def layout(self) -> str: ...
+    @property
     def nbytes(self) -> int: ...
 
 class PackedExperts:
     def __init__(
         self, w_in: npt.NDArray[np.float32], b_in: npt.NDArray[np.float32],
-        w_out: npt.NDArray[np.float32], dtype: str = "float32",
+        w_out: npt.NDArray[np.float32], dtype: str = "float32", compute: str = "float32",
     ) -> None: ...
     def forward(
         self, x: npt.NDArray[np.float32], ids: npt.NDArray[np.int64],
@@ -55,7 +59,7 @@ class CachedBlock:
         attn_gain: npt.NDArray[np.float32], qkv_bias: npt.NDArray[np.float32],
         mlp_gain: npt.NDArray[np.float32], mlp_shift: npt.NDArray[np.float32] | None,
         ids: npt.NDArray[np.int64], weights: npt.NDArray[np.float32], n_heads: int, eps: float,
-        prenorm: bool, dtype: str = "float32",
+        prenorm: bool, dtype: str = "float32", compute: str = "float32",
     ) -> None: ...
     def forward(
         self, h: npt.NDArray[np.float32], batch: int, tokens: int, step: int, num_threads: int = 0,

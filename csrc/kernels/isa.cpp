@@ -11,6 +11,8 @@
 
 #ifdef MODE_X86
 #include <cpuid.h>
+#include <sys/syscall.h>
+#include <unistd.h>
 #endif
 
 namespace mode {
@@ -52,13 +54,24 @@ CpuFeatures detect() {
   __cpuid_count(7, 1, a, b, c, d);
   f.avx_vnni = ((a >> 4) & 1) && f.os_ymm;
   f.avx512_bf16 = ((a >> 5) & 1) && f.os_zmm;
+#if defined(__linux__)
+  if (f.amx_tile) {
+    // Linux enables the 8 KB tile data state per process on request (kernel 5.16+); without
+    // the grant the first tile instruction faults.
+    constexpr long kArchGetXcompPerm = 0x1022, kArchReqXcompPerm = 0x1023, kXtiledata = 18;
+    unsigned long mask = 0;
+    if (syscall(SYS_arch_prctl, kArchReqXcompPerm, kXtiledata) == 0 &&
+        syscall(SYS_arch_prctl, kArchGetXcompPerm, &mask) == 0)
+      f.amx_permission = (mask >> kXtiledata) & 1;
+  }
+#endif
 #endif
   return f;
 }
 
 bool compiled(Isa isa) {
 #ifdef MODE_X86
-  return isa == kGeneric || isa == kAvx2 || isa == kAvx512;
+  return isa == kGeneric || isa == kAvx2 || isa == kAvx512 || isa == kAmx;
 #else
   return isa == kGeneric;
 #endif
@@ -68,12 +81,13 @@ Isa parse(const std::string& name) {
   if (name == "generic") return kGeneric;
   if (name == "avx2") return kAvx2;
   if (name == "avx512") return kAvx512;
-  throw std::invalid_argument("isa must be 'auto', 'avx512', 'avx2' or 'generic', got '" + name +
-                              "'");
+  if (name == "amx") return kAmx;
+  throw std::invalid_argument("isa must be 'auto', 'amx', 'avx512', 'avx2' or 'generic', got '" +
+                              name + "'");
 }
 
 Isa highest_usable() {
-  for (Isa isa : {kAvx512, kAvx2})
+  for (Isa isa : {kAmx, kAvx512, kAvx2})
     if (isa_usable(isa)) return isa;
   return kGeneric;
 }
@@ -109,12 +123,14 @@ bool isa_usable(Isa isa) {
     case kGeneric: return true;
     case kAvx2: return f.avx2 && f.fma;
     case kAvx512: return f.avx512f && f.avx512bw && f.avx512vl && f.avx512dq;
+    case kAmx:
+      return isa_usable(kAvx512) && f.amx_tile && f.amx_bf16 && f.amx_int8 && f.amx_permission;
   }
   return false;
 }
 
 const char* isa_name(Isa isa) {
-  return isa == kAvx512 ? "avx512" : isa == kAvx2 ? "avx2" : "generic";
+  return isa == kAmx ? "amx" : isa == kAvx512 ? "avx512" : isa == kAvx2 ? "avx2" : "generic";
 }
 
 Isa active_isa() {
@@ -137,14 +153,14 @@ Isa active_isa() {
 
 std::vector<std::string> compiled_isas() {
   std::vector<std::string> out;
-  for (Isa isa : {kGeneric, kAvx2, kAvx512})
+  for (Isa isa : {kGeneric, kAvx2, kAvx512, kAmx})
     if (compiled(isa)) out.push_back(isa_name(isa));
   return out;
 }
 
 std::vector<std::string> available_isas() {
   std::vector<std::string> out;
-  for (Isa isa : {kGeneric, kAvx2, kAvx512})
+  for (Isa isa : {kGeneric, kAvx2, kAvx512, kAmx})
     if (isa_usable(isa)) out.push_back(isa_name(isa));
   return out;
 }

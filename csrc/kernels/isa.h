@@ -1,8 +1,11 @@
 // Which micro-kernels run: read from the CPU and the OS once, or forced (tests, benchmarks).
 //
 // A level is usable when the CPU reports its instructions (CPUID) and the OS saves the registers
-// they use (XGETBV: YMM for AVX2, opmask + ZMM for AVX-512). Levels, lowest first: "generic"
-// (scalar, any CPU), "avx2" (AVX2 + FMA), "avx512" (AVX-512 F/BW/VL, fp32 accumulate). The
+// they use (XGETBV: YMM for AVX2, opmask + ZMM for AVX-512, tile state for AMX). Levels, lowest
+// first: "generic" (scalar, any CPU), "avx2" (AVX2 + FMA), "avx512" (AVX-512 F/BW/VL/DQ; its
+// dot-product kernels use AVX512_BF16 / AVX512_VNNI where the CPU has them, the generic ones
+// otherwise), "amx" (AMX-TILE/BF16/INT8 on top of avx512, after the kernel granted this process
+// the tile data state through arch_prctl(ARCH_REQ_XCOMP_PERM)). The
 // active level is the highest usable one unless MODE_KERNEL_ISA or set_kernel_isa() names a
 // lower one; naming a level the CPU cannot run is an error, never a silent fallback.
 #pragma once
@@ -12,7 +15,7 @@
 
 namespace mode {
 
-enum Isa : int { kGeneric = 0, kAvx2 = 1, kAvx512 = 2 };
+enum Isa : int { kGeneric = 0, kAvx2 = 1, kAvx512 = 2, kAmx = 3 };
 
 // What this CPU and OS offer, each feature checked in CPUID and, where it needs register state,
 // in XCR0. Cached after the first call.
@@ -22,6 +25,7 @@ struct CpuFeatures {
   bool avx512_vnni = false, avx512_bf16 = false, avx_vnni = false;
   bool os_ymm = false, os_zmm = false, os_amx = false;
   bool amx_tile = false, amx_bf16 = false, amx_int8 = false;
+  bool amx_permission = false;    // ARCH_REQ_XCOMP_PERM(XTILEDATA) granted to this process
 };
 const CpuFeatures& cpu_features();
 

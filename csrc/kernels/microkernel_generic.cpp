@@ -1,4 +1,5 @@
 // The scalar micro-kernels: any CPU, and the reference of every SIMD path.
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 
@@ -55,6 +56,61 @@ void panel_generic(const float* x, int64_t m, int64_t ldx, const uint16_t* w, in
 void panel_generic(const float* x, int64_t m, int64_t ldx, const int8_t* w, int64_t K, float* acc,
                    bool accumulate, const float* scale) {
   panel_generic_t(x, m, ldx, w, K, acc, accumulate, scale);
+}
+
+// GCC 12 at -O3 mis-vectorises this loop's stride-2 reads (seen: wrong sums on a 1 x 16 x 32
+// case, right at -O2), so it is compiled without the tree vectoriser; it is the reference, not
+// a fast path.
+__attribute__((optimize("no-tree-vectorize")))
+void pairs_generic(const uint16_t* x, int64_t m, int64_t ldx, const uint16_t* w, int64_t kp,
+                   float* acc, bool accumulate) {
+  for (int64_t r = 0; r < m; ++r) {
+    float c[kPanel] = {};
+    const uint16_t* xr = x + r * ldx;
+    for (int64_t kk = 0; kk < kp / 2; ++kk) {
+      const float a0 = from_bf16(xr[2 * kk]), a1 = from_bf16(xr[2 * kk + 1]);
+      const uint16_t* wk = w + kk * 2 * kPanel;
+      for (int j = 0; j < kPanel; ++j) {
+        const float w0 = from_bf16(wk[2 * j]), w1 = from_bf16(wk[2 * j + 1]);
+        c[j] = (c[j] + a1 * w1) + a0 * w0;          // VDPBF16PS order: odd, then even
+      }
+    }
+    for (int j = 0; j < kPanel; ++j)
+      acc[r * kPanel + j] = accumulate ? acc[r * kPanel + j] + c[j] : c[j];
+  }
+}
+
+void quads_int32_generic(const int8_t* x, int64_t m, int64_t ldx, const int8_t* w, int64_t kp,
+                         int32_t* out) {
+  for (int64_t r = 0; r < m; ++r) {
+    int32_t c[kPanel] = {};
+    const int8_t* xr = x + r * ldx;
+    for (int64_t kq = 0; kq < kp / 4; ++kq) {
+      const int8_t* wk = w + kq * 4 * kPanel;
+      for (int j = 0; j < kPanel; ++j)
+        for (int t = 0; t < 4; ++t) c[j] += int32_t(xr[4 * kq + t]) * int32_t(wk[4 * j + t]);
+    }
+    for (int j = 0; j < kPanel; ++j) out[r * kPanel + j] = c[j];
+  }
+}
+
+void quads_scale(const int32_t* s, int64_t m, const float* xscale, const float* wscale,
+                 float* acc, bool accumulate) {
+  for (int64_t r = 0; r < m; ++r)
+    for (int j = 0; j < kPanel; ++j) {
+      const float v = static_cast<float>(s[r * kPanel + j]) * (xscale[r] * wscale[j]);
+      acc[r * kPanel + j] = accumulate ? acc[r * kPanel + j] + v : v;
+    }
+}
+
+void quads_generic(const int8_t* x, int64_t m, int64_t ldx, const float* xscale, const int8_t* w,
+                   int64_t kp, const float* wscale, float* acc, bool accumulate) {
+  int32_t s[32 * kPanel];
+  for (int64_t r0 = 0; r0 < m; r0 += 32) {
+    const int64_t mc = std::min<int64_t>(32, m - r0);
+    quads_int32_generic(x + r0 * ldx, mc, ldx, w, kp, s);
+    quads_scale(s, mc, xscale + r0, wscale, acc + r0 * kPanel, accumulate);
+  }
 }
 
 }  // namespace mode

@@ -21,6 +21,22 @@ void panel_generic(const float* x, int64_t m, int64_t ldx, const int8_t* w, int6
 void swiglu_epilogue_generic(const float* acc, int64_t m, const float* bias, float weight,
                              float* dst, int64_t ld);
 
+// Dot-product layouts (packed.h). pairs: acc[r][j] (+)= sum_kk x[r][2kk] w[kk][j][0] +
+// x[r][2kk+1] w[kk][j][1] over bf16 x and w (products exact in fp32, fp32 sums). quads:
+// acc[r][j] (+)= float(sum_k q[r][k] w[k/4][j][k%4]) * (xscale[r] * wscale[j]), the int32 sum
+// exact, so every ISA gives the same bits. x has leading dimension ldx (elements); kp is a
+// multiple of 32 (pairs) or 64 (quads); m <= 32 rows per call.
+void pairs_generic(const uint16_t* x, int64_t m, int64_t ldx, const uint16_t* w, int64_t kp,
+                   float* acc, bool accumulate);
+void quads_generic(const int8_t* x, int64_t m, int64_t ldx, const float* xscale, const int8_t* w,
+                   int64_t kp, const float* wscale, float* acc, bool accumulate);
+// The int32 sums of a quads panel, before scaling: out[r][j] (for tests of the exact path).
+void quads_int32_generic(const int8_t* x, int64_t m, int64_t ldx, const int8_t* w, int64_t kp,
+                         int32_t* out);
+// The epilogue every quads kernel shares: acc[r][j] (+)= float(s[r][j]) * (xscale[r] * wscale[j]).
+void quads_scale(const int32_t* s, int64_t m, const float* xscale, const float* wscale,
+                 float* acc, bool accumulate);
+
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
 #define MODE_X86 1
 void panel_avx2(const float* x, int64_t m, int64_t ldx, const float* w, int64_t K, float* acc,
@@ -38,6 +54,19 @@ void panel_avx512(const float* x, int64_t m, int64_t ldx, const uint16_t* w, int
                   float* acc, bool accumulate, const float* scale);
 void panel_avx512(const float* x, int64_t m, int64_t ldx, const int8_t* w, int64_t K, float* acc,
                   bool accumulate, const float* scale);
+// AVX512-BF16 (VDPBF16PS) on pairs; AVX512-VNNI (VPDPBUSD) on quads with u8 activations
+// (q + 128) and the column sums that undo the offset.
+void pairs_avx512bf16(const uint16_t* x, int64_t m, int64_t ldx, const uint16_t* w, int64_t kp,
+                      float* acc, bool accumulate);
+void quads_avx512vnni(const uint8_t* x, int64_t m, int64_t ldx, const float* xscale,
+                      const int8_t* w, int64_t kp, const int32_t* col_sums, const float* wscale,
+                      float* acc, bool accumulate);
+// AMX (TDPBF16PS on pairs, TDPBSSD on quads): 16-row tiles, two at a time.
+void pairs_amx(const uint16_t* x, int64_t m, int64_t ldx, const uint16_t* w, int64_t kp,
+               float* acc, bool accumulate);
+void quads_amx(const int8_t* x, int64_t m, int64_t ldx, const float* xscale, const int8_t* w,
+               int64_t kp, const float* wscale, float* acc, bool accumulate);
+void amx_release();
 #endif
 
 }  // namespace mode

@@ -51,13 +51,77 @@ std::string weight_type_name(WeightType t) {
   return t == WeightType::kF32 ? "float32" : t == WeightType::kBF16 ? "bfloat16" : "int8";
 }
 
+Compute parse_compute(const std::string& name) {
+  if (name == "float32") return Compute::kF32;
+  if (name == "bfloat16") return Compute::kBF16;
+  if (name == "int8") return Compute::kI8;
+  throw std::invalid_argument("compute precision must be 'float32', 'bfloat16' or 'int8', got '" +
+                              name + "'");
+}
+
+std::string compute_name(Compute c) {
+  return c == Compute::kF32 ? "float32" : c == Compute::kBF16 ? "bfloat16" : "int8";
+}
+
+Layout layout_of(WeightType type, Compute compute) {
+  if (compute == Compute::kF32) return Layout::kRows;
+  if (compute == Compute::kBF16 && type == WeightType::kBF16) return Layout::kPairs;
+  if (compute == Compute::kI8 && type == WeightType::kI8) return Layout::kQuads;
+  throw std::invalid_argument("compute='" + compute_name(compute) + "' needs weights='" +
+                              compute_name(compute) + "', got weights='" +
+                              weight_type_name(type) + "'");
+}
+
+int64_t padded_cols(Layout layout, int64_t k) {
+  const int64_t q = layout == Layout::kPairs ? 32 : layout == Layout::kQuads ? 64 : 1;
+  return (k + q - 1) / q * q;
+}
+
+void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layout,
+                  PreparedRows& out) {
+  require(layout != Layout::kRows, "prepare_rows: the rows layout reads fp32 activations");
+  const int64_t kp = padded_cols(layout, k);
+  out.layout = layout;
+  out.m = m;
+  out.kp = kp;
+  if (layout == Layout::kPairs) {
+    out.bf16.assign(static_cast<size_t>(m * kp), 0);
+    for (int64_t r = 0; r < m; ++r)
+      for (int64_t c = 0; c < k; ++c) out.bf16[r * kp + c] = to_bf16(x[r * ldx + c]);
+    return;
+  }
+  // The VNNI kernel multiplies u8 by s8: store q + 128 (q XOR 0x80) when it is the one to run.
+  out.unsigned_q = active_isa() == kAvx512 && cpu_features().avx512_vnni;
+  out.q.assign(static_cast<size_t>(m * kp), out.unsigned_q ? int8_t(-128) : int8_t(0));
+  out.scale.assign(static_cast<size_t>(m), 0.0f);
+  for (int64_t r = 0; r < m; ++r) {
+    const float* xr = x + r * ldx;
+    float amax = 0.0f;
+    bool finite = true;
+    for (int64_t c = 0; c < k; ++c) {
+      finite = finite && std::isfinite(xr[c]);
+      amax = std::max(amax, std::fabs(xr[c]));
+    }
+    require(finite, "int8 compute: activations must be finite");
+    out.scale[r] = amax / 127.0f;
+    const float inv = amax > 0.0f ? 127.0f / amax : 0.0f;
+    for (int64_t c = 0; c < k; ++c) {
+      const int8_t q = static_cast<int8_t>(std::max(-127.0f, std::min(127.0f,
+                                                                      std::nearbyint(xr[c] * inv))));
+      out.q[r * kp + c] = out.unsigned_q ? static_cast<int8_t>(q ^ 0x80) : q;
+    }
+  }
+}
+
 PackedMatrix::PackedMatrix(const float* src, int64_t n, int64_t k, WeightType type,
-                           const std::vector<int64_t>& rows)
-    : rows_(rows.empty() ? n : static_cast<int64_t>(rows.size())), cols_(k), type_(type) {
+                           const std::vector<int64_t>& rows, Compute compute)
+    : rows_(rows.empty() ? n : static_cast<int64_t>(rows.size())), cols_(k), type_(type),
+      layout_(layout_of(type, compute)) {
   require(n > 0 && k > 0 && rows_ > 0, "PackedMatrix: sizes must be positive");
+  kp_ = padded_cols(layout_, k);
   panels_ = (rows_ + kPanel - 1) / kPanel;
   const size_t elem = element_size(type);
-  bytes_ = static_cast<size_t>(panels_) * k * kPanel * elem;
+  bytes_ = static_cast<size_t>(panels_) * kp_ * kPanel * elem;
   const size_t alloc = (bytes_ + 63) / 64 * 64;
   data_.reset(static_cast<uint8_t*>(std::aligned_alloc(64, alloc)));
   require(data_ != nullptr, "PackedMatrix: out of memory");
@@ -65,6 +129,11 @@ PackedMatrix::PackedMatrix(const float* src, int64_t n, int64_t k, WeightType ty
     scales_.assign(static_cast<size_t>(panels_) * kPanel, 0.0f);
     bytes_ += scales_.size() * sizeof(float);
   }
+  if (layout_ == Layout::kQuads) {
+    col_sums_.assign(static_cast<size_t>(panels_) * kPanel, 0);
+    bytes_ += col_sums_.size() * sizeof(int32_t);
+  }
+  std::memset(data_.get(), 0, alloc);                 // the K padding of pairs and quads
   for (int64_t p = 0; p < panels_; ++p) {
     for (int64_t j = 0; j < kPanel; ++j) {
       const int64_t r = p * kPanel + j;
@@ -80,15 +149,19 @@ PackedMatrix::PackedMatrix(const float* src, int64_t n, int64_t k, WeightType ty
       }
       for (int64_t c = 0; c < k; ++c) {
         const float v = s >= 0 ? src[s * k + c] : 0.0f;
-        const size_t at = (static_cast<size_t>(p) * k + c) * kPanel + j;
+        // rows: [K][16]; pairs: [K/2][16][2]; quads: [K/4][16][4] (per panel of kp columns).
+        const int64_t g = layout_ == Layout::kPairs ? 2 : layout_ == Layout::kQuads ? 4 : 1;
+        const size_t at = static_cast<size_t>(p) * kp_ * kPanel +
+                          static_cast<size_t>(c / g) * g * kPanel + j * g + c % g;
         if (type == WeightType::kF32) {
           reinterpret_cast<float*>(data_.get())[at] = v;
         } else if (type == WeightType::kBF16) {
           reinterpret_cast<uint16_t*>(data_.get())[at] = to_bf16(v);
         } else {
           const float q = std::nearbyint(v * inv);
-          reinterpret_cast<int8_t*>(data_.get())[at] =
-              static_cast<int8_t>(std::max(-127.0f, std::min(127.0f, q)));
+          const int8_t qi = static_cast<int8_t>(std::max(-127.0f, std::min(127.0f, q)));
+          reinterpret_cast<int8_t*>(data_.get())[at] = qi;
+          if (layout_ == Layout::kQuads) col_sums_[r] += qi;
         }
       }
     }
@@ -96,7 +169,39 @@ PackedMatrix::PackedMatrix(const float* src, int64_t n, int64_t k, WeightType ty
 }
 
 const void* PackedMatrix::panel(int64_t p) const {
-  return data_.get() + static_cast<size_t>(p) * cols_ * kPanel * element_size(type_);
+  return data_.get() + static_cast<size_t>(p) * kp_ * kPanel * element_size(type_);
+}
+
+void panel_kernel(const PreparedRows& x, int64_t r0, int64_t m, const PackedMatrix& w,
+                  int64_t panel, float* acc, bool accumulate) {
+  const int64_t kp = w.cols_padded();
+  const Isa isa = active_isa();
+  if (w.layout() == Layout::kPairs) {
+    const uint16_t* xr = x.bf16.data() + r0 * kp;
+    const uint16_t* p = static_cast<const uint16_t*>(w.panel(panel));
+#ifdef MODE_X86
+    if (isa == kAmx) return pairs_amx(xr, m, kp, p, kp, acc, accumulate);
+    if (isa == kAvx512 && cpu_features().avx512_bf16)
+      return pairs_avx512bf16(xr, m, kp, p, kp, acc, accumulate);
+#endif
+    return pairs_generic(xr, m, kp, p, kp, acc, accumulate);
+  }
+  const int8_t* xq = x.q.data() + r0 * kp;
+  const int8_t* p = static_cast<const int8_t*>(w.panel(panel));
+  const float* xs = x.scale.data() + r0;
+#ifdef MODE_X86
+  if (x.unsigned_q)
+    return quads_avx512vnni(reinterpret_cast<const uint8_t*>(xq), m, kp, xs, p, kp,
+                            w.col_sums(panel), w.scales(panel), acc, accumulate);
+  if (isa == kAmx) return quads_amx(xq, m, kp, xs, p, kp, w.scales(panel), acc, accumulate);
+#endif
+  quads_generic(xq, m, kp, xs, p, kp, w.scales(panel), acc, accumulate);
+}
+
+void release_tiles() {
+#ifdef MODE_X86
+  if (active_isa() == kAmx) amx_release();
+#endif
 }
 
 void panel_kernel(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w, int64_t panel,
@@ -105,8 +210,9 @@ void panel_kernel(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w,
   const void* p = w.panel(panel);
   const float* sc = w.scales(panel);
 #ifdef MODE_X86
+  require(w.layout() == Layout::kRows, "panel_kernel: a pairs / quads panel needs PreparedRows");
   const Isa isa = active_isa();
-  if (isa == kAvx512) {
+  if (isa >= kAvx512) {               // AMX CPUs run the rows layout on the AVX-512 kernel
     if (w.type() == WeightType::kF32)
       return panel_avx512(x, m, ldx, static_cast<const float*>(p), K, acc, accumulate, sc);
     if (w.type() == WeightType::kBF16)
@@ -135,8 +241,12 @@ void packed_linear(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w
   const int64_t N = w.rows(), panels = w.panels();
   const int64_t mb = std::min(m, kBlockM), blocks = (m + kBlockM - 1) / kBlockM;
   const int nt = resolve_threads(num_threads, blocks * panels);
-  // Per-thread accumulators allocated here: nothing may throw inside the parallel region.
+  // Per-thread accumulators and prepared activations made here: nothing may throw inside the
+  // parallel region.
   std::vector<float> accs(static_cast<size_t>(nt) * mb * kPanel);
+  const bool dot = w.layout() != Layout::kRows;
+  PreparedRows prepared;
+  if (dot) prepare_rows(x, m, ldx, w.cols(), w.layout(), prepared);
 #pragma omp parallel num_threads(nt)
   {
     float* acc = accs.data() + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
@@ -145,18 +255,24 @@ void packed_linear(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w
     for (int64_t job = 0; job < blocks * panels; ++job) {
       const int64_t p = job % panels, m0 = (job / panels) * kBlockM;
       const int64_t mc = std::min(kBlockM, m - m0);
-      panel_kernel(x + m0 * ldx, mc, ldx, w, p, acc, false);
+      if (dot)
+        panel_kernel(prepared, m0, mc, w, p, acc, false);
+      else
+        panel_kernel(x + m0 * ldx, mc, ldx, w, p, acc, false);
       const int64_t n0 = p * kPanel, nv = std::min<int64_t>(kPanel, N - n0);
       for (int64_t r = 0; r < mc; ++r)
         for (int64_t j = 0; j < nv; ++j)
           y[(m0 + r) * ldy + n0 + j] = acc[r * kPanel + j] + (bias ? bias[n0 + j] : 0.0f);
     }
+    release_tiles();
   }
 }
 
 PackedExperts::PackedExperts(const float* w_in, const float* b_in, const float* w_out,
-                             int64_t n_experts, int64_t dim, int64_t hidden, WeightType type)
-    : dim_(dim), hidden_(hidden), hidden_padded_((hidden + 7) / 8 * 8), type_(type) {
+                             int64_t n_experts, int64_t dim, int64_t hidden, WeightType type,
+                             Compute compute)
+    : dim_(dim), hidden_(hidden), hidden_padded_((hidden + 7) / 8 * 8), type_(type),
+      compute_(compute) {
   require(n_experts > 0 && dim > 0 && hidden > 0, "PackedExperts: sizes must be positive");
   const int64_t H = hidden, Hp = hidden_padded_;
   // Up-projection rows, panel by panel: [value 8p..8p+7 | gate 8p..8p+7]; -1 pads past H.
@@ -167,14 +283,14 @@ PackedExperts::PackedExperts(const float* w_in, const float* b_in, const float* 
   }
   std::vector<float> down_padded(static_cast<size_t>(dim) * Hp);
   for (int64_t e = 0; e < n_experts; ++e) {
-    up_.emplace_back(w_in + e * 2 * H * dim, 2 * H, dim, type, rows);
+    up_.emplace_back(w_in + e * 2 * H * dim, 2 * H, dim, type, rows, compute);
     std::vector<float> bias(2 * Hp);
     for (int64_t r = 0; r < 2 * Hp; ++r) bias[r] = rows[r] >= 0 ? b_in[e * 2 * H + rows[r]] : 0.0f;
     up_bias_.push_back(std::move(bias));
     std::fill(down_padded.begin(), down_padded.end(), 0.0f);
     for (int64_t d = 0; d < dim; ++d)
       std::memcpy(&down_padded[d * Hp], w_out + (e * dim + d) * H, H * sizeof(float));
-    down_.emplace_back(down_padded.data(), dim, Hp, type);
+    down_.emplace_back(down_padded.data(), dim, Hp, type, std::vector<int64_t>{}, compute);
   }
 }
 
@@ -204,28 +320,64 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   std::vector<float> hidden(static_cast<size_t>(m) * KH);
   const int nt = resolve_threads(num_threads, std::max(up_jobs, down_jobs));
   std::vector<float> accs(static_cast<size_t>(nt) * mb * kPanel);
+  const Layout layout = up_[0].layout();
+  const bool dot = layout != Layout::kRows;
+  PreparedRows px;
+  std::vector<PreparedRows> ph(dot ? k : 0);
+  if (dot) prepare_rows(x, m, dim_, dim_, layout, px);
+
+  auto up = [&](float* acc, int64_t job) {
+    const int64_t m0 = (job / (k * up_panels)) * kBlockM, mc = std::min(kBlockM, m - m0);
+    const int64_t j = (job / up_panels) % k, p = job % up_panels, e = ids[j];
+    if (dot)
+      panel_kernel(px, m0, mc, up_[e], p, acc, false);
+    else
+      panel_kernel(x + m0 * dim_, mc, dim_, up_[e], p, acc, false);
+    swiglu_epilogue(acc, mc, up_bias_[e].data() + p * kPanel, weights[j],
+                    hidden.data() + m0 * KH + j * Hp + p * 8, KH);
+  };
+  auto down = [&](float* acc, int64_t job) {
+    const int64_t m0 = (job / down_panels) * kBlockM, mc = std::min(kBlockM, m - m0);
+    const int64_t q = job % down_panels;
+    for (int64_t j = 0; j < k; ++j) {
+      if (dot)
+        panel_kernel(ph[j], m0, mc, down_[ids[j]], q, acc, j > 0);
+      else
+        panel_kernel(hidden.data() + m0 * KH + j * Hp, mc, KH, down_[ids[j]], q, acc, j > 0);
+    }
+    const int64_t n0 = q * kPanel, nv = std::min<int64_t>(kPanel, dim_ - n0);
+    for (int64_t r = 0; r < mc; ++r)
+      for (int64_t c = 0; c < nv; ++c) out[(m0 + r) * dim_ + n0 + c] = acc[r * kPanel + c];
+  };
+
+  if (!dot) {
+#pragma omp parallel num_threads(nt)
+    {
+      float* acc = accs.data() + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
+#pragma omp for schedule(static)
+      for (int64_t job = 0; job < up_jobs; ++job) up(acc, job);
+      // (implicit barrier: every hidden unit is ready before the down-projection)
+#pragma omp for schedule(static)
+      for (int64_t job = 0; job < down_jobs; ++job) down(acc, job);
+    }
+    return;
+  }
+  // Dot layouts: the hidden activations of each chosen expert are rounded / quantised between
+  // the two projections (outside the parallel regions: preparing may throw).
 #pragma omp parallel num_threads(nt)
   {
     float* acc = accs.data() + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
 #pragma omp for schedule(static)
-    for (int64_t job = 0; job < up_jobs; ++job) {
-      const int64_t m0 = (job / (k * up_panels)) * kBlockM, mc = std::min(kBlockM, m - m0);
-      const int64_t j = (job / up_panels) % k, p = job % up_panels, e = ids[j];
-      panel_kernel(x + m0 * dim_, mc, dim_, up_[e], p, acc, false);
-      swiglu_epilogue(acc, mc, up_bias_[e].data() + p * kPanel, weights[j],
-                      hidden.data() + m0 * KH + j * Hp + p * 8, KH);
-    }
-    // (implicit barrier: every hidden unit is ready before the down-projection)
+    for (int64_t job = 0; job < up_jobs; ++job) up(acc, job);
+    release_tiles();
+  }
+  for (int64_t j = 0; j < k; ++j) prepare_rows(hidden.data() + j * Hp, m, KH, Hp, layout, ph[j]);
+#pragma omp parallel num_threads(nt)
+  {
+    float* acc = accs.data() + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
 #pragma omp for schedule(static)
-    for (int64_t job = 0; job < down_jobs; ++job) {
-      const int64_t m0 = (job / down_panels) * kBlockM, mc = std::min(kBlockM, m - m0);
-      const int64_t q = job % down_panels;
-      for (int64_t j = 0; j < k; ++j)
-        panel_kernel(hidden.data() + m0 * KH + j * Hp, mc, KH, down_[ids[j]], q, acc, j > 0);
-      const int64_t n0 = q * kPanel, nv = std::min<int64_t>(kPanel, dim_ - n0);
-      for (int64_t r = 0; r < mc; ++r)
-        for (int64_t c = 0; c < nv; ++c) out[(m0 + r) * dim_ + n0 + c] = acc[r * kPanel + c];
-    }
+    for (int64_t job = 0; job < down_jobs; ++job) down(acc, job);
+    release_tiles();
   }
 }
 

@@ -27,15 +27,38 @@ WEIGHT_FORMATS = ("float32", "bfloat16", "int8")
 TORCH_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
-def resolve_weights(weights: str | None, dtype: str | None) -> str:
-    """The weight format from `weights=` or its alias `dtype=` (default "float32")."""
+COMPUTE = ("float32", "bfloat16", "int8")
+
+
+def resolve_weights(weights: str | None, dtype: str | None, compute: str | None = None) -> str:
+    """The weight format from `weights=` or its alias `dtype=`; when neither is given, the
+    compute precision's own format ("float32" for the default compute)."""
     if weights is not None and dtype is not None and weights != dtype:
         raise ValueError(f"weights={weights!r} and dtype={dtype!r} disagree; dtype is an alias "
                          "of weights, give one")
-    fmt = weights if weights is not None else (dtype if dtype is not None else "float32")
+    fmt = weights if weights is not None else dtype
+    if fmt is None:
+        fmt = compute if compute in ("bfloat16", "int8") else "float32"
     if fmt not in WEIGHT_FORMATS:
         raise ValueError(f"weights={fmt!r}: must be one of {list(WEIGHT_FORMATS)}")
     return fmt
+
+
+def resolve_compute(compute: str | None, weights: str, backend: str) -> str:
+    """The compute precision: native "float32" (default), "bfloat16" (bf16 weights) or "int8"
+    (int8 weights, W8A8); the torch backend computes in its weights' dtype."""
+    if backend == "torch":
+        if compute not in (None, weights):
+            raise ValueError(f"compute={compute!r}: backend 'torch' computes in its weights' "
+                             f"dtype ({weights!r}); leave compute unset")
+        return weights
+    compute = "float32" if compute is None else compute
+    if compute not in COMPUTE:
+        raise ValueError(f"compute={compute!r}: must be one of {list(COMPUTE)}")
+    if compute != "float32" and weights != compute:
+        raise ValueError(f"compute={compute!r} needs weights={compute!r}, got "
+                         f"weights={weights!r}")
+    return compute
 
 
 class CachedMoDE:
@@ -44,8 +67,11 @@ class CachedMoDE:
 
     weights: the storage format of the weights, "float32", "bfloat16" or "int8" (`dtype` is an
     alias). backend "native": one native call per denoising step on weights packed once in that
-    format (int8 with per-row scales), the folds baked in; activations and accumulation are fp32
-    in every format. "torch": the same folded computation in PyTorch eager on weight views (the
+    format (int8 with per-row scales), the folds baked in. compute (native): "float32" (default;
+    activations and accumulation fp32 in every format), "bfloat16" (bf16 activations into
+    VDPBF16PS / AMX, weights "bfloat16") or "int8" (W8A8: activations quantised per row, exact
+    int32 sums on VNNI / AMX, weights "int8"); the last two round the activations, so they
+    change the numerics and are never chosen for the user. "torch": the same folded computation in PyTorch eager on weight views (the
     paper's cached MLP in PyTorch), computed in the weights' dtype (float32 or bfloat16; int8 is
     native only); its `denoiser` is an nn.Module that torch.compile can freeze.
 
@@ -56,11 +82,13 @@ class CachedMoDE:
 
     def __init__(self, model: MoDE, steps: int = 10, schedule: str = "exponential",
                  sigma_min: float = 1e-3, sigma_max: float = 80.0, weights: str | None = None,
-                 backend: str = "native", threads: int | str = "auto", dtype: str | None = None):
+                 backend: str = "native", threads: int | str = "auto", dtype: str | None = None,
+                 compute: str | None = None):
         check_cacheable(model)
-        weights = resolve_weights(weights, dtype)
+        weights = resolve_weights(weights, dtype, compute)
         if backend not in BACKENDS:
             raise ValueError(f"backend={backend!r}: must be one of {BACKENDS}")
+        self.compute = resolve_compute(compute, weights, backend)
         if weights == "int8" and backend != "native":
             raise ValueError("weights='int8' (int8 weights, fp32 activations) runs on the native "
                              "backend only")
@@ -90,7 +118,7 @@ class CachedMoDE:
         self.table = RouteTable.build(self.model, self.sigmas)
         if self.backend == "native":
             self.denoiser: CachedDenoiser = NativeCachedDenoiser(self.model, self.table,
-                                                                 self.weights)
+                                                                 self.weights, self.compute)
         else:
             self.denoiser = TorchCachedDenoiser(self.model, self.table,
                                                 TORCH_DTYPES[self.weights])
@@ -130,7 +158,7 @@ class CachedMoDE:
     def __repr__(self) -> str:
         name, steps, lo, hi = self.schedule
         return (f"CachedMoDE(schedule={name!r}, steps={steps}, sigma=[{lo}, {hi}], "
-                f"weights={self.weights!r}, backend={self.backend!r})")
+                f"weights={self.weights!r}, compute={self.compute!r}, backend={self.backend!r})")
 
 
 @runtime_checkable
@@ -166,23 +194,24 @@ class CachedPolicy(ActionQueue):
 def compile_cached(model: Any, steps: int | None = None, schedule: str | None = None,
                    sigma_min: float | None = None, sigma_max: float | None = None,
                    weights: str | None = None, backend: str = "native",
-                   threads: int | str = "auto", dtype: str | None = None) -> Any:
+                   threads: int | str = "auto", dtype: str | None = None,
+                   compute: str | None = None) -> Any:
     """Precompute the experts of every denoising step and return a fast inference object.
 
     For a MoDE model: a CachedMoDE (schedule defaults: 10 steps, exponential, sigma in
     [1e-3, 80]). For a policy (a ChunkPolicy, e.g. MoDEPolicy): a CachedPolicy with the same
     predict_action_chunk / select_action, whose schedule defaults to the policy's own sampling
     settings. `weights`: "float32" (default), "bfloat16" or "int8" storage (see CachedMoDE;
-    `dtype` is an alias). Raises NotCacheableError (a ValueError) for token routing and the
+    `dtype` is an alias); `compute`: "float32" (default), "bfloat16" or "int8" (see CachedMoDE). Raises NotCacheableError (a ValueError) for token routing and the
     baselines instead of silently falling back.
     """
-    weights = resolve_weights(weights, dtype)
+    weights = resolve_weights(weights, dtype, compute)
     if not isinstance(model, MoDE) and isinstance(model, ChunkPolicy):
         return CachedPolicy(model, steps=steps, schedule=schedule, sigma_min=sigma_min,
                             sigma_max=sigma_max, weights=weights, backend=backend,
-                            threads=threads)
+                            threads=threads, compute=compute)
     return CachedMoDE(model, steps=10 if steps is None else steps,
                       schedule=schedule or "exponential",
                       sigma_min=1e-3 if sigma_min is None else sigma_min,
                       sigma_max=80.0 if sigma_max is None else sigma_max,
-                      weights=weights, backend=backend, threads=threads)
+                      weights=weights, backend=backend, threads=threads, compute=compute)

@@ -175,11 +175,11 @@ class TorchCachedDenoiser(CachedDenoiser):
 
 class NativeCachedDenoiser(CachedDenoiser):
     """A whole step is one native call (native.DenoiserStep) over blocks packed once in the
-    weight format `weights` ("float32", "bfloat16" or "int8" storage); activations and
-    accumulation stay fp32. Under torch.compile the step is composed in Python around the blocks'
-    custom ops instead (the same computation)."""
+    weight format `weights` ("float32", "bfloat16" or "int8" storage) at compute precision
+    `compute` (see native.py); the embedding, head and attention stay fp32. Under torch.compile
+    the step is composed in Python around the blocks' custom ops instead (the same computation)."""
 
-    def __init__(self, model: MoDE, table: RouteTable, weights: str):
+    def __init__(self, model: MoDE, table: RouteTable, weights: str, compute: str = "float32"):
         super().__init__(model, table, torch.float32)
         bank = lambda b: (b.w_in, b.b_in, b.w_out)  # noqa: E731
         self.native = []
@@ -193,7 +193,7 @@ class NativeCachedDenoiser(CachedDenoiser):
                 mlp_shift=f.mlp_shift, route_ids=table.ids[:, l],
                 route_weights=table.weights[:, l],
                 n_heads=self.cfg.n_heads, eps=self.cfg.norm_eps,
-                prenorm=self.cfg.block_style == "prenorm", weights=weights))
+                prenorm=self.cfg.block_style == "prenorm", weights=weights, compute=compute))
         self.folds = []                     # baked into the native blocks; drop the copies
         cfg = self.cfg
         scalings = torch.tensor(self.scalings, dtype=torch.float32)      # [S, (skip, out, in)]

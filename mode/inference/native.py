@@ -5,7 +5,11 @@ and ISA queries.
 
 Weight formats (`weights=`): "float32", "bfloat16" (round to nearest even) and "int8" (symmetric
 per-row scales) name how packed weights are stored; the string is passed unchanged to C++.
-Activations and accumulation are fp32 in every format.
+Compute precision (`compute=`): "float32" (default: weights widened in registers, fp32
+activations and accumulation, in every format), "bfloat16" (bf16 weights and activations, fp32
+accumulation: VDPBF16PS / AMX TDPBF16PS) or "int8" (W8A8: int8 weights, activations quantised
+per row to int8, exact int32 accumulation: VNNI / AMX TDPBSSD). The last two round the
+activations, so they are the user's choice, never a side effect of the CPU.
 
 The wrappers take torch tensors, check device and dtype, and pass zero-copy numpy views to C++.
 The bindings re-check everything themselves, so a wrong call raises instead of crashing. The
@@ -140,11 +144,11 @@ class PackedLinear(_Handled):
     or "int8" with per-row scales; narrow weights are widened in registers, activations and
     accumulation stay fp32)."""
 
-    def __init__(self, weight: Tensor, weights: str = "float32"):
+    def __init__(self, weight: Tensor, weights: str = "float32", compute: str = "float32"):
         self._impl = _C.PackedLinear(_cpu_view(weight.detach().contiguous(), "weight",
-                                               torch.float32), weights)
+                                               torch.float32), weights, compute)
         self.out_features, self.in_features = self._impl.shape
-        self.weights = weights
+        self.weights, self.compute = weights, compute
         self.nbytes = self._impl.nbytes
         self._register()
 
@@ -165,11 +169,12 @@ class PackedExperts(_Handled):
     """An MoE layer's SwiGLU experts packed once; calling it runs the chosen experts fused:
     value/gate GEMM, SiLU * value * router weight in registers, one accumulated down-projection."""
 
-    def __init__(self, w_in: Tensor, b_in: Tensor, w_out: Tensor, weights: str = "float32"):
+    def __init__(self, w_in: Tensor, b_in: Tensor, w_out: Tensor, weights: str = "float32",
+                 compute: str = "float32"):
         self._impl = _C.PackedExperts(*(_cpu_view(t.detach().contiguous(), name, torch.float32)
                                         for t, name in ((w_in, "w_in"), (b_in, "b_in"),
-                                                        (w_out, "w_out"))), weights)
-        self.weights = weights
+                                                        (w_out, "w_out"))), weights, compute)
+        self.weights, self.compute = weights, compute
         self.nbytes = self._impl.nbytes
         self._register()
 
@@ -191,12 +196,12 @@ class PackedExperts(_Handled):
 
 
 def kernel_isa() -> str:
-    """The level the packed kernels run at: "avx512", "avx2" or "generic"."""
+    """The level the packed kernels run at: "amx", "avx512", "avx2" or "generic"."""
     return _C.kernel_isa()
 
 
 def set_kernel_isa(isa: str) -> None:
-    """Run the packed kernels at level `isa` ("generic", "avx2", "avx512"), or "auto" (the
+    """Run the packed kernels at level `isa` ("generic", "avx2", "avx512", "amx"), or "auto" (the
     highest this CPU runs, or the MODE_KERNEL_ISA environment variable when set). A level the
     CPU cannot run raises ValueError: there is no silent fallback."""
     _C.set_kernel_isa(isa)
@@ -216,13 +221,13 @@ class CachedBlock(_Handled):
     """One transformer block compiled for a schedule (see csrc/kernels/cached_block.h): packed
     q/k/v, output and expert weights plus per-step folded gains, q/k/v bias, MLP shift and route
     table rows (route_ids int64 [S, k], route_weights [S, k]); `weights` is the storage format of
-    its packed matrices. Calling it advances the residual stream of one denoising step in place."""
+    its packed matrices and `compute` their compute precision (see the module docstring). Calling it advances the residual stream of one denoising step in place."""
 
     def __init__(self, *, qkv_w: Tensor, proj_w: Tensor, experts: tuple[Tensor, Tensor, Tensor],
                  shared: tuple[Tensor, Tensor, Tensor] | None, q_gain: Tensor, k_gain: Tensor,
                  attn_gain: Tensor, qkv_bias: Tensor, mlp_gain: Tensor, mlp_shift: Tensor | None,
                  route_ids: Tensor, route_weights: Tensor, n_heads: int, eps: float, prenorm: bool,
-                 weights: str = "float32"):
+                 weights: str = "float32", compute: str = "float32"):
         def bank(b, name):
             return None if b is None else tuple(_f32(t, f"{name}[{i}]") for i, t in enumerate(b))
 
@@ -233,7 +238,7 @@ class CachedBlock(_Handled):
             None if mlp_shift is None else _f32(mlp_shift, "mlp_shift"),
             _cpu_view(route_ids.contiguous(), "route_ids", torch.int64),
             _f32(route_weights, "route_weights"),
-            int(n_heads), float(eps), bool(prenorm), weights)
+            int(n_heads), float(eps), bool(prenorm), weights, compute)
         self.nbytes = self._impl.nbytes
         self._register()
 

@@ -1,0 +1,125 @@
+// ctest: the dot-product layouts (pairs: bf16 compute; quads: int8 W8A8) on every usable ISA
+// against plain loops. quads must match bit for bit (exact int32 sums, one shared scaling rule);
+// pairs to fp32 summation-order accuracy. Also the layouts' argument checks.
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <random>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "kernels/bf16.h"
+#include "kernels/isa.h"
+#include "kernels/packed.h"
+
+namespace {
+
+int failures = 0;
+
+void report(bool ok, const std::string& what) {
+  std::printf("%s %s\n", ok ? "ok  " : "FAIL", what.c_str());
+  if (!ok) ++failures;
+}
+
+std::vector<float> randn(size_t n, std::mt19937& rng, float scale = 1.0f) {
+  std::normal_distribution<float> d(0.0f, scale);
+  std::vector<float> v(n);
+  for (auto& f : v) f = d(rng);
+  return v;
+}
+
+// Symmetric per-row int8, the rule of the packer and of prepare_rows.
+void quantize_row(const float* x, int64_t k, int8_t* q, float* scale) {
+  float amax = 0.0f;
+  for (int64_t c = 0; c < k; ++c) amax = std::fmax(amax, std::fabs(x[c]));
+  *scale = amax / 127.0f;
+  const float inv = amax > 0.0f ? 127.0f / amax : 0.0f;
+  for (int64_t c = 0; c < k; ++c)
+    q[c] = static_cast<int8_t>(std::fmax(-127.0f, std::fmin(127.0f, std::nearbyint(x[c] * inv))));
+}
+
+void run_case(int64_t M, int64_t N, int64_t K, std::mt19937& rng) {
+  const auto w = randn(N * K, rng), x = randn(M * K, rng);
+  // pairs: bf16 weights and activations, products exact, fp32 sums.
+  mode::PackedMatrix pairs(w.data(), N, K, mode::WeightType::kBF16, {}, mode::Compute::kBF16);
+  std::vector<double> ref(M * N, 0.0);
+  for (int64_t m = 0; m < M; ++m)
+    for (int64_t n = 0; n < N; ++n)
+      for (int64_t k = 0; k < K; ++k)
+        ref[m * N + n] += double(mode::from_bf16(mode::to_bf16(x[m * K + k]))) *
+                          mode::from_bf16(mode::to_bf16(w[n * K + k]));
+  // quads: the expected bits.
+  std::vector<int8_t> qx(M * K), qw(N * K);
+  std::vector<float> sx(M), sw(N);
+  for (int64_t m = 0; m < M; ++m) quantize_row(&x[m * K], K, &qx[m * K], &sx[m]);
+  for (int64_t n = 0; n < N; ++n) quantize_row(&w[n * K], K, &qw[n * K], &sw[n]);
+  std::vector<float> expect(M * N);
+  for (int64_t m = 0; m < M; ++m)
+    for (int64_t n = 0; n < N; ++n) {
+      int32_t s = 0;
+      for (int64_t k = 0; k < K; ++k) s += int32_t(qx[m * K + k]) * qw[n * K + k];
+      expect[m * N + n] = static_cast<float>(s) * (sx[m] * sw[n]) + 0.0f;
+    }
+  mode::PackedMatrix quads(w.data(), N, K, mode::WeightType::kI8, {}, mode::Compute::kI8);
+  for (const std::string& isa : mode::available_isas()) {
+    mode::set_kernel_isa(isa);
+    std::vector<float> y(M * N, -1.0f);
+    mode::packed_linear(x.data(), M, K, pairs, nullptr, y.data(), N, 2);
+    double err = 0, mag = 0;
+    for (int64_t i = 0; i < M * N; ++i) {
+      err = std::fmax(err, std::fabs(y[i] - ref[i]));
+      mag = std::fmax(mag, std::fabs(ref[i]));
+    }
+    char what[160];
+    std::snprintf(what, sizeof what, "pairs %-7s M=%lld N=%lld K=%lld max_err=%.3g", isa.c_str(),
+                  (long long)M, (long long)N, (long long)K, err);
+    report(err <= 1e-5 * (1 + mag) * std::sqrt(double(K)), what);
+    std::fill(y.begin(), y.end(), -1.0f);
+    mode::packed_linear(x.data(), M, K, quads, nullptr, y.data(), N, 2);
+    int64_t diff = 0;
+    for (int64_t i = 0; i < M * N; ++i) diff += std::memcmp(&y[i], &expect[i], 4) != 0;
+    std::snprintf(what, sizeof what, "quads %-7s M=%lld N=%lld K=%lld bit-exact (%lld differ)",
+                  isa.c_str(), (long long)M, (long long)N, (long long)K, (long long)diff);
+    report(diff == 0, what);
+  }
+  mode::set_kernel_isa("auto");
+}
+
+template <typename F>
+void expect_throw(F f, const char* what) {
+  try {
+    f();
+  } catch (const std::invalid_argument&) {
+    report(true, what);
+    return;
+  }
+  report(false, what);
+}
+
+}  // namespace
+
+int main() {
+  std::printf("kernel levels usable here:");
+  for (const auto& i : mode::available_isas()) std::printf(" %s", i.c_str());
+  std::printf("\n");
+  std::mt19937 rng(3);
+  for (auto mnk : {std::vector<int64_t>{1, 16, 32}, {14, 48, 1024}, {14, 33, 100}, {3, 17, 7},
+                   {40, 40, 130}, {16, 16, 64}, {17, 5, 200}, {32, 64, 96}, {33, 20, 65}})
+    run_case(mnk[0], mnk[1], mnk[2], rng);
+  std::vector<float> w(64, 1.0f);
+  expect_throw([&] { mode::PackedMatrix(w.data(), 8, 8, mode::WeightType::kF32, {},
+                                        mode::Compute::kBF16); },
+               "bfloat16 compute on float32 weights is refused");
+  expect_throw([&] { mode::PackedMatrix(w.data(), 8, 8, mode::WeightType::kBF16, {},
+                                        mode::Compute::kI8); },
+               "int8 compute on bfloat16 weights is refused");
+  expect_throw([] { mode::parse_compute("float16"); }, "an unknown compute precision is refused");
+  std::vector<float> bad(16, NAN);
+  mode::PackedMatrix q(w.data(), 2, 8, mode::WeightType::kI8, {}, mode::Compute::kI8);
+  std::vector<float> y(4);
+  expect_throw([&] { mode::packed_linear(bad.data(), 2, 8, q, nullptr, y.data(), 2, 1); },
+               "int8 compute refuses non-finite activations");
+  std::printf(failures ? "%d FAILURES\n" : "all passed\n", failures);
+  return failures ? 1 : 0;
+}
