@@ -85,4 +85,20 @@ if(MODE_BUILD_TESTS)
   add_executable(test_dot_kernels cpp_tests/test_dot_kernels.cpp)
   target_link_libraries(test_dot_kernels PRIVATE mode_kernels)
   add_test(NAME dot_kernels COMMAND test_dot_kernels)
+  # The AVX-512 and AMX sources once more, against SIMDe and a tile model, so their logic is
+  # tested on CPUs without those instructions (Debian: apt-get install libsimde-dev).
+  find_path(MODE_SIMDE_INCLUDE simde/x86/avx512.h)
+  if(MODE_SIMDE_INCLUDE)
+    add_executable(test_emulated cpp_tests/test_emulated.cpp csrc/kernels/microkernel_generic.cpp
+      csrc/kernels/microkernel_avx512.cpp csrc/kernels/microkernel_avx512_dot.cpp
+      csrc/kernels/microkernel_amx.cpp)
+    target_include_directories(test_emulated PRIVATE csrc ${MODE_SIMDE_INCLUDE})
+    # Its own namespace: the emulated kernels never meet the real ones.
+    target_compile_definitions(test_emulated PRIVATE MODE_EMULATED mode=mode_emu)
+    target_compile_options(test_emulated PRIVATE -ffp-contract=off -Wno-uninitialized)
+    add_test(NAME emulated COMMAND test_emulated)
+  else()
+    message(WARNING "SIMDe not found: the emulated AVX-512/AMX kernel test is not built "
+                    "(apt-get install libsimde-dev)")
+  endif()
 endif()

@@ -9,6 +9,10 @@ Every method runs in the same process and run, on the same model weights, input 
   native_fp32           (v)    compile_cached (native packed kernels, fp32 weights)
   native_bf16           (vi)   compile_cached (native, bf16 weights)
   native_int8           (vi-b) compile_cached (native, int8 weights with per-row scales)
+  native_bf16_compute   (vi-c) compile_cached(weights="bfloat16", compute="bfloat16"): bf16
+                               activations too (AMX TDPBF16PS / AVX512-BF16 where the CPU has them)
+  native_int8_compute   (vi-d) compile_cached(weights="int8", compute="int8"): W8A8 (AMX TDPBSSD /
+                               AVX512-VNNI where the CPU has them)
   dense_active_*        (vii)  a dense transformer with MoDE's active parameters (eager / native)
   dense_total_*         (viii) a dense transformer with MoDE's total parameters (eager / native)
 Two timings per method: a full 10-step sampling with the real route table (a different expert
@@ -38,7 +42,8 @@ from mode.diffusion import get_sigmas
 from mode.eval import memory_mb
 
 METHODS = ["uncached_eager", "cached_torch_fp32", "compiled_fp32", "compiled_bf16",
-           "cached_torch_bf16", "native_fp32", "native_bf16", "native_int8", "dense_active_eager",
+           "cached_torch_bf16", "native_fp32", "native_bf16", "native_int8", "native_bf16_compute",
+           "native_int8_compute", "dense_active_eager",
            "dense_active_native", "dense_total_eager", "dense_total_native"]
 STEP = 5  # the repeated single step (a mid-schedule noise level)
 
@@ -87,9 +92,13 @@ def build(method: str, model: mode.MoDE, dense: dict) -> tuple[object, mode.MoDE
     if method.startswith("compiled_"):
         return torch_compiled(model, "float32" if method.endswith("fp32") else "bfloat16"), model
     backend = "torch" if method.startswith("cached_torch") else "native"
-    dtype = {"fp32": "float32", "bf16": "bfloat16", "int8": "int8"}[method.rsplit("_", 1)[1]]
-    return mode.compile_cached(model, backend=backend, dtype=dtype,
-                               **({"threads": pinned()} if backend == "native" else {})), model
+    compute = method.endswith("_compute")
+    name = method.removesuffix("_compute").rsplit("_", 1)[1]
+    weights = {"fp32": "float32", "bf16": "bfloat16", "int8": "int8"}[name]
+    extra = {"threads": pinned()} if backend == "native" else {}
+    if compute:
+        extra["compute"] = weights          # bf16 / int8 activations too (VDPBF16PS, VNNI, AMX)
+    return mode.compile_cached(model, backend=backend, weights=weights, **extra), model
 
 
 def pinned() -> int:
@@ -181,7 +190,9 @@ def ratios(rows: list[dict]) -> list[dict]:
              ("native_fp32", "compiled_fp32"), ("native_fp32", "cached_torch_fp32"),
              ("native_fp32", "uncached_eager"), ("native_bf16", "native_fp32"),
              ("native_fp32", "dense_active_native"), ("native_fp32", "dense_total_native"),
-             ("native_int8", "compiled_bf16"), ("native_int8", "native_fp32")]
+             ("native_int8", "compiled_bf16"), ("native_int8", "native_fp32"),
+             ("native_bf16_compute", "compiled_bf16"), ("native_int8_compute", "compiled_bf16"),
+             ("native_int8_compute", "native_fp32"), ("native_bf16_compute", "native_fp32")]
     keyed = {(r["preset"], r["batch"], r["method"]): r for r in rows if "step" in r}
     rows = [r for r in rows if "method" in r]
     for preset, batch in sorted({(r["preset"], r["batch"]) for r in rows}):

@@ -16,28 +16,37 @@ def ms(timing: dict | None) -> str:
     return f"{timing['median_s'] * 1e3:.1f} ({timing['p25_s'] * 1e3:.1f}-{timing['p75_s'] * 1e3:.1f})"
 
 
+def cpu_line(cpu) -> str:
+    """The CPU as the JSON records it: a dict (model, flags; since 2026-12-16) or a string."""
+    if isinstance(cpu, dict):
+        return f"{cpu['model']} ({', '.join(cpu['flags'])})"
+    return cpu or "CPU"
+
+
 def main(path: str) -> None:
     result = json.loads(Path(path).read_text())
     m = result["machine"]
-    print(f"Machine: {m['cpu'] or 'CPU'}, {m['threads']} threads, torch {m['torch']}, kernel ISA "
-          f"{m['kernel_isa']}; measured in the same run: read {m['read_GBps']:.1f} GB/s, fp32 GEMM "
-          f"{m['gemm_fp32_GFLOPs']:.1f} GFLOP/s, bf16 GEMM {m['gemm_bf16_GFLOPs']:.1f} GFLOP/s.\n")
+    print(f"Machine: {cpu_line(m['cpu'])}, {m['threads']} threads, torch {m['torch']}, kernel "
+          f"ISA {m['kernel_isa']}; measured in the same run: read {m['read_GBps']:.1f} GB/s, fp32 "
+          f"GEMM {m['gemm_fp32_GFLOPs']:.1f} GFLOP/s, bf16 GEMM {m['gemm_bf16_GFLOPs']:.1f} "
+          "GFLOP/s.\n")
     for preset in sorted({r["preset"] for r in result["rows"]}, reverse=True):
         print(f"### {preset} preset\n")
         print("| batch | method | ms/step (p25-p75) | ms/chunk (p25-p75) | GFLOP/s | % fp32 GEMM peak "
-              "| max abs err vs uncached | peak RSS MB |")
-        print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+              "| weight GB/s (% read) | max abs err vs uncached | peak RSS MB |")
+        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
         for r in result["rows"]:
             if r["preset"] != preset or "method" not in r:
                 continue
             if "step" not in r:
                 print(f"| {r['batch']} | {r['method']} | {r.get('skipped') or r.get('failed')} "
-                      "| | | | | |")
+                      "| | | | | | |")
                 continue
             err = r.get("max_abs_err_vs_uncached")
             pct = r["GFLOPs"] / m["gemm_fp32_GFLOPs"] * 100
+            bw = f"{r['GBps']:.1f} ({r['fraction_of_read_bw'] * 100:.0f}%)" if "GBps" in r else ""
             print(f"| {r['batch']} | {r['method']} | {ms(r['step'])} | {ms(r.get('chunk'))} | "
-                  f"{r['GFLOPs']:.1f} | {pct:.0f}% | {'' if err is None else f'{err:.1e}'} | "
+                  f"{r['GFLOPs']:.1f} | {pct:.0f}% | {bw} | {'' if err is None else f'{err:.1e}'} | "
                   f"{r['peak_rss_mb']:.0f} |")
         print()
     print("### Speed-ups (same run)\n")

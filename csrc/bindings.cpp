@@ -162,9 +162,13 @@ std::unique_ptr<mode::PackedExperts> make_packed_experts(const py::array& w_in,
   const auto type = mode::parse_weight_type(dtype);
   const auto prec = mode::parse_compute(compute);
   mode::layout_of(type, prec);                  // refuse a pair with no layout before packing
-  return std::make_unique<mode::PackedExperts>(
-      static_cast<const float*>(w_in.data()), static_cast<const float*>(b_in.data()),
-      static_cast<const float*>(w_out.data()), E, D, H2 / 2, type, prec);
+  const auto* wi = static_cast<const float*>(w_in.data());
+  const auto* bi = static_cast<const float*>(b_in.data());
+  const auto* wo = static_cast<const float*>(w_out.data());
+  // Packing reads only the buffers the caller holds: other Python threads may run meanwhile
+  // (about 3 s at the paper size).
+  py::gil_scoped_release release;
+  return std::make_unique<mode::PackedExperts>(wi, bi, wo, E, D, H2 / 2, type, prec);
 }
 
 py::array_t<float> packed_experts_forward(const mode::PackedExperts& self, const py::array& x,
@@ -248,12 +252,12 @@ std::shared_ptr<mode::CachedBlock> make_cached_block(
       throw py::value_error("ids: expert id " + std::to_string(id) + " out of range [0, " +
                             std::to_string(routed->n_experts()) + ")");
   if (k > routed->n_experts()) throw py::value_error("ids: more experts per step than experts");
+  const auto* qkv = static_cast<const float*>(qkv_w.data());
+  const auto* proj = static_cast<const float*>(proj_w.data());
+  py::gil_scoped_release release;
   return std::make_shared<mode::CachedBlock>(
-      std::move(c),
-      mode::PackedMatrix(static_cast<const float*>(qkv_w.data()), 3 * D, D, type, {}, prec),
-      mode::PackedMatrix(static_cast<const float*>(proj_w.data()), D, D, type, {}, prec),
-      std::move(routed),
-      std::move(shared_bank));
+      std::move(c), mode::PackedMatrix(qkv, 3 * D, D, type, {}, prec),
+      mode::PackedMatrix(proj, D, D, type, {}, prec), std::move(routed), std::move(shared_bank));
 }
 
 void cached_block_forward(const mode::CachedBlock& self, py::array& h, int64_t batch,
@@ -261,7 +265,8 @@ void cached_block_forward(const mode::CachedBlock& self, py::array& h, int64_t b
   check_threads(num_threads);
   check_array<float>(h, "h", {-1, self.dim()});
   if (!h.writeable()) throw py::value_error("h: must be writeable (it is updated in place)");
-  if (batch < 0 || tokens <= 0 || batch * tokens != h.shape(0))
+  if (batch < 0 || tokens <= 0 || (batch > 0 && tokens > h.shape(0) / batch) ||
+      batch * tokens != h.shape(0))
     throw py::value_error("h: expected batch * tokens = " + std::to_string(batch * tokens) +
                           " rows, got " + std::to_string(h.shape(0)));
   if (step < 0 || step >= self.steps())
@@ -365,6 +370,14 @@ PYBIND11_MODULE(_C, m) {
   m.def("available_isas", &mode::available_isas,
         "The kernel levels this CPU and OS can run, lowest first.");
   m.def("compiled_isas", &mode::compiled_isas, "The kernel levels compiled into this build.");
+  m.def("dot_kernel", [](const std::string& compute) {
+        const auto c = mode::parse_compute(compute);
+        return mode::dot_kernel_name(c == mode::Compute::kF32 ? mode::Layout::kRows
+                                     : c == mode::Compute::kBF16 ? mode::Layout::kPairs
+                                                                 : mode::Layout::kQuads);
+      }, py::arg("compute"),
+        "The kernel a compute precision runs on at the active level ('generic' when this CPU "
+        "has no instruction for it).");
 
   py::class_<PackedLinear>(m, "PackedLinear")
       .def(py::init<const py::array&, const std::string&, const std::string&>(),

@@ -149,12 +149,20 @@ def long_table(records: list[dict]) -> str:
 
 
 def cached_table(records: list[dict]) -> str:
-    rows = ["| run | path | success | agrees with PyTorch | replan ms median | p95 |",
-            "| --- | --- | ---: | ---: | ---: | ---: |"]
+    """Every inference path of a checkpoint; the action-error columns exist for evaluations
+    made since the int8 / bf16 compute paths (2026-12-16)."""
+    rows = ["| run | path | success | vs fp32 | agrees with PyTorch | action err vs fp32 (mean / "
+            "max) | replan ms median | p95 |",
+            "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in records:
         for path, v in r["paths"].items():
+            diff = v.get("success_minus_fp32")
+            err = v.get("action_err_vs_fp32")
+            err_txt = "" if err is None else f"{err['mean_abs']:.1e} / {err['max_abs']:.1e}"
             rows.append(f"| {r['run']} seed {r['seed']} ({setup_of(r)}) | {path} | "
-                        f"{v['success_mean']:.3f} | {v['agree_with_pytorch']:.3f} | "
+                        f"{v['success_mean']:.3f} | {'' if diff is None else f'{diff:+.3f}'} | "
+                        f"{v['agree_with_pytorch']:.3f} | "
+                        f"{err_txt} | "
                         f"{v['replan_ms_median']:.1f} | {v['replan_ms_p95']:.1f} |")
     return "\n".join(rows)
 

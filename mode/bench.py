@@ -4,7 +4,8 @@ the scripts in bench/ share (timed, machine_peaks, cpu_info, bench_model, step_a
 Every method runs in this process on the same weights, inputs and thread count; a row is the
 median of repeated full 10-step samplings (the real route table, so the experts change along the
 schedule) and of one repeated denoising step. Methods: uncached PyTorch (mode.sample), the cached
-model in PyTorch eager, compile_cached in each weight format, and with --torch-compile the
+model in PyTorch eager, compile_cached in each weight format (fp32 compute) and at the bf16 and
+int8 compute precisions (activations rounded too), and with --torch-compile the
 cached model under torch.compile (inductor, freezing) in bf16, the strongest stock baseline on
 CPUs with AVX512-BF16 or AMX.
 """
@@ -150,6 +151,10 @@ def methods(with_compile: bool) -> dict[str, Callable[[MoDE], CachedMoDE | None]
     for fmt in FORMATS:
         out[f"compile_cached {fmt}"] = lambda m, fmt=fmt: compile_cached(
             m, weights=fmt, threads=torch.get_num_threads())
+    # The dot-product precisions round the activations too (bf16; int8 per row, W8A8).
+    for fmt in ("bfloat16", "int8"):
+        out[f"compile_cached {fmt} compute"] = lambda m, fmt=fmt: compile_cached(
+            m, weights=fmt, compute=fmt, threads=torch.get_num_threads())
     return out
 
 

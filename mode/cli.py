@@ -86,6 +86,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             info = evaluate_libero(args.policy, args.benchmark, args.episodes_per_task,
                                    args.seeds, out=out, workers=args.workers,
                                    compiled=args.compiled, weights=args.weights,
+                                   compute=args.compute,
                                    timeout_s=args.episode_timeout)
         except (ValueError, ImportError) as err:
             raise SystemExit(f"mode eval: {err}") from None
@@ -95,6 +96,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         info = evaluate(None if args.policy == "expert" else args.policy, args.benchmark,
                         args.episodes_per_task, args.seeds, out=out, workers=args.workers,
                         compiled=args.compiled, weights=args.weights, videos=args.videos,
+                        compute=args.compute,
                         timeout_s=args.episode_timeout)
     except ValueError as err:
         raise SystemExit(f"mode eval: {err}") from None
@@ -171,6 +173,9 @@ def main(argv: list[str] | None = None) -> int:
                     choices=["float32", "bfloat16", "int8"],
                     help="with --compiled: the weight format of compile_cached (--dtype is an "
                          "alias)")
+    ev.add_argument("--compute", default="float32", choices=["float32", "bfloat16", "int8"],
+                    help="with --compiled: the compute precision (bfloat16 / int8 round the "
+                         "activations too and need --weights of the same name)")
     ev.add_argument("--videos", type=int, default=0, help="MP4 videos per task (first seed)")
     ev.add_argument("--workers", type=int, default=2, help="simulator processes")
     ev.add_argument("--episode-timeout", type=positive(float), default=600.0,

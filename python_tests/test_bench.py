@@ -6,6 +6,7 @@ import json
 import pytest
 
 from mode.bench import timed
+from mode.inference.native import available_isas
 from mode.cli import main
 
 
@@ -13,14 +14,16 @@ def test_mode_bench_small_preset(tmp_path, capsys):
     out = tmp_path / "bench.json"
     assert main(["bench", "--presets", "small", "--seconds", "3", "--out", str(out)]) == 0
     result = json.loads(out.read_text())
-    assert result["cpu"]["model"] and result["cpu"]["kernel_isa"] in ("avx2", "generic")
+    assert result["cpu"]["model"] and result["cpu"]["kernel_isa"] == available_isas()[-1]
     rows = {r["method"]: r for r in result["rows"]}
     assert set(rows) == {"pytorch uncached", "pytorch cached fp32", "compile_cached float32",
-                         "compile_cached bfloat16", "compile_cached int8"}
+                         "compile_cached bfloat16", "compile_cached int8",
+                         "compile_cached bfloat16 compute", "compile_cached int8 compute"}
     assert rows["pytorch uncached"]["speedup_chunk_vs_uncached"] == 1.0
     assert rows["compile_cached float32"]["max_abs_err_vs_uncached"] <= 1e-4
     assert rows["pytorch cached fp32"]["max_abs_err_vs_uncached"] <= 1e-4
     assert rows["compile_cached int8"]["weight_bytes"] < rows["compile_cached float32"]["weight_bytes"]
+    assert rows["compile_cached int8 compute"]["max_abs_err_vs_uncached"] < 0.1
     for r in rows.values():
         assert 0 < r["step"]["median_s"] < r["chunk"]["median_s"]
     printed = capsys.readouterr().out

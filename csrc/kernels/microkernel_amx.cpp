@@ -10,15 +10,23 @@
 #include "kernels/microkernels.h"
 
 #ifdef MODE_X86
+#ifdef MODE_EMULATED
+#include "kernels/emulated.h"
+#else
 #include <immintrin.h>
+#endif
 
 #include <algorithm>
 #include <cstring>
 
 #include "kernels/packed.h"
 
+#ifdef MODE_EMULATED
+#define MODE_AMX
+#else
 #define MODE_AMX \
   __attribute__((target("amx-tile,amx-bf16,amx-int8,avx512f,avx512bw,avx512vl,avx512dq")))
+#endif
 
 namespace mode {
 namespace {
@@ -51,6 +59,12 @@ MODE_AMX void configure(int rows0, int rows1) {
   t_rows1 = rows1;
 }
 
+// Bytes of the weight stream prefetched ahead of the B tile being loaded. Panels are contiguous,
+// so near a panel's end the prefetch runs into the next one (and past the last it cannot fault).
+// Paper preset, batch 1, a 10-step chunk on this project's Xeon: int8 W8A8 257 ms with a
+// 2 KB look-ahead stopped at each panel end, 176-237 ms unconditional at 2-16 KB (noisy VM).
+constexpr int64_t kPrefetchBytes = 4096;
+
 MODE_AMX inline void prefetch_slice(const void* p) {
   const char* c = static_cast<const char*>(p);
   for (int i = 0; i < 1024; i += 64) _mm_prefetch(c + i, _MM_HINT_T0);
@@ -77,7 +91,7 @@ MODE_AMX void pairs_amx(const uint16_t* x, int64_t m, int64_t ldx, const uint16_
     const uint16_t* x0 = x + r0 * ldx;
     for (int64_t kc = 0; kc < chunks; ++kc) {
       const uint16_t* b = w + kc * 32 * kPanel;                 // 16 pair rows x 16 x 2
-      if (kc + 2 < chunks) prefetch_slice(b + 64 * kPanel);
+      prefetch_slice(reinterpret_cast<const char*>(b) + kPrefetchBytes);
       barrier();
       _tile_loadd(4, b, 64);
       _tile_loadd(2, x0 + kc * 32, stride);
@@ -110,7 +124,7 @@ MODE_AMX void quads_amx(const int8_t* x, int64_t m, int64_t ldx, const float* xs
     const int8_t* x0 = x + r0 * ldx;
     for (int64_t kc = 0; kc < chunks; ++kc) {
       const int8_t* b = w + kc * 64 * kPanel;                   // 16 quad rows x 16 x 4
-      if (kc + 2 < chunks) prefetch_slice(b + 128 * kPanel);
+      prefetch_slice(reinterpret_cast<const char*>(b) + kPrefetchBytes);
       barrier();
       _tile_loadd(4, b, 64);
       _tile_loadd(2, x0 + kc * 64, ldx);

@@ -7,13 +7,21 @@
 #include "kernels/microkernels.h"
 
 #ifdef MODE_X86
+#ifdef MODE_EMULATED
+#include "kernels/emulated.h"
+#else
 #include <immintrin.h>
+#endif
 
 #include <algorithm>
 
 #include "kernels/packed.h"
 
+#ifdef MODE_EMULATED
+#define MODE_AVX512
+#else
 #define MODE_AVX512 __attribute__((target("avx512f,avx512bw,avx512vl,avx512dq,fma")))
+#endif
 
 namespace mode {
 namespace {

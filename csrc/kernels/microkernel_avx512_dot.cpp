@@ -7,21 +7,39 @@
 #include "kernels/microkernels.h"
 
 #ifdef MODE_X86
+#ifdef MODE_EMULATED
+#include "kernels/emulated.h"
+#else
 #include <immintrin.h>
+#endif
 
 #include <algorithm>
 #include <cstring>
 
 #include "kernels/packed.h"
 
+#ifdef MODE_EMULATED
+#define MODE_AVX512_DOT
+#else
 #define MODE_AVX512_DOT \
   __attribute__((target("avx512f,avx512bw,avx512vl,avx512dq,avx512bf16,avx512vnni,fma")))
+#endif
 
 namespace mode {
 namespace {
 
 constexpr int kMaxRows = 14;
-constexpr int64_t kPrefetch = 32;       // weight rows (64 B each) ahead
+// Weight rows (64 B each) prefetched ahead: 4 KB (int8 W8A8, paper preset, batch 1 chunk:
+// 221 ms at 2 KB, 189 ms at 4 KB, 274-306 ms at 8-16 KB on this project's noisy Xeon VM).
+constexpr int64_t kPrefetch = 64;
+
+// Vector casts through memory: the same bits for native types and SIMDe's structs (GCC turns
+// the copy into a register move).
+MODE_AVX512_DOT inline __m512bh as_bh(__m512i v) {
+  __m512bh r;
+  std::memcpy(&r, &v, sizeof r);
+  return r;
+}
 
 MODE_AVX512_DOT inline int32_t load32(const void* p) {
   int32_t v;
@@ -36,12 +54,11 @@ MODE_AVX512_DOT void pairs_tile(const uint16_t* x, int64_t ldx, const uint16_t* 
 #pragma GCC unroll 14
   for (int r = 0; r < MR; ++r) c[r] = _mm512_setzero_ps();
   for (int64_t kk = 0; kk < kp / 2; ++kk) {
-    const __m512bh wk = (__m512bh)_mm512_loadu_si512(w + kk * 2 * kPanel);
+    const __m512bh wk = as_bh(_mm512_loadu_si512(w + kk * 2 * kPanel));
     _mm_prefetch(reinterpret_cast<const char*>(w + (kk + kPrefetch) * 2 * kPanel), _MM_HINT_T0);
 #pragma GCC unroll 14
     for (int r = 0; r < MR; ++r)
-      c[r] = _mm512_dpbf16_ps(c[r], (__m512bh)_mm512_set1_epi32(load32(x + r * ldx + 2 * kk)),
-                              wk);
+      c[r] = _mm512_dpbf16_ps(c[r], as_bh(_mm512_set1_epi32(load32(x + r * ldx + 2 * kk))), wk);
   }
 #pragma GCC unroll 14
   for (int r = 0; r < MR; ++r) {

@@ -37,7 +37,9 @@ void quads_int32_generic(const int8_t* x, int64_t m, int64_t ldx, const int8_t* 
 void quads_scale(const int32_t* s, int64_t m, const float* xscale, const float* wscale,
                  float* acc, bool accumulate);
 
-#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+// MODE_EMULATED (tests only): the AVX-512 and AMX sources compiled against SIMDe and a tile
+// model (kernels/emulated.h), on any CPU.
+#if (defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))) || defined(MODE_EMULATED)
 #define MODE_X86 1
 void panel_avx2(const float* x, int64_t m, int64_t ldx, const float* w, int64_t K, float* acc,
                 bool accumulate, const float* scale);

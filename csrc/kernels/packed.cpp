@@ -29,8 +29,14 @@ void swiglu_epilogue(const float* acc, int64_t m, const float* bias, float weigh
 }
 
 // Rows per job: large batches are cut into row blocks so a thread's slice of the activations
-// stays in cache while it sweeps the weight panels (one block at batch 1).
+// stays in cache while it sweeps the weight panels (one block at batch 1). Blocks are of equal
+// size (126 rows: two of 63, not 120 + 6, which gave one thread 20x the other's work).
 constexpr int64_t kBlockM = 120;
+
+int64_t block_rows(int64_t m) {
+  const int64_t blocks = (m + kBlockM - 1) / kBlockM;
+  return (m + blocks - 1) / blocks;
+}
 
 int resolve_threads(int num_threads, int64_t work) {
   const int nt = num_threads > 0 ? num_threads : omp_get_max_threads();
@@ -84,8 +90,12 @@ void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layo
   out.layout = layout;
   out.m = m;
   out.kp = kp;
+  // Rows in parallel once there is enough work (batch 8's down-projection: 112 x 8192 values);
+  // nothing inside the loops throws: a non-finite row is flagged and refused afterwards.
+  const int nt = m * k >= (1 << 16) ? omp_get_max_threads() : 1;
   if (layout == Layout::kPairs) {
     out.bf16.assign(static_cast<size_t>(m * kp), 0);
+#pragma omp parallel for num_threads(nt) schedule(static)
     for (int64_t r = 0; r < m; ++r)
       for (int64_t c = 0; c < k; ++c) out.bf16[r * kp + c] = to_bf16(x[r * ldx + c]);
     return;
@@ -94,23 +104,27 @@ void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layo
   out.unsigned_q = active_isa() == kAvx512 && cpu_features().avx512_vnni;
   out.q.assign(static_cast<size_t>(m * kp), out.unsigned_q ? int8_t(-128) : int8_t(0));
   out.scale.assign(static_cast<size_t>(m), 0.0f);
+  std::vector<char> finite(static_cast<size_t>(m), 1);
+#pragma omp parallel for num_threads(nt) schedule(static)
   for (int64_t r = 0; r < m; ++r) {
     const float* xr = x + r * ldx;
     float amax = 0.0f;
-    bool finite = true;
+    bool ok = true;
     for (int64_t c = 0; c < k; ++c) {
-      finite = finite && std::isfinite(xr[c]);
+      ok = ok && std::isfinite(xr[c]);
       amax = std::max(amax, std::fabs(xr[c]));
     }
-    require(finite, "int8 compute: activations must be finite");
+    finite[r] = ok;
     out.scale[r] = amax / 127.0f;
     const float inv = amax > 0.0f ? 127.0f / amax : 0.0f;
     for (int64_t c = 0; c < k; ++c) {
-      const int8_t q = static_cast<int8_t>(std::max(-127.0f, std::min(127.0f,
-                                                                      std::nearbyint(xr[c] * inv))));
+      const int8_t q = static_cast<int8_t>(
+          std::max(-127.0f, std::min(127.0f, std::nearbyint(xr[c] * inv))));
       out.q[r * kp + c] = out.unsigned_q ? static_cast<int8_t>(q ^ 0x80) : q;
     }
   }
+  for (int64_t r = 0; r < m; ++r)
+    require(finite[r], "int8 compute: activations must be finite (row " + std::to_string(r) + ")");
 }
 
 PackedMatrix::PackedMatrix(const float* src, int64_t n, int64_t k, WeightType type,
@@ -198,6 +212,21 @@ void panel_kernel(const PreparedRows& x, int64_t r0, int64_t m, const PackedMatr
   quads_generic(xq, m, kp, xs, p, kp, w.scales(panel), acc, accumulate);
 }
 
+std::string dot_kernel_name(Layout layout) {
+  const Isa isa = active_isa();
+  if (layout == Layout::kPairs) {
+    if (isa == kAmx) return "amx";
+    if (isa == kAvx512 && cpu_features().avx512_bf16) return "avx512_bf16";
+    return "generic";
+  }
+  if (layout == Layout::kQuads) {
+    if (isa == kAvx512 && cpu_features().avx512_vnni) return "avx512_vnni";
+    if (isa == kAmx) return "amx";
+    return "generic";
+  }
+  return isa_name(isa);
+}
+
 void release_tiles() {
 #ifdef MODE_X86
   if (active_isa() == kAmx) amx_release();
@@ -239,7 +268,7 @@ void packed_linear(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w
   require(m >= 0, "packed_linear: negative row count");
   if (m == 0) return;
   const int64_t N = w.rows(), panels = w.panels();
-  const int64_t mb = std::min(m, kBlockM), blocks = (m + kBlockM - 1) / kBlockM;
+  const int64_t mb = block_rows(m), blocks = (m + mb - 1) / mb;
   const int nt = resolve_threads(num_threads, blocks * panels);
   // Per-thread accumulators and prepared activations made here: nothing may throw inside the
   // parallel region.
@@ -253,8 +282,8 @@ void packed_linear(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w
     // Jobs run row-block-major, so each thread keeps its rows of x in cache across panels.
 #pragma omp for schedule(static)
     for (int64_t job = 0; job < blocks * panels; ++job) {
-      const int64_t p = job % panels, m0 = (job / panels) * kBlockM;
-      const int64_t mc = std::min(kBlockM, m - m0);
+      const int64_t p = job % panels, m0 = (job / panels) * mb;
+      const int64_t mc = std::min(mb, m - m0);
       if (dot)
         panel_kernel(prepared, m0, mc, w, p, acc, false);
       else
@@ -315,7 +344,7 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   if (m == 0) return;
   const int64_t Hp = hidden_padded_, KH = k * Hp, up_panels = Hp / 8;
   const int64_t down_panels = down_[0].panels();
-  const int64_t mb = std::min(m, kBlockM), blocks = (m + kBlockM - 1) / kBlockM;
+  const int64_t mb = block_rows(m), blocks = (m + mb - 1) / mb;
   const int64_t up_jobs = blocks * k * up_panels, down_jobs = blocks * down_panels;
   std::vector<float> hidden(static_cast<size_t>(m) * KH);
   const int nt = resolve_threads(num_threads, std::max(up_jobs, down_jobs));
@@ -327,7 +356,7 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   if (dot) prepare_rows(x, m, dim_, dim_, layout, px);
 
   auto up = [&](float* acc, int64_t job) {
-    const int64_t m0 = (job / (k * up_panels)) * kBlockM, mc = std::min(kBlockM, m - m0);
+    const int64_t m0 = (job / (k * up_panels)) * mb, mc = std::min(mb, m - m0);
     const int64_t j = (job / up_panels) % k, p = job % up_panels, e = ids[j];
     if (dot)
       panel_kernel(px, m0, mc, up_[e], p, acc, false);
@@ -337,7 +366,7 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
                     hidden.data() + m0 * KH + j * Hp + p * 8, KH);
   };
   auto down = [&](float* acc, int64_t job) {
-    const int64_t m0 = (job / down_panels) * kBlockM, mc = std::min(kBlockM, m - m0);
+    const int64_t m0 = (job / down_panels) * mb, mc = std::min(mb, m - m0);
     const int64_t q = job % down_panels;
     for (int64_t j = 0; j < k; ++j) {
       if (dot)

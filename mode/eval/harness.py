@@ -6,7 +6,8 @@ its error, and the evaluation goes on. Success is averaged per task and over tas
 the spread is the standard deviation over seeds.
 
 eval_info.json (format "mode-eval/1"):
-  {"format", "benchmark", "policy", "agent", "compiled", "dtype" (the weight format), "tasks",
+  {"format", "benchmark", "policy", "agent", "compiled", "dtype" (the weight format), "compute",
+   "tasks",
    "seeds", "episodes_per_task",
    "episodes": [{"task", "seed", "episode", "layout_seed", "success", "length", "wall_s",
                  "step_ms_mean", "replans", "replan_ms_median", "error", "video"}],
@@ -83,14 +84,14 @@ def write_video(path: str, frames: list[np.ndarray], fps: int = 30) -> str | Non
         return f"not written: {type(err).__name__}: {err}"
 
 
-def load_agent(policy: str, compiled: bool, weights: str) -> Any:
+def load_agent(policy: str, compiled: bool, weights: str, compute: str = "float32") -> Any:
     """A saved instruction-conditioned policy, optionally through compile_cached in the weight
-    format `weights`."""
+    format `weights` at compute precision `compute`."""
     agent = MoDEPolicy.from_pretrained(policy)
     if agent.config.goal != "task":
         raise ValueError(f"{policy}: a goal-state policy needs goal states; simulation "
                          "evaluation runs instruction-conditioned policies (goal='task')")
-    return compile_cached(agent, weights=weights) if compiled else agent
+    return compile_cached(agent, weights=weights, compute=compute) if compiled else agent
 
 
 def policy_config(agent: Any) -> Any:

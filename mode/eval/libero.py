@@ -15,9 +15,10 @@ from .harness import check_seeds, load_agent, policy_config, rollout, run_evalua
 
 
 def make_libero_episode(policy: str, suite: str, compiled: bool = False, weights: str = "float32",
+                        compute: str = "float32",
                         max_steps: int | None = None) -> Callable[[dict], dict]:
     """Episode factory for EpisodePool: job {"task_index", "layout_seed", ...} -> rollout."""
-    agent = load_agent(policy, compiled, weights)
+    agent = load_agent(policy, compiled, weights, compute)
     cfg = policy_config(agent)
     envs: dict[int, LiberoTask] = {}
 
@@ -34,6 +35,7 @@ def make_libero_episode(policy: str, suite: str, compiled: bool = False, weights
 def evaluate_libero(policy: str, suite: str = "libero_spatial", episodes_per_task: int = 10,
                     seeds: list[int] | tuple[int, ...] = (0,), out: str | Path | None = None,
                     workers: int = 1, compiled: bool = False, weights: str = "float32",
+                    compute: str = "float32",
                     task_indices: list[int] | None = None, max_steps: int | None = None,
                     timeout_s: float = 1800.0, progress: bool = True) -> dict[str, Any]:
     """Evaluate a saved policy on a LIBERO suite; the same eval_info.json as Meta-World."""
@@ -46,9 +48,10 @@ def evaluate_libero(policy: str, suite: str = "libero_spatial", episodes_per_tas
             for s in seeds for i in indices for k in range(episodes_per_task)]
     return run_evaluation("mode.eval.libero:make_libero_episode",
                           {"policy": str(policy), "suite": suite, "compiled": compiled,
-                           "weights": weights, "max_steps": max_steps},
+                           "weights": weights, "compute": compute, "max_steps": max_steps},
                           jobs, tasks, seeds, Path(out) if out else None, workers, timeout_s,
                           progress, {"benchmark": suite, "policy": str(policy),
                                      "agent": "policy", "compiled": compiled,
                                      "dtype": weights if compiled else "float32",
+                                     "compute": compute if compiled else "float32",
                                      "episodes_per_task": episodes_per_task})

@@ -28,6 +28,7 @@ def eval_seed(seed: int, task: str, episode: int) -> int:
 
 
 def make_agent_episode(policy: str | None, compiled: bool = False, weights: str = "float32",
+                       compute: str = "float32",
                        video_camera: str = "corner", video_size: int = 224
                        ) -> Callable[[dict], dict]:
     """Episode factory for EpisodePool. policy=None drives Meta-World's scripted expert."""
@@ -35,7 +36,7 @@ def make_agent_episode(policy: str | None, compiled: bool = False, weights: str 
     cameras: tuple[str, ...] = ()
     size, state = 128, True
     if policy is not None:
-        agent = load_agent(policy, compiled, weights)
+        agent = load_agent(policy, compiled, weights, compute)
         cfg = policy_config(agent)
         if cfg.state_key is not None and cfg.state_dim != 39:
             raise ValueError(f"{policy}: state_dim {cfg.state_dim}, Meta-World states are 39-d")
@@ -56,6 +57,7 @@ def make_agent_episode(policy: str | None, compiled: bool = False, weights: str 
 def evaluate(policy: str | None, tasks: str | list[str] = "mt10", episodes_per_task: int = 10,
              seeds: list[int] | tuple[int, ...] = (0,), out: str | Path | None = None,
              workers: int = 2, compiled: bool = False, weights: str = "float32", videos: int = 0,
+             compute: str = "float32",
              timeout_s: float = 600.0, progress: bool = True) -> dict[str, Any]:
     """Roll out `policy` (a saved policy directory; None = the scripted expert) on Meta-World and
     return the eval_info dict (mode.eval.harness) (also written to out/eval_info.json with out/success.png when
@@ -74,10 +76,11 @@ def evaluate(policy: str | None, tasks: str | list[str] = "mt10", episodes_per_t
                 jobs.append(job)
     return run_evaluation("mode.eval.metaworld:make_agent_episode",
                           {"policy": None if policy is None else str(policy),
-                           "compiled": compiled, "weights": weights},
+                           "compiled": compiled, "weights": weights, "compute": compute},
                           jobs, names, seeds, out, workers, timeout_s, progress,
                           {"benchmark": "metaworld", "policy": None if policy is None else
                            str(policy), "agent": "scripted-expert" if policy is None else
                            "policy", "compiled": compiled,
                            "dtype": weights if compiled else "float32",
+                           "compute": compute if compiled else "float32",
                            "episodes_per_task": episodes_per_task})

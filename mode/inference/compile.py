@@ -8,6 +8,7 @@ table, folds and packed weights are rebuilt before the next sampling.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, Callable, Protocol, runtime_checkable
 
 import torch
@@ -16,6 +17,7 @@ from torch import Tensor
 from ..diffusion import ddim_steps, get_sigmas
 from ..diffusion.sampling import check_noise
 from ..nn import MoDE
+from . import native
 from .action_queue import ActionQueue
 from .folds import CachedDenoiser, NativeCachedDenoiser, TorchCachedDenoiser
 from .route_table import RouteTable, check_cacheable
@@ -89,6 +91,12 @@ class CachedMoDE:
         if backend not in BACKENDS:
             raise ValueError(f"backend={backend!r}: must be one of {BACKENDS}")
         self.compute = resolve_compute(compute, weights, backend)
+        if backend == "native" and self.compute != "float32" and \
+                native.dot_kernel(self.compute) == "generic":
+            warnings.warn(f"compute={self.compute!r} runs on the scalar reference kernel on this "
+                          f"CPU (kernel level {native.kernel_isa()!r}: no AMX, AVX512-BF16 or "
+                          "AVX512-VNNI for it), which is slower than compute='float32'",
+                          RuntimeWarning, stacklevel=3)
         if weights == "int8" and backend != "native":
             raise ValueError("weights='int8' (int8 weights, fp32 activations) runs on the native "
                              "backend only")

@@ -212,6 +212,13 @@ def available_isas() -> list[str]:
     return list(_C.available_isas())
 
 
+def dot_kernel(compute: str) -> str:
+    """The kernel `compute` ("float32", "bfloat16", "int8") runs on at the active level: the
+    level's name for float32; "amx", "avx512_bf16", "avx512_vnni" or "generic" (the scalar
+    reference, when this CPU has no instruction for it) for the dot-product precisions."""
+    return _C.dot_kernel(compute)
+
+
 def compiled_isas() -> list[str]:
     """The kernel levels compiled into this build, lowest first."""
     return list(_C.compiled_isas())

@@ -215,6 +215,9 @@ def test_native_block_rejects_bad_calls():
     before = h.clone()
     block(h, 2)
     assert not torch.equal(h, before)       # updated in place
+    flat = h.reshape(-1, cfg.embed_dim).numpy()
+    with pytest.raises(ValueError, match="batch \\* tokens"):     # no int64 overflow
+        block._impl.forward(flat, 2 ** 62, 4, 0)
 
 
 def test_native_step_rejects_bad_calls():

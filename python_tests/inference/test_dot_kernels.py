@@ -107,6 +107,7 @@ def test_compute_precision_needs_its_weight_format():
         native.PackedLinear(torch.randn(4, 4), "int8", "int8")(torch.full((2, 4), float("nan")))
 
 
+@pytest.mark.filterwarnings("ignore:compute=.*scalar reference kernel:RuntimeWarning")
 @pytest.mark.parametrize("compute", ["bfloat16", "int8"])
 def test_sampling_at_each_compute_precision_stays_near_the_reference(compute):
     cfg = tiny_config(n_layers=3, embed_dim=64)
@@ -124,3 +125,23 @@ def test_sampling_at_each_compute_precision_stays_near_the_reference(compute):
     for out in outs:
         rel = ((out - ref).norm() / ref.norm()).item()
         assert rel < (2e-2 if compute == "bfloat16" else 5e-2), rel
+
+
+def test_a_dot_precision_without_its_instructions_warns():
+    """The scalar reference is the only int8 / bf16 dot kernel at the generic level: choosing it
+    there is allowed (it is exact) but said out loud, since compute='float32' would be faster."""
+    model = mode.MoDE(tiny_config()).eval()
+    native.set_kernel_isa("generic")
+    try:
+        assert native.dot_kernel("int8") == native.dot_kernel("bfloat16") == "generic"
+        with pytest.warns(RuntimeWarning, match="scalar reference kernel"):
+            mode.compile_cached(model, compute="int8")
+    finally:
+        native.set_kernel_isa("auto")
+    assert native.dot_kernel("float32") == native.kernel_isa()
+    if "amx" in ISAS:
+        assert native.dot_kernel("bfloat16") == "amx"
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            mode.compile_cached(model, compute="bfloat16")
