@@ -200,14 +200,24 @@ def blocks(runs: Path) -> dict[str, str]:
     return out
 
 
+# Blocks regenerated from committed files alone (experiments/results/), so a clone rebuilds them.
+COMMITTED_BLOCKS = {
+    # Every inference path (fp32; bf16 and int8 weights; bf16 and int8 W8A8 compute) of a
+    # checkpoint retrained on the AVX-512/AMX Xeon (experiments/cached_eval.py of 2026-12-16).
+    "cached_isa": lambda: cached_table(load(HERE / "results", "*_cached_eval_isa.json")),
+}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--runs", default=str(HERE / "runs"))
     p.add_argument("--doc", default=str(HERE.parent / "docs" / "RESULTS.md"))
     p.add_argument("--print", action="store_true")
+    p.add_argument("--only", choices=sorted(COMMITTED_BLOCKS),
+                   help="regenerate only this block, from committed files (no runs needed)")
     args = p.parse_args(argv)
     runs = Path(args.runs)
-    texts = blocks(runs)
+    texts = {args.only: COMMITTED_BLOCKS[args.only]()} if args.only else blocks(runs)
     if not texts:
         print(f"no result.json under {runs}", file=sys.stderr)
         return 1
@@ -225,6 +235,9 @@ def main(argv: list[str] | None = None) -> int:
         start, stop = body.index(begin) + len(begin), body.index(end)
         body = body[:start] + "\n" + text + "\n" + body[stop:]
     doc.write_text(body)
+    if args.only:
+        print(f"updated {doc}: {args.only}")
+        return 0
     keep = HERE / "results"
     keep.mkdir(exist_ok=True)
     if (runs / "images" / "image_cost.json").is_file():

@@ -74,20 +74,47 @@ def check_noise(cfg: Any, noise: Tensor) -> None:
         raise ValueError("noise: must be a finite floating-point tensor")
 
 
+def check_finite(tensors: dict[str, Any], what: str = "cond") -> None:
+    """Raise ValueError naming the key and the first batch indices where a floating tensor of
+    `tensors` holds NaN or inf (a robot must never act on them). One isfinite pass per tensor:
+    a few microseconds for the conditioning of a chunk."""
+    for key, t in tensors.items():
+        if isinstance(t, Tensor) and t.is_floating_point():
+            bad = ~torch.isfinite(t)
+            if bool(bad.any()):
+                rows = bad.reshape(t.shape[0], -1).any(dim=1).nonzero().flatten()[:5].tolist()
+                raise ValueError(f"{what}[{key!r}]: contains NaN or inf at batch index "
+                                 f"{rows if len(rows) > 1 else rows[0]}")
+
+
+def check_finite_actions(actions: Tensor) -> Tensor:
+    """The output guard: a non-finite action is an error, never returned."""
+    bad = ~torch.isfinite(actions)
+    if bool(bad.any()):
+        rows = bad.reshape(actions.shape[0], -1).any(dim=1).nonzero().flatten()[:5].tolist()
+        raise FloatingPointError(f"sampling produced NaN or inf actions at batch index {rows} "
+                                 "(non-finite weights?); refusing to return them")
+    return actions
+
+
 def sample(model: Any, cond: dict[str, Tensor], noise: Tensor, steps: int = 10,
            schedule: str = "exponential", sigma_min: float = 1e-3, sigma_max: float = 80.0,
            edm: EDM | None = None) -> Tensor:
     """Reference DDIM sampling of action chunks with a MoDE model in eval mode.
 
     noise: standard normal [B, chunk, action_dim]; it is scaled by sigma_max here. Returns actions
-    [B, chunk, action_dim]. The same noise always gives the same actions.
+    [B, chunk, action_dim]. The same noise always gives the same actions. A NaN or inf in the
+    conditioning is a ValueError naming the key and batch index; non-finite actions are an
+    error, never returned.
     """
     if getattr(model, "training", False):
         raise ValueError("sample: the model is in training mode (dropout, sampled routing); "
                          "call model.eval() first")
     check_noise(model.cfg, noise)
+    if isinstance(cond, dict):
+        check_finite(cond)
     edm = edm or EDM.for_model(model)
     sigmas = get_sigmas(schedule, steps, sigma_min, sigma_max)
     with torch.inference_mode():
-        return ddim(lambda x, s: edm.denoise(model, x, s, cond)[0], noise * sigmas[0].item(),
-                    sigmas)
+        return check_finite_actions(ddim(lambda x, s: edm.denoise(model, x, s, cond)[0],
+                                         noise * sigmas[0].item(), sigmas))

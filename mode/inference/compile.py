@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from ..diffusion import ddim_steps, get_sigmas
-from ..diffusion.sampling import check_noise
+from ..diffusion.sampling import check_finite, check_finite_actions, check_noise
 from ..nn import MoDE
 from . import native
 from .action_queue import ActionQueue
@@ -147,14 +147,17 @@ class CachedMoDE:
         return getattr(self.denoiser, "native", [])
 
     def sample(self, cond: dict[str, Tensor], noise: Tensor) -> Tensor:
-        """noise: standard normal [B, chunk, action_dim] -> actions [B, chunk, action_dim]."""
+        """noise: standard normal [B, chunk, action_dim] -> actions [B, chunk, action_dim].
+        NaN / inf in cond is a ValueError naming the key and batch index; non-finite actions
+        are a FloatingPointError, never returned."""
         check_noise(self.cfg, noise)
         self.model.check_inputs(noise, torch.zeros(noise.shape[0]), cond)
+        check_finite(cond)
         self.refresh()
         with torch.inference_mode():
             cond_tokens = self.denoiser.cond_tokens(cond)
-            return ddim_steps(lambda x, i: self._step(x, cond_tokens, i),
-                              noise * self.sigmas[0].item(), self.sigmas)
+            return check_finite_actions(ddim_steps(lambda x, i: self._step(x, cond_tokens, i),
+                                                   noise * self.sigmas[0].item(), self.sigmas))
 
     def _step(self, x: Tensor, cond_tokens: Tensor, i: int) -> Tensor:
         """D(x; sigma_i) on the governor's thread count (native) or torch's (torch backend)."""

@@ -109,3 +109,39 @@ def test_small_mode_learns_a_bimodal_2d_toy():
     assert float(near.float().mean()) > 0.8
     for m in range(2):
         assert 0.3 < float((nearest[near] == m).float().mean()) < 0.7
+
+
+@pytest.mark.parametrize("path", ["reference", "compiled"])
+def test_non_finite_conditioning_is_refused_naming_key_and_batch_index(path):
+    cfg = tiny_config()
+    model = mode.MoDE(cfg).eval()
+    fast = mode.compile_cached(model)
+    run = (lambda c, n: mode.sample(model, c, n)) if path == "reference" else fast.sample
+    noise = torch.randn(4, cfg.action_horizon, cfg.action_dim)
+    clean = random_cond(cfg, 4)
+    expected = run(clean, noise)
+    for key, index, value in (("goal", 2, float("nan")), ("obs", 1, float("inf"))):
+        cond = {k: v.clone() for k, v in clean.items()}
+        cond[key][index].view(-1)[0] = value
+        with pytest.raises(ValueError, match=rf"cond\['{key}'\]: contains NaN or inf at batch "
+                                             rf"index {index}"):
+            run(cond, noise)
+    assert torch.equal(run(clean, noise), expected)        # finite inputs: unchanged results
+
+
+@pytest.mark.parametrize("path", ["reference", "compiled"])
+def test_non_finite_actions_are_never_returned(path):
+    cfg = tiny_config()
+    model = mode.MoDE(cfg).eval()
+    with torch.no_grad():                                  # a corrupt weight in every expert
+        model.blocks[0].moe.experts.w_out[:, 0, 0] = float("nan")
+    run = (lambda c, n: mode.sample(model, c, n)) if path == "reference" else \
+        mode.compile_cached(model).sample
+    if path == "compiled":                                 # constants are checked when packed
+        bad = mode.MoDE(cfg).eval()
+        with torch.no_grad():
+            bad.head.bias[0] = float("nan")
+        with pytest.raises(ValueError, match="head_b: must be finite"):
+            mode.compile_cached(bad)
+    with pytest.raises(FloatingPointError, match="NaN or inf actions at batch index"):
+        run(random_cond(cfg, 2), torch.randn(2, cfg.action_horizon, cfg.action_dim))
