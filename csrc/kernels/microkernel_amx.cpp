@@ -65,8 +65,8 @@ MODE_AMX void configure(int rows0, int rows1) {
 // 2 KB look-ahead stopped at each panel end, 176-237 ms unconditional at 2-16 KB (noisy VM).
 constexpr int64_t kPrefetchBytes = 4096;
 
-MODE_AMX inline void prefetch_slice(const void* p) {
-  const char* c = static_cast<const char*>(p);
+MODE_AMX inline void prefetch_slice(const uint8_t* p) {
+  const char* c = reinterpret_cast<const char*>(p);
   for (int i = 0; i < 1024; i += 64) _mm_prefetch(c + i, _MM_HINT_T0);
 }
 
@@ -78,33 +78,45 @@ MODE_AMX void amx_release() {
   t_rows0 = t_rows1 = -1;
 }
 
+namespace {
+
+// One pass of up to 32 rows over a pairs or quads panel: both layouts advance 64 bytes of A and
+// 1 KB of B per K chunk, so one loop serves them; Int8 picks TDPBSSD over TDPBF16PS. The two
+// accumulator tiles (fp32 or int32 bits) land in out[32][16].
+template <bool Int8>
+MODE_AMX void tile_pass(const uint8_t* x, int64_t ld_bytes, int64_t rows, const uint8_t* w,
+                        int64_t chunks, void* out) {
+  const int rows0 = static_cast<int>(std::min<int64_t>(16, rows));
+  const int rows1 = static_cast<int>(std::clamp<int64_t>(rows - 16, 0, 16));
+  configure(rows0, rows1);
+  _tile_zero(0);
+  if (rows1) _tile_zero(1);
+  for (int64_t kc = 0; kc < chunks; ++kc) {
+    const uint8_t* b = w + kc * 1024;                 // 16 rows of pairs / quads x 16 columns
+    prefetch_slice(b + kPrefetchBytes);
+    barrier();
+    _tile_loadd(4, b, 64);
+    _tile_loadd(2, x + kc * 64, ld_bytes);
+    if constexpr (Int8) _tile_dpbssd(0, 2, 4); else _tile_dpbf16ps(0, 2, 4);
+    if (rows1) {
+      _tile_loadd(3, x + 16 * ld_bytes + kc * 64, ld_bytes);
+      if constexpr (Int8) _tile_dpbssd(1, 3, 4); else _tile_dpbf16ps(1, 3, 4);
+    }
+  }
+  _tile_stored(0, out, 64);
+  if (rows1) _tile_stored(1, static_cast<uint8_t*>(out) + 16 * 64, 64);
+  barrier();
+}
+
+}  // namespace
+
 MODE_AMX void pairs_amx(const uint16_t* x, int64_t m, int64_t ldx, const uint16_t* w, int64_t kp,
                         float* acc, bool accumulate) {
   alignas(64) float c[32 * kPanel];
-  const int64_t chunks = kp / 32, stride = ldx * 2;
   for (int64_t r0 = 0; r0 < m; r0 += 32) {
-    const int rows0 = static_cast<int>(std::min<int64_t>(16, m - r0));
-    const int rows1 = static_cast<int>(std::clamp<int64_t>(m - r0 - 16, 0, 16));
-    configure(rows0, rows1);
-    _tile_zero(0);
-    if (rows1) _tile_zero(1);
-    const uint16_t* x0 = x + r0 * ldx;
-    for (int64_t kc = 0; kc < chunks; ++kc) {
-      const uint16_t* b = w + kc * 32 * kPanel;                 // 16 pair rows x 16 x 2
-      prefetch_slice(reinterpret_cast<const char*>(b) + kPrefetchBytes);
-      barrier();
-      _tile_loadd(4, b, 64);
-      _tile_loadd(2, x0 + kc * 32, stride);
-      _tile_dpbf16ps(0, 2, 4);
-      if (rows1) {
-        _tile_loadd(3, x0 + 16 * ldx + kc * 32, stride);
-        _tile_dpbf16ps(1, 3, 4);
-      }
-    }
-    _tile_stored(0, c, 64);
-    if (rows1) _tile_stored(1, c + 16 * kPanel, 64);
-    barrier();
-    const int64_t mc = rows0 + rows1;
+    const int64_t mc = std::min<int64_t>(32, m - r0);
+    tile_pass<false>(reinterpret_cast<const uint8_t*>(x + r0 * ldx), ldx * 2, mc,
+                     reinterpret_cast<const uint8_t*>(w), kp / 32, c);
     float* a = acc + r0 * kPanel;
     for (int64_t i = 0; i < mc * kPanel; ++i) a[i] = accumulate ? a[i] + c[i] : c[i];
   }
@@ -114,30 +126,11 @@ MODE_AMX void quads_amx(const int8_t* x, int64_t m, int64_t ldx, const float* xs
                         const int8_t* w, int64_t kp, const float* wscale, float* acc,
                         bool accumulate) {
   alignas(64) int32_t s[32 * kPanel];
-  const int64_t chunks = kp / 64;
   for (int64_t r0 = 0; r0 < m; r0 += 32) {
-    const int rows0 = static_cast<int>(std::min<int64_t>(16, m - r0));
-    const int rows1 = static_cast<int>(std::clamp<int64_t>(m - r0 - 16, 0, 16));
-    configure(rows0, rows1);
-    _tile_zero(0);
-    if (rows1) _tile_zero(1);
-    const int8_t* x0 = x + r0 * ldx;
-    for (int64_t kc = 0; kc < chunks; ++kc) {
-      const int8_t* b = w + kc * 64 * kPanel;                   // 16 quad rows x 16 x 4
-      prefetch_slice(reinterpret_cast<const char*>(b) + kPrefetchBytes);
-      barrier();
-      _tile_loadd(4, b, 64);
-      _tile_loadd(2, x0 + kc * 64, ldx);
-      _tile_dpbssd(0, 2, 4);
-      if (rows1) {
-        _tile_loadd(3, x0 + 16 * ldx + kc * 64, ldx);
-        _tile_dpbssd(1, 3, 4);
-      }
-    }
-    _tile_stored(0, s, 64);
-    if (rows1) _tile_stored(1, s + 16 * kPanel, 64);
-    barrier();
-    quads_scale(s, rows0 + rows1, xscale + r0, wscale, acc + r0 * kPanel, accumulate);
+    const int64_t mc = std::min<int64_t>(32, m - r0);
+    tile_pass<true>(reinterpret_cast<const uint8_t*>(x + r0 * ldx), ldx, mc,
+                    reinterpret_cast<const uint8_t*>(w), kp / 64, s);
+    quads_scale(s, mc, xscale + r0, wscale, acc + r0 * kPanel, accumulate);
   }
 }
 
