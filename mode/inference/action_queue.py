@@ -22,10 +22,11 @@ class ActionQueue:
 
     @torch.no_grad()
     def select_action(self, obs: dict[str, Any]) -> Tensor:
-        """[B, action_dim]: the next action of the current chunk; replans when the queue empties."""
+        """[B, action_dim] ([action_dim] for an unbatched observation): the next action of the
+        current chunk; replans when the queue empties."""
         if not self._queue:
-            chunk = self.predict_action_chunk(obs)
-            self._queue.extend(chunk[:, : self.n_action_steps].unbind(dim=1))
+            chunk = self.predict_action_chunk(obs)            # [B, T, A] or [T, A]
+            self._queue.extend(chunk[..., : self.n_action_steps, :].unbind(dim=-2))
         return self._queue.popleft()
 
     def predict_action_chunk(self, obs: dict[str, Any], noise: Tensor | None = None) -> Tensor:

@@ -4,6 +4,13 @@ Observations use LeRobot's keys: "observation.state" [B, state_dim] float32,
 "observation.images.<camera>" [B, 3, H, W] (uint8 or float in [0, 1]), and the goal as "task"
 (a list of B instruction strings) or "observation.goal" [B, state_dim] (a goal state).
 Actions leave the policy in the environment's units (un-normalised).
+
+At inference (select_action, predict_action_chunk, the compiled policy) observations may also
+come as a simulator gives them: numpy arrays or sequences instead of tensors, float64 states
+and goals (cast to float32; a value beyond float32's range becomes inf and is refused), and one
+unbatched observation ([state_dim], [3, H, W], a single instruction string), whose actions then
+come back unbatched too ([action_dim] from select_action, [chunk, action_dim] from
+predict_action_chunk). Training batches (forward) must be tensors as documented above.
 """
 
 from __future__ import annotations
@@ -11,6 +18,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -63,6 +71,48 @@ class MoDEPolicy(ActionQueue, nn.Module):
                                  f"{cfg.state_dim}")
 
     # ---- observations -------------------------------------------------------------------
+    def prepare_observation(self, obs: dict[str, Any]) -> tuple[dict[str, Any], bool]:
+        """An inference observation as the policy reads it, and whether it was batched (see
+        the module docstring for the conversion rule)."""
+        cfg = self.config
+        if not isinstance(obs, dict):
+            raise ValueError(f"observation: expected a dict, got {type(obs).__name__}")
+        ranks = {f"observation.images.{c}": 3 for c in cfg.cameras}
+        if cfg.state_key:
+            ranks["observation.state"] = 1
+        if cfg.goal == "state":
+            ranks["observation.goal"] = 1
+        out = dict(obs)
+        batched = set()
+        for key, rank in ranks.items():
+            if key not in obs:
+                continue
+            v = obs[key]
+            if not isinstance(v, Tensor):
+                try:
+                    v = torch.as_tensor(np.asarray(v))
+                except (TypeError, ValueError) as err:
+                    raise ValueError(f"{key}: expected a tensor or array, got "
+                                     f"{type(obs[key]).__name__} ({err})") from None
+            if v.dtype == torch.float64 or (v.dtype != torch.uint8 and not v.is_floating_point()
+                                            and not key.startswith("observation.images.")):
+                v = v.float()
+            if v.dim() == rank:
+                batched.add(False)
+                v = v.unsqueeze(0)
+            elif v.dim() == rank + 1:
+                batched.add(True)
+            out[key] = v
+        if cfg.goal == "task" and isinstance(obs.get("task"), str):
+            batched.add(False)
+            out["task"] = [obs["task"]]
+        elif cfg.goal == "task" and "task" in obs:
+            batched.add(True)
+        if len(batched) > 1:
+            raise ValueError("observation: some inputs are batched and some are not; give all "
+                             "with a leading batch dimension, or none")
+        return out, batched != {False}
+
     def check_observation(self, obs: dict[str, Any]) -> int:
         """Raise ValueError naming the problem; returns the batch size."""
         cfg = self.config
@@ -182,7 +232,9 @@ class MoDEPolicy(ActionQueue, nn.Module):
     @torch.no_grad()
     def predict_with(self, obs: dict[str, Any], noise: Tensor | None,
                      sampler: Callable[[dict[str, Tensor], Tensor], Tensor]) -> Tensor:
-        """Encode (in eval mode), sample normalised actions with `sampler`, un-normalise."""
+        """Encode (in eval mode), sample normalised actions with `sampler`, un-normalise.
+        Accepts the inference forms of the module docstring; unbatched in, unbatched out."""
+        obs, batched = self.prepare_observation(obs)
         B = self.check_observation(obs)
         cfg = self.config
         if noise is None:
@@ -198,7 +250,7 @@ class MoDEPolicy(ActionQueue, nn.Module):
         actions = self.stats.unnormalize_actions(out, member)
         if member is not None and bool((member == member.reshape(-1)[0]).all()):
             actions = actions[..., : int(self.stats.action_dims[member.reshape(-1)[0]])]
-        return actions
+        return actions if batched else actions[0]
 
     # ---- persistence ---------------------------------------------------------------------
     def save_pretrained(self, directory: str | Path, state_dict: dict[str, Tensor] | None = None

@@ -1,5 +1,6 @@
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -94,10 +95,12 @@ def test_observation_validation(dataset):
         ({k: v for k, v in obs.items() if k != "observation.state"}, "missing keys \\['observation.state'\\]"),
         ({**obs, "observation.images.wrist": torch.zeros(2, 3, 8, 8)}, "unknown keys"),
         ({**obs, "observation.state": torch.zeros(2, 5)}, "observation.state: expected shape \\[B, 6\\]"),
-        ({**obs, "observation.state": torch.zeros(2, 6, dtype=torch.float64)}, "expected float32"),
         ({**obs, "observation.state": torch.full((2, 6), float("nan"))}, "NaN"),
+        ({**obs, "observation.state": np.full((2, 6), 1e300)}, "NaN or inf"),   # float64 -> inf
         ({**obs, "task": ["open the drawer"]}, "1 instructions for a batch of 2"),
-        ({**obs, "task": "open the drawer"}, "list of instruction strings"),
+        ({**obs, "task": "open the drawer"}, "some inputs are batched and some are not"),
+        ({**obs, "task": [3, 4]}, "list of instruction strings"),
+        ({**obs, "observation.state": "high"}, "observation.state: expected"),
         ({**obs, "task": ["fly to the moon"] * 2}, "was not seen in training"),
     ]
     for bad, match in cases:
@@ -105,6 +108,9 @@ def test_observation_validation(dataset):
             policy.predict_action_chunk(bad)
     with pytest.raises(ValueError, match="action: contains NaN"):
         policy({**obs, "action": torch.full((2, 5, 3), float("nan"))})
+    with pytest.raises(ValueError, match="expected float32"):          # training stays strict
+        policy({**obs, "observation.state": obs["observation.state"].double(),
+                "action": torch.zeros(2, 5, 3)})
     with pytest.raises(ValueError, match="needs normalisation statistics"):
         mode.MoDEPolicy(policy.config, None)
     stats = mode.NormStats(torch.zeros(3), torch.ones(3))
@@ -197,3 +203,26 @@ def test_the_committed_version_1_policy_still_loads_and_acts_the_same():
     fast = mode.compile_cached(policy)
     torch.testing.assert_close(fast.predict_action_chunk(obs, noise=noise), expected["actions"],
                                rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_inference_takes_numpy_float64_and_unbatched_observations(dataset, compiled):
+    """A simulator's observation (numpy, float64, no batch dimension, one instruction string)
+    gives the actions of the equivalent float32 batch of one, unbatched."""
+    policy = tiny_policy(dataset)
+    agent = mode.compile_cached(policy) if compiled else policy
+    obs = obs_batch(dataset, [0])
+    raw = {"observation.state": obs["observation.state"][0].double().numpy(),
+           "task": obs["task"][0]}
+    noise = torch.randn(1, 5, 3)
+    batched = agent.predict_action_chunk(obs, noise=noise)                  # [1, 5, 3]
+    single = agent.predict_action_chunk(raw, noise=noise[0:1])              # [5, 3]
+    assert single.shape == (5, 3) and single.dtype == torch.float32
+    torch.testing.assert_close(single, batched[0], atol=1e-6, rtol=0)
+    agent.reset()
+    torch.manual_seed(3)
+    a = agent.select_action(raw)
+    assert a.shape == (3,)
+    agent.reset()
+    torch.manual_seed(3)
+    assert torch.equal(agent.select_action(obs)[0], a)
