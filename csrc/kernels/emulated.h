@@ -12,33 +12,25 @@
 #include <cstdlib>
 #include <cstring>
 
-// Conversions SIMDe 0.7.4 lacks, element by element.
-inline simde__m512i mode_emu_cvtepu16_epi32(simde__m256i h) {
-  uint16_t in[16];
-  int32_t out[16];
-  std::memcpy(in, &h, 32);
-  for (int i = 0; i < 16; ++i) out[i] = in[i];
-  simde__m512i r;
-  std::memcpy(&r, out, 64);
+// Conversions SIMDe 0.7.4 lacks, element by element: 16 lanes of In to 16 lanes of Out.
+template <typename Out, typename In, typename VecOut, typename VecIn>
+inline VecOut mode_emu_convert16(VecIn v) {
+  In in[16];
+  Out out[16];
+  std::memcpy(in, &v, sizeof in);
+  for (int i = 0; i < 16; ++i) out[i] = static_cast<Out>(in[i]);
+  VecOut r;
+  std::memcpy(&r, out, sizeof out);
   return r;
+}
+inline simde__m512i mode_emu_cvtepu16_epi32(simde__m256i h) {
+  return mode_emu_convert16<int32_t, uint16_t, simde__m512i>(h);
 }
 inline simde__m512i mode_emu_cvtepi8_epi32(simde__m128i q) {
-  int8_t in[16];
-  int32_t out[16];
-  std::memcpy(in, &q, 16);
-  for (int i = 0; i < 16; ++i) out[i] = in[i];
-  simde__m512i r;
-  std::memcpy(&r, out, 64);
-  return r;
+  return mode_emu_convert16<int32_t, int8_t, simde__m512i>(q);
 }
 inline simde__m512 mode_emu_cvtepi32_ps(simde__m512i a) {
-  int32_t in[16];
-  float out[16];
-  std::memcpy(in, &a, 64);
-  for (int i = 0; i < 16; ++i) out[i] = static_cast<float>(in[i]);
-  simde__m512 r;
-  std::memcpy(&r, out, 64);
-  return r;
+  return mode_emu_convert16<float, int32_t, simde__m512>(a);
 }
 #undef _mm512_cvtepu16_epi32
 #undef _mm512_cvtepi8_epi32

@@ -9,6 +9,7 @@
 
 #include "kernels/bf16.h"
 #include "kernels/check.h"
+#include "kernels/int8.h"
 #include "kernels/isa.h"
 #include "kernels/microkernels.h"
 
@@ -17,6 +18,19 @@ namespace {
 
 size_t element_size(WeightType t) {
   return t == WeightType::kF32 ? 4 : t == WeightType::kBF16 ? 2 : 1;
+}
+
+// The one decision of which kernel a pairs / quads panel runs on at the active level: the
+// dispatch, the activation form prepare_rows stores (u8 for VNNI) and dot_kernel_name all ask it.
+enum class DotKernel { kGeneric, kAvx512, kAmx };
+
+DotKernel dot_kernel(Layout layout) {
+  const Isa isa = active_isa();
+  if (isa == kAmx) return DotKernel::kAmx;
+  const CpuFeatures& f = cpu_features();
+  if (isa == kAvx512 && (layout == Layout::kPairs ? f.avx512_bf16 : f.avx512_vnni))
+    return DotKernel::kAvx512;
+  return DotKernel::kGeneric;
 }
 
 void swiglu_epilogue(const float* acc, int64_t m, const float* bias, float weight, float* dst,
@@ -101,7 +115,7 @@ void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layo
     return;
   }
   // The VNNI kernel multiplies u8 by s8: store q + 128 (q XOR 0x80) when it is the one to run.
-  out.unsigned_q = active_isa() == kAvx512 && cpu_features().avx512_vnni;
+  out.unsigned_q = dot_kernel(Layout::kQuads) == DotKernel::kAvx512;
   out.q.assign(static_cast<size_t>(m * kp), out.unsigned_q ? int8_t(-128) : int8_t(0));
   out.scale.assign(static_cast<size_t>(m), 0.0f);
   std::vector<char> finite(static_cast<size_t>(m), 1);
@@ -116,10 +130,9 @@ void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layo
     }
     finite[r] = ok;
     out.scale[r] = amax / 127.0f;
-    const float inv = amax > 0.0f ? 127.0f / amax : 0.0f;
+    const float inv = int8_inverse_scale(amax);
     for (int64_t c = 0; c < k; ++c) {
-      const int8_t q = static_cast<int8_t>(
-          std::max(-127.0f, std::min(127.0f, std::nearbyint(xr[c] * inv))));
+      const int8_t q = quantize_int8(xr[c], inv);
       out.q[r * kp + c] = out.unsigned_q ? static_cast<int8_t>(q ^ 0x80) : q;
     }
   }
@@ -148,6 +161,8 @@ PackedMatrix::PackedMatrix(const float* src, int64_t n, int64_t k, WeightType ty
     bytes_ += col_sums_.size() * sizeof(int32_t);
   }
   std::memset(data_.get(), 0, alloc);                 // the K padding of pairs and quads
+  // rows: [K][16]; pairs: [K/2][16][2]; quads: [K/4][16][4] (per panel of kp columns).
+  const int64_t g = layout_ == Layout::kPairs ? 2 : layout_ == Layout::kQuads ? 4 : 1;
   for (int64_t p = 0; p < panels_; ++p) {
     for (int64_t j = 0; j < kPanel; ++j) {
       const int64_t r = p * kPanel + j;
@@ -159,12 +174,10 @@ PackedMatrix::PackedMatrix(const float* src, int64_t n, int64_t k, WeightType ty
         for (int64_t c = 0; c < k; ++c) amax = std::max(amax, std::fabs(src[s * k + c]));
         require(std::isfinite(amax), "PackedMatrix: weights must be finite for int8");
         scales_[r] = amax / 127.0f;
-        inv = amax > 0.0f ? 127.0f / amax : 0.0f;
+        inv = int8_inverse_scale(amax);
       }
       for (int64_t c = 0; c < k; ++c) {
         const float v = s >= 0 ? src[s * k + c] : 0.0f;
-        // rows: [K][16]; pairs: [K/2][16][2]; quads: [K/4][16][4] (per panel of kp columns).
-        const int64_t g = layout_ == Layout::kPairs ? 2 : layout_ == Layout::kQuads ? 4 : 1;
         const size_t at = static_cast<size_t>(p) * kp_ * kPanel +
                           static_cast<size_t>(c / g) * g * kPanel + j * g + c % g;
         if (type == WeightType::kF32) {
@@ -172,8 +185,7 @@ PackedMatrix::PackedMatrix(const float* src, int64_t n, int64_t k, WeightType ty
         } else if (type == WeightType::kBF16) {
           reinterpret_cast<uint16_t*>(data_.get())[at] = to_bf16(v);
         } else {
-          const float q = std::nearbyint(v * inv);
-          const int8_t qi = static_cast<int8_t>(std::max(-127.0f, std::min(127.0f, q)));
+          const int8_t qi = quantize_int8(v, inv);
           reinterpret_cast<int8_t*>(data_.get())[at] = qi;
           if (layout_ == Layout::kQuads) col_sums_[r] += qi;
         }
@@ -189,14 +201,13 @@ const void* PackedMatrix::panel(int64_t p) const {
 void panel_kernel(const PreparedRows& x, int64_t r0, int64_t m, const PackedMatrix& w,
                   int64_t panel, float* acc, bool accumulate) {
   const int64_t kp = w.cols_padded();
-  const Isa isa = active_isa();
+  [[maybe_unused]] const DotKernel kernel = dot_kernel(w.layout());
   if (w.layout() == Layout::kPairs) {
     const uint16_t* xr = x.bf16.data() + r0 * kp;
     const uint16_t* p = static_cast<const uint16_t*>(w.panel(panel));
 #ifdef MODE_X86
-    if (isa == kAmx) return pairs_amx(xr, m, kp, p, kp, acc, accumulate);
-    if (isa == kAvx512 && cpu_features().avx512_bf16)
-      return pairs_avx512bf16(xr, m, kp, p, kp, acc, accumulate);
+    if (kernel == DotKernel::kAmx) return pairs_amx(xr, m, kp, p, kp, acc, accumulate);
+    if (kernel == DotKernel::kAvx512) return pairs_avx512bf16(xr, m, kp, p, kp, acc, accumulate);
 #endif
     return pairs_generic(xr, m, kp, p, kp, acc, accumulate);
   }
@@ -204,27 +215,25 @@ void panel_kernel(const PreparedRows& x, int64_t r0, int64_t m, const PackedMatr
   const int8_t* p = static_cast<const int8_t*>(w.panel(panel));
   const float* xs = x.scale.data() + r0;
 #ifdef MODE_X86
+  // The activations' form decides between VNNI (u8) and the s8 kernels: they were prepared for
+  // the kernel dot_kernel chose then.
   if (x.unsigned_q)
     return quads_avx512vnni(reinterpret_cast<const uint8_t*>(xq), m, kp, xs, p, kp,
                             w.col_sums(panel), w.scales(panel), acc, accumulate);
-  if (isa == kAmx) return quads_amx(xq, m, kp, xs, p, kp, w.scales(panel), acc, accumulate);
+  if (kernel == DotKernel::kAmx)
+    return quads_amx(xq, m, kp, xs, p, kp, w.scales(panel), acc, accumulate);
 #endif
   quads_generic(xq, m, kp, xs, p, kp, w.scales(panel), acc, accumulate);
 }
 
 std::string dot_kernel_name(Layout layout) {
-  const Isa isa = active_isa();
-  if (layout == Layout::kPairs) {
-    if (isa == kAmx) return "amx";
-    if (isa == kAvx512 && cpu_features().avx512_bf16) return "avx512_bf16";
-    return "generic";
+  if (layout == Layout::kRows) return isa_name(active_isa());
+  switch (dot_kernel(layout)) {
+    case DotKernel::kAmx: return "amx";
+    case DotKernel::kAvx512: return layout == Layout::kPairs ? "avx512_bf16" : "avx512_vnni";
+    case DotKernel::kGeneric: break;
   }
-  if (layout == Layout::kQuads) {
-    if (isa == kAvx512 && cpu_features().avx512_vnni) return "avx512_vnni";
-    if (isa == kAmx) return "amx";
-    return "generic";
-  }
-  return isa_name(isa);
+  return "generic";
 }
 
 void release_tiles() {

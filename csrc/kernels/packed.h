@@ -93,8 +93,8 @@ void panel_kernel(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w,
 void panel_kernel(const PreparedRows& x, int64_t r0, int64_t m, const PackedMatrix& w,
                   int64_t panel, float* acc, bool accumulate);
 // The kernel panel_kernel runs for a layout at the active level: "amx", "avx512_bf16",
-// "avx512_vnni" or "generic" for pairs / quads (the level's name for rows). Keep in step with
-// the dispatch in panel_kernel.
+// "avx512_vnni" or "generic" for pairs / quads (the level's name for rows); the same decision
+// as the dispatch.
 std::string dot_kernel_name(Layout layout);
 // Release this thread's AMX tile state if a kernel configured it (no-op otherwise); the drivers
 // call it at the end of every parallel region, so a thread never keeps tiles between calls.

@@ -80,21 +80,27 @@ def check_finite(tensors: dict[str, Any], what: str = "cond") -> None:
     a few microseconds for the conditioning of a chunk."""
     for key, t in tensors.items():
         if isinstance(t, Tensor) and t.is_floating_point():
-            bad = ~torch.isfinite(t)
-            if bool(bad.any()):
-                rows = bad.reshape(t.shape[0], -1).any(dim=1).nonzero().flatten()[:5].tolist()
+            rows = nonfinite_rows(t)
+            if rows:
                 raise ValueError(f"{what}[{key!r}]: contains NaN or inf at batch index "
                                  f"{rows if len(rows) > 1 else rows[0]}")
 
 
 def check_finite_actions(actions: Tensor) -> Tensor:
     """The output guard: a non-finite action is an error, never returned."""
-    bad = ~torch.isfinite(actions)
-    if bool(bad.any()):
-        rows = bad.reshape(actions.shape[0], -1).any(dim=1).nonzero().flatten()[:5].tolist()
+    rows = nonfinite_rows(actions)
+    if rows:
         raise FloatingPointError(f"sampling produced NaN or inf actions at batch index {rows} "
                                  "(non-finite weights?); refusing to return them")
     return actions
+
+
+def nonfinite_rows(t: Tensor, most: int = 5) -> list[int]:
+    """The first `most` batch indices (dim 0) where `t` holds NaN or inf; [] when finite."""
+    bad = ~torch.isfinite(t)
+    if not bool(bad.any()):
+        return []
+    return bad.reshape(t.shape[0], -1).any(dim=1).nonzero().flatten()[:most].tolist()
 
 
 def sample(model: Any, cond: dict[str, Tensor], noise: Tensor, steps: int = 10,

@@ -94,8 +94,11 @@ class MoDEPolicy(ActionQueue, nn.Module):
                 except (TypeError, ValueError) as err:
                     raise ValueError(f"{key}: expected a tensor or array, got "
                                      f"{type(obs[key]).__name__} ({err})") from None
-            if v.dtype == torch.float64 or (v.dtype != torch.uint8 and not v.is_floating_point()
-                                            and not key.startswith("observation.images.")):
+            # float64 anywhere, and integer states / goals (not uint8), become float32; images
+            # keep their dtype (uint8 or float in [0, 1]).
+            image = key.startswith("observation.images.")
+            integer = not v.is_floating_point() and v.dtype != torch.uint8
+            if v.dtype == torch.float64 or (integer and not image):
                 v = v.float()
             if v.dim() == rank:
                 batched.add(False)
