@@ -1,7 +1,8 @@
 """mode: Mixture-of-Denoising-Experts (MoDE) diffusion policies.
 
 Public API: MoDEConfig, MoDE, EDM, sample, count_parameters (the denoiser); compile_cached,
-CachedMoDE, RouteTable (expert caching); MoDEPolicy, PolicyConfig, CachedPolicy, DemoDataset,
+CachedMoDE, RouteTable (expert caching); AsyncPolicy (chunks computed ahead on a background
+thread); MoDEPolicy, PolicyConfig, CachedPolicy, DemoDataset,
 NormStats, write_demos (policies and data); build_info.
 """
 
@@ -9,14 +10,16 @@ import torch  # noqa: F401  (loads torch's libgomp first, so the extension share
 
 from .data import DemoDataset, NormStats, write_demos
 from .diffusion import EDM, get_sigmas, sample
-from .inference import CachedMoDE, CachedPolicy, NotCacheableError, RouteTable, compile_cached
+from .inference import (AsyncPolicy, CachedMoDE, CachedPolicy, NotCacheableError, RouteTable,
+                        compile_cached)
 from .inference.native import build_info
 from .nn import MoDE, MoDEConfig, count_parameters
 from .policy import MoDEPolicy, PolicyConfig
 
 __version__ = "0.1.0"
 
-__all__ = ["CachedMoDE", "CachedPolicy", "DemoDataset", "MoDEPolicy", "NormStats", "PolicyConfig",
+__all__ = ["AsyncPolicy", "CachedMoDE", "CachedPolicy", "DemoDataset", "MoDEPolicy", "NormStats",
+           "PolicyConfig",
            "write_demos", "EDM", "MoDE", "MoDEConfig", "NotCacheableError", "RouteTable",
            "__version__", "build_info", "compile_cached", "count_parameters", "get_sigmas",
            "sample"]

@@ -82,6 +82,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from mode.eval.libero import evaluate_libero
         if args.policy == "expert":
             raise SystemExit("mode eval: LIBERO ships no scripted expert; pass --policy DIR")
+        if args.async_join is not None or args.control_hz is not None:
+            raise SystemExit("mode eval: --async and --control-hz run on Meta-World only")
         try:
             info = evaluate_libero(args.policy, args.benchmark, args.episodes_per_task,
                                    args.seeds, out=out, workers=args.workers,
@@ -92,12 +94,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
             raise SystemExit(f"mode eval: {err}") from None
         print(format_table(info))
         return 0
+    asynchronous = None if args.async_join is None else {
+        "join": args.async_join, "lead": args.async_lead, "n_action_steps": args.n_action_steps,
+        "on_late": args.on_late}
     try:
         info = evaluate(None if args.policy == "expert" else args.policy, args.benchmark,
                         args.episodes_per_task, args.seeds, out=out, workers=args.workers,
                         compiled=args.compiled, weights=args.weights, videos=args.videos,
-                        compute=args.compute,
-                        timeout_s=args.episode_timeout)
+                        compute=args.compute, asynchronous=asynchronous,
+                        control_hz=args.control_hz, timeout_s=args.episode_timeout)
     except ValueError as err:
         raise SystemExit(f"mode eval: {err}") from None
     print(format_table(info))
@@ -176,6 +181,19 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--compute", default="float32", choices=["float32", "bfloat16", "int8"],
                     help="with --compiled: the compute precision (bfloat16 / int8 round the "
                          "activations too and need --weights of the same name)")
+    ev.add_argument("--async", dest="async_join", default=None,
+                    choices=["switch", "ensemble", "blend"],
+                    help="Meta-World: run the policy through mode.AsyncPolicy (next chunk on a "
+                         "background thread) with this joining mode")
+    ev.add_argument("--async-lead", type=int, default=1,
+                    help="with --async: steps before a takeover the next chunk is requested")
+    ev.add_argument("--n-action-steps", type=positive(int), default=None,
+                    help="with --async: the execution horizon (default: chunk - lead)")
+    ev.add_argument("--on-late", default="wait", choices=["wait", "continue"],
+                    help="with --async: 'wait' (reproducible: a chunk always takes lead steps) "
+                         "or 'continue' (real time: the previous chunk bridges a late one)")
+    ev.add_argument("--control-hz", type=positive(float), default=None,
+                    help="Meta-World: pace the control loop at this rate, as a robot would")
     ev.add_argument("--videos", type=int, default=0, help="MP4 videos per task (first seed)")
     ev.add_argument("--workers", type=int, default=2, help="simulator processes")
     ev.add_argument("--episode-timeout", type=positive(float), default=600.0,

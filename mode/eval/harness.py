@@ -7,14 +7,15 @@ the spread is the standard deviation over seeds.
 
 eval_info.json (format "mode-eval/1"):
   {"format", "benchmark", "policy", "agent", "compiled", "dtype" (the weight format), "compute",
-   "tasks",
+   "async" (the AsyncPolicy settings, or null), "control_hz", "tasks",
    "seeds", "episodes_per_task",
    "episodes": [{"task", "seed", "episode", "layout_seed", "success", "length", "wall_s",
                  "step_ms_mean", "replans", "replan_ms_median", "error", "video"}],
    "per_task": {task: {"success_mean", "success_std", "per_seed", "mean_length", "episodes"}},
    "per_seed": {seed: success over tasks},
    "aggregate": {"success_mean", "success_std", "episodes", "failed_with_error", "wall_s",
-                 "step_ms_mean", "replan_ms_median", "replan_ms_p95"},
+                 "step_ms_mean", "replan_ms_median", "replan_ms_p95",
+                 "step_ms_p50", "step_ms_p99" (over every control step of every episode)},
    "machine": {...}}
 """
 
@@ -30,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from ..envs.runner import EpisodePool
-from ..inference import compile_cached
+from ..inference import AsyncPolicy, compile_cached
 from ..policy import MoDEPolicy
 from .plots import plot_success
 
@@ -38,11 +39,14 @@ FORMAT = "mode-eval/1"
 
 
 def rollout(env: Any, agent: Any, layout_seed: int, video: str | None = None,
-            video_camera: str = "corner", video_size: int = 224) -> dict[str, Any]:
+            video_camera: str = "corner", video_size: int = 224,
+            control_hz: float | None = None) -> dict[str, Any]:
     """One episode of `agent` (reset / select_action) from the layout of `layout_seed`.
 
     `env`: reset(seed) -> obs, step(action) -> (obs, success, done), policy_obs(obs), render(camera,
-    size), t (steps taken): MetaWorldTask or envs.libero.LiberoTask."""
+    size), t (steps taken): MetaWorldTask or envs.libero.LiberoTask. `control_hz` paces the loop
+    as a robot's controller would (each step starts 1 / control_hz after the previous one, when
+    the step finished in time), so a background chunk computation has that time to run."""
     import torch
     torch.manual_seed(layout_seed)                    # the sampler's noise: reproducible
     obs = env.reset(layout_seed)
@@ -52,6 +56,7 @@ def rollout(env: Any, agent: Any, layout_seed: int, video: str | None = None,
     replan_s: list[float] = []
     success = done = False
     t0 = time.perf_counter()
+    tick = t0
     while not done:
         queue = getattr(agent, "_queue", None)
         replans = queue is not None and len(queue) == 0
@@ -64,8 +69,12 @@ def rollout(env: Any, agent: Any, layout_seed: int, video: str | None = None,
         obs, success, done = env.step(np.asarray(action, dtype=np.float64).reshape(-1))
         if video:
             frames.append(env.render(video_camera, video_size))
+        if control_hz:
+            tick = max(tick + 1.0 / control_hz, time.perf_counter())
+            time.sleep(max(0.0, tick - time.perf_counter()))
     out = {"success": success, "length": env.t, "wall_s": time.perf_counter() - t0,
            "step_ms_mean": 1e3 * float(np.mean(step_s)), "replans": len(replan_s),
+           "step_ms": [1e3 * s for s in step_s],
            "replan_ms": [1e3 * s for s in replan_s],
            "replan_ms_median": 1e3 * float(np.median(replan_s)) if replan_s else None,
            "video": None}
@@ -84,18 +93,21 @@ def write_video(path: str, frames: list[np.ndarray], fps: int = 30) -> str | Non
         return f"not written: {type(err).__name__}: {err}"
 
 
-def load_agent(policy: str, compiled: bool, weights: str, compute: str = "float32") -> Any:
+def load_agent(policy: str, compiled: bool, weights: str, compute: str = "float32",
+               asynchronous: dict[str, Any] | None = None) -> Any:
     """A saved instruction-conditioned policy, optionally through compile_cached in the weight
-    format `weights` at compute precision `compute`."""
+    format `weights` at compute precision `compute`, and through an AsyncPolicy with the
+    settings `asynchronous` (lead, join, ...) when given."""
     agent = MoDEPolicy.from_pretrained(policy)
     if agent.config.goal != "task":
         raise ValueError(f"{policy}: a goal-state policy needs goal states; simulation "
                          "evaluation runs instruction-conditioned policies (goal='task')")
-    return compile_cached(agent, weights=weights, compute=compute) if compiled else agent
+    agent = compile_cached(agent, weights=weights, compute=compute) if compiled else agent
+    return agent if asynchronous is None else AsyncPolicy(agent, **asynchronous)
 
 
 def policy_config(agent: Any) -> Any:
-    return getattr(agent, "policy", agent).config
+    return agent.config if hasattr(agent, "config") else agent.policy.config
 
 
 def memory_mb() -> tuple[float, float] | tuple[None, None]:
@@ -134,6 +146,7 @@ def summarize(episodes: list[dict], tasks: list[str], seeds: list[int]) -> dict[
                           "episodes": len(mine)}
     per_seed = {str(s): float(np.mean(r)) for s, r in by_seed.items()}
     replans = [ms for e in episodes for ms in e.get("replan_ms", [])]
+    every_step = [ms for e in episodes for ms in e.get("step_ms", [])]
     steps = [e["step_ms_mean"] for e in episodes if e.get("step_ms_mean") is not None]
     aggregate = {
         "success_mean": float(np.mean(list(per_seed.values()))),
@@ -143,6 +156,8 @@ def summarize(episodes: list[dict], tasks: list[str], seeds: list[int]) -> dict[
         "step_ms_mean": float(np.mean(steps)) if steps else None,
         "replan_ms_median": float(np.median(replans)) if replans else None,
         "replan_ms_p95": float(np.percentile(replans, 95)) if replans else None,
+        "step_ms_p50": float(np.percentile(every_step, 50)) if every_step else None,
+        "step_ms_p99": float(np.percentile(every_step, 99)) if every_step else None,
     }
     return {"per_task": per_task, "per_seed": per_seed, "aggregate": aggregate}
 
@@ -179,7 +194,8 @@ def run_evaluation(factory: str, factory_args: dict[str, Any], jobs: list[dict],
             record = {k: job[k] for k in ("task", "seed", "episode", "layout_seed")}
             if result is None:
                 record.update(success=False, length=0, wall_s=None, step_ms_mean=None,
-                              replans=0, replan_ms=[], replan_ms_median=None, video=None)
+                              replans=0, replan_ms=[], step_ms=[], replan_ms_median=None,
+                              video=None)
             else:
                 record.update(result)
             record["error"] = error
@@ -196,6 +212,7 @@ def run_evaluation(factory: str, factory_args: dict[str, Any], jobs: list[dict],
     info["aggregate"]["wall_s"] = time.perf_counter() - t0
     for e in episodes:
         e.pop("replan_ms", None)
+        e.pop("step_ms", None)
     info["episodes"] = episodes
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)

@@ -28,7 +28,8 @@ def eval_seed(seed: int, task: str, episode: int) -> int:
 
 
 def make_agent_episode(policy: str | None, compiled: bool = False, weights: str = "float32",
-                       compute: str = "float32",
+                       compute: str = "float32", asynchronous: dict[str, Any] | None = None,
+                       control_hz: float | None = None,
                        video_camera: str = "corner", video_size: int = 224
                        ) -> Callable[[dict], dict]:
     """Episode factory for EpisodePool. policy=None drives Meta-World's scripted expert."""
@@ -36,7 +37,7 @@ def make_agent_episode(policy: str | None, compiled: bool = False, weights: str 
     cameras: tuple[str, ...] = ()
     size, state = 128, True
     if policy is not None:
-        agent = load_agent(policy, compiled, weights, compute)
+        agent = load_agent(policy, compiled, weights, compute, asynchronous)
         cfg = policy_config(agent)
         if cfg.state_key is not None and cfg.state_dim != 39:
             raise ValueError(f"{policy}: state_dim {cfg.state_dim}, Meta-World states are 39-d")
@@ -48,7 +49,8 @@ def make_agent_episode(policy: str | None, compiled: bool = False, weights: str 
         if task not in envs:
             envs[task] = MetaWorldTask(task, cameras, size, state)
         out = rollout(envs[task], agent if agent is not None else ScriptedExpert(task),
-                      job["layout_seed"], job.get("video"), video_camera, video_size)
+                      job["layout_seed"], job.get("video"), video_camera, video_size,
+                      control_hz)
         return {**out, "worker_pid": os.getpid(), "worker_rss_mb": memory_mb()[0]}
 
     return episode
@@ -57,11 +59,16 @@ def make_agent_episode(policy: str | None, compiled: bool = False, weights: str 
 def evaluate(policy: str | None, tasks: str | list[str] = "mt10", episodes_per_task: int = 10,
              seeds: list[int] | tuple[int, ...] = (0,), out: str | Path | None = None,
              workers: int = 2, compiled: bool = False, weights: str = "float32", videos: int = 0,
-             compute: str = "float32",
+             compute: str = "float32", asynchronous: dict[str, Any] | None = None,
+             control_hz: float | None = None,
              timeout_s: float = 600.0, progress: bool = True) -> dict[str, Any]:
     """Roll out `policy` (a saved policy directory; None = the scripted expert) on Meta-World and
-    return the eval_info dict (mode.eval.harness) (also written to out/eval_info.json with out/success.png when
-    `out` is set)."""
+    return the eval_info dict (mode.eval.harness) (also written to out/eval_info.json with
+    out/success.png when `out` is set). `asynchronous`: AsyncPolicy settings (lead, join,
+    n_action_steps, overlap, ensemble_decay, on_late) to run the policy through one;
+    `control_hz`: pace the control loop (see harness.rollout)."""
+    if asynchronous is not None and policy is None:
+        raise ValueError("asynchronous: the scripted expert has no chunks to compute ahead")
     names = resolve_tasks(tasks)
     seeds = check_seeds(seeds, episodes_per_task, policy)
     out = Path(out) if out is not None else None
@@ -76,11 +83,13 @@ def evaluate(policy: str | None, tasks: str | list[str] = "mt10", episodes_per_t
                 jobs.append(job)
     return run_evaluation("mode.eval.metaworld:make_agent_episode",
                           {"policy": None if policy is None else str(policy),
-                           "compiled": compiled, "weights": weights, "compute": compute},
+                           "compiled": compiled, "weights": weights, "compute": compute,
+                           "asynchronous": asynchronous, "control_hz": control_hz},
                           jobs, names, seeds, out, workers, timeout_s, progress,
                           {"benchmark": "metaworld", "policy": None if policy is None else
                            str(policy), "agent": "scripted-expert" if policy is None else
                            "policy", "compiled": compiled,
                            "dtype": weights if compiled else "float32",
                            "compute": compute if compiled else "float32",
+                           "async": asynchronous, "control_hz": control_hz,
                            "episodes_per_task": episodes_per_task})

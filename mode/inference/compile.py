@@ -198,6 +198,11 @@ class CachedPolicy(ActionQueue):
         self.n_action_steps = cfg.n_action_steps
         self.reset()
 
+    @property
+    def config(self) -> Any:
+        """The policy's configuration (its sampling settings, chunk and action sizes)."""
+        return self.policy.config
+
     def predict_action_chunk(self, obs: dict[str, Any], noise: Tensor | None = None) -> Tensor:
         return self.policy.predict_with(obs, noise, self.fast.sample)
 

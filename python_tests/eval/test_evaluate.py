@@ -64,6 +64,27 @@ def test_eval_info_schema_with_compiled_policy_in_workers(reach_data, tmp_path):
     assert (out / "success.png").is_file() and info["plot"] == str(out / "success.png")
 
 
+def test_async_rollouts_equal_synchronous_ones_when_nothing_overlaps(reach_data, tmp_path):
+    # lead 0, "switch", "wait": the same chunks from the same observations and noise as the
+    # synchronous policy, so the same episodes; lead 2 with ensembling runs and is recorded.
+    policy = save_policy(reach_data, tmp_path / "policy")
+    runs = {name: evaluate(str(policy), "reach", 1, out=tmp_path / name, workers=0,
+                           compiled=True, asynchronous=asynchronous, progress=False)
+            for name, asynchronous in [
+                ("sync", None),
+                ("async0", {"lead": 0, "join": "switch", "on_late": "wait"}),
+                ("async2", {"lead": 2, "n_action_steps": 3, "join": "ensemble"})]}
+    sync, same = runs["sync"]["episodes"][0], runs["async0"]["episodes"][0]
+    assert (same["success"], same["length"]) == (sync["success"], sync["length"])
+    saved = json.loads((tmp_path / "async2" / "eval_info.json").read_text())
+    assert saved["async"] == {"lead": 2, "n_action_steps": 3, "join": "ensemble"}
+    agg = saved["aggregate"]
+    assert saved["episodes"][0]["error"] is None
+    assert 0 < agg["step_ms_p50"] <= agg["step_ms_p99"]
+    with pytest.raises(ValueError, match="scripted expert"):
+        evaluate(None, "reach", 1, asynchronous={"lead": 1}, progress=False)
+
+
 def test_image_only_policy_evaluates_through_both_paths(tmp_path):
     # Its observation must carry the camera images and no state: the policy refuses unknown keys.
     data = tmp_path / "reach_img.hdf5"
