@@ -2,7 +2,8 @@
 
 Public API: MoDEConfig, MoDE, EDM, sample, count_parameters (the denoiser); compile_cached,
 CachedMoDE, RouteTable (expert caching); AsyncPolicy (chunks computed ahead on a background
-thread); MoDEPolicy, PolicyConfig, CachedPolicy, DemoDataset,
+thread); export_onnx, onnx_sample (the cached model in ONNX, sampled with onnxruntime);
+MoDEPolicy, PolicyConfig, CachedPolicy, DemoDataset,
 NormStats, write_demos (policies and data); build_info.
 """
 
@@ -14,12 +15,14 @@ from .inference import (AsyncPolicy, CachedMoDE, CachedPolicy, NotCacheableError
                         compile_cached)
 from .inference.native import build_info
 from .nn import MoDE, MoDEConfig, count_parameters
+from .inference.onnx_loop import onnx_sample
 from .policy import MoDEPolicy, PolicyConfig
+from .policy.onnx_export import export_onnx
 
 __version__ = "0.1.0"
 
 __all__ = ["AsyncPolicy", "CachedMoDE", "CachedPolicy", "DemoDataset", "MoDEPolicy", "NormStats",
            "PolicyConfig",
            "write_demos", "EDM", "MoDE", "MoDEConfig", "NotCacheableError", "RouteTable",
-           "__version__", "build_info", "compile_cached", "count_parameters", "get_sigmas",
-           "sample"]
+           "__version__", "build_info", "compile_cached", "count_parameters", "export_onnx",
+           "get_sigmas", "onnx_sample", "sample"]
