@@ -13,6 +13,8 @@ Every method runs in the same process and run, on the same model weights, input 
                                activations too (AMX TDPBF16PS / AVX512-BF16 where the CPU has them)
   native_int8_compute   (vi-d) compile_cached(weights="int8", compute="int8"): W8A8 (AMX TDPBSSD /
                                AVX512-VNNI where the CPU has them)
+  onnxruntime_fp32      (ix)   mode.export_onnx + onnxruntime (CPU provider, torch's thread
+                               count): one graph, the step an input, routed experts in If nodes
   dense_active_*        (vii)  a dense transformer with MoDE's active parameters (eager / native)
   dense_total_*         (viii) a dense transformer with MoDE's total parameters (eager / native)
 Two timings per method: a full 10-step sampling with the real route table (a different expert
@@ -30,6 +32,7 @@ import argparse
 import json
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -43,7 +46,7 @@ from mode.eval import memory_mb
 
 METHODS = ["uncached_eager", "cached_torch_fp32", "compiled_fp32", "compiled_bf16",
            "cached_torch_bf16", "native_fp32", "native_bf16", "native_int8", "native_bf16_compute",
-           "native_int8_compute", "dense_active_eager",
+           "native_int8_compute", "onnxruntime_fp32", "dense_active_eager",
            "dense_active_native", "dense_total_eager", "dense_total_native"]
 STEP = 5  # the repeated single step (a mid-schedule noise level)
 
@@ -101,6 +104,24 @@ def build(method: str, model: mode.MoDE, dense: dict) -> tuple[object, mode.MoDE
     return mode.compile_cached(model, backend=backend, weights=weights, **extra), model
 
 
+def onnx_step_and_chunk(model: mode.MoDE, cond: dict, noise: torch.Tensor, sigma: float):
+    """The step and chunk closures of an onnxruntime session on model's export."""
+    import numpy as np
+
+    from mode.inference import onnx_loop
+    folder = mode.export_onnx(model, Path(tempfile.mkdtemp(prefix="mode-bench-onnx-")) / "m")
+    _, session = onnx_loop.load(folder, pinned())
+    feeds = {k: v.numpy() for k, v in cond.items()}
+    x = (noise * sigma).numpy()
+
+    def one_step():
+        return session.run(["denoised"], {**feeds, "x": x, "step": np.array(STEP, np.int64)})
+
+    def chunk():
+        return torch.from_numpy(mode.onnx_sample(folder, feeds, noise.numpy(), pinned()))
+    return one_step, chunk
+
+
 def pinned() -> int:
     """The native kernels run on torch's count throughout: the bench measures the kernels, not
     the thread governor's reaction to whatever else runs on the machine."""
@@ -120,7 +141,10 @@ def measure(preset: str, batch: int, method: str, args, peaks: dict) -> dict:
     fast, net = build(method, model, dense)
     row = {"preset": preset, "batch": batch, "method": method,
            "build_s": time.perf_counter() - t0}
-    step, chunk = step_and_chunk(net, fast, cond, noise, STEP, sigma_step)
+    if method == "onnxruntime_fp32":
+        step, chunk = onnx_step_and_chunk(model, cond, noise, sigma_step)
+    else:
+        step, chunk = step_and_chunk(net, fast, cond, noise, STEP, sigma_step)
     row["step"] = timed(step, args.repeats, args.budget)
     if chunk_ok:
         row["chunk"] = timed(chunk, max(3, args.repeats // 2), args.budget)
@@ -192,7 +216,9 @@ def ratios(rows: list[dict]) -> list[dict]:
              ("native_fp32", "dense_active_native"), ("native_fp32", "dense_total_native"),
              ("native_int8", "compiled_bf16"), ("native_int8", "native_fp32"),
              ("native_bf16_compute", "compiled_bf16"), ("native_int8_compute", "compiled_bf16"),
-             ("native_int8_compute", "native_fp32"), ("native_bf16_compute", "native_fp32")]
+             ("native_int8_compute", "native_fp32"), ("native_bf16_compute", "native_fp32"),
+             ("onnxruntime_fp32", "native_fp32"), ("onnxruntime_fp32", "compiled_fp32"),
+             ("onnxruntime_fp32", "compiled_bf16")]
     keyed = {(r["preset"], r["batch"], r["method"]): r for r in rows if "step" in r}
     rows = [r for r in rows if "method" in r]
     for preset, batch in sorted({(r["preset"], r["batch"]) for r in rows}):

@@ -15,8 +15,9 @@ at the same horizon: the control for the effect of the 2-step delay). -> <run>/a
 
 latency: paced rollouts (control_hz) of the trained run's size and of the paper preset (weights
 of the same architecture untrained: the cost of a chunk does not depend on what was learnt), in
-one worker process, synchronous vs AsyncPolicy(lead, on_late="continue"); the p50 / p99 of the
-time select_action takes, over every control step. -> --out (JSON with the CPU)
+one worker process, synchronous vs AsyncPolicy(lead, on_late="continue") with a lead that
+covers one chunk's time (measured alone) at that rate, at most half the chunk; the p50 / p99 of the time select_action
+takes, over every control step. -> --out (JSON with the CPU)
 """
 
 from __future__ import annotations
@@ -75,29 +76,63 @@ def paper_policy(run_dir: Path, directory: Path) -> Path:
     return directory
 
 
-def latency(runs: list[str], out: Path, rates: list[float], episodes: int, lead: int,
-            compute: str) -> None:
+def chunk_seconds(policy_dir: Path, compute: str) -> tuple[float, int]:
+    """The median time of one compiled chunk of a saved policy (batch 1), and its chunk length."""
+    import statistics
+    import time
+
+    import torch
+
+    import mode
+    policy = mode.MoDEPolicy.from_pretrained(policy_dir)
+    fast = mode.compile_cached(policy, weights=compute, compute=compute)
+    cfg = policy.config
+    obs = {"observation.state": torch.zeros(cfg.state_dim), "task": cfg.task_vocab[0]}
+    times = []
+    for _ in range(5):
+        t = time.perf_counter()
+        fast.predict_action_chunk(obs)
+        times.append(time.perf_counter() - t)
+    return statistics.median(times[1:]), cfg.model.action_horizon
+
+
+def latency(runs: list[str], out: Path, rates: list[float], episodes: int, lead: int | None,
+            compute: str, which: list[str], append: bool) -> None:
+    import math
+
     from mode.bench import cpu_info
     run_dir = Path(runs[0])
     result = json.loads((run_dir / "result.json").read_text())
     tasks = sorted(result["per_task"])[:2]
-    rows = []
+    rows = [r for r in json.loads(out.read_text())["rows"] if r["policy"] not in which] \
+        if append and out.is_file() else []
     with tempfile.TemporaryDirectory() as tmp:
-        policies = {"mt10_run": run_dir / "policy",
-                    "paper": paper_policy(run_dir, Path(tmp) / "paper")}
-        for preset, policy in policies.items():
+        policies = {"mt10_run": lambda: run_dir / "policy",
+                    "paper": lambda: paper_policy(run_dir, Path(tmp) / "paper")}
+        for preset in which:
+            policy = policies[preset]()
+            chunk_s, T = chunk_seconds(policy, compute)
             for hz in rates:
+                # Default: enough lead to hide one chunk (with 20% margin), at most half the
+                # chunk: a chunk of T actions computed L steps late serves T - L steps, so one
+                # background thread keeps up only while L <= T / 2; past that, a longer lead
+                # only keeps the thread busier (and slower, beside the simulator) for no gain.
+                k = lead if lead is not None else min(T // 2,
+                                                      max(1, math.ceil(1.2 * chunk_s * hz)))
                 for name, asynchronous in (("sync", None),
-                                           ("async", {"lead": lead, "on_late": "continue"})):
+                                           ("async", {"lead": k, "on_late": "continue"})):
                     info = evaluate(policy, tasks, episodes // len(tasks), seeds=[0],
                                     workers=1, compiled=True, compute=compute,
                                     weights=compute, asynchronous=asynchronous,
                                     control_hz=hz, progress=False)
                     agg = info["aggregate"]
                     rows.append({"policy": preset, "control_hz": hz, "runner": name,
+                                 "chunk_ms_alone": 1e3 * chunk_s,
                                  "async": asynchronous, "episodes": agg["episodes"],
                                  "step_ms_p50": agg["step_ms_p50"],
                                  "step_ms_p99": agg["step_ms_p99"],
+                                 "step_ms_p99_steady": agg["step_ms_p99_steady"],
+                                 "step_ms_max_steady": agg["step_ms_max_steady"],
                                  "step_ms_mean": agg["step_ms_mean"],
                                  "success_mean": agg["success_mean"]})
                     print(json.dumps(rows[-1]), flush=True)
@@ -111,18 +146,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("what", choices=["success", "latency"])
     p.add_argument("--runs", nargs="+", required=True, help="run directories (compare.py)")
     p.add_argument("--workers", type=int, default=2, help="success: simulator processes")
-    p.add_argument("--out", type=Path, default=Path("experiments/results/async_latency.json"))
-    p.add_argument("--control-hz", type=float, nargs="+", default=[80.0, 10.0],
+    p.add_argument("--out", type=Path,
+                   default=Path(__file__).parent / "results" / "async_latency.json")
+    p.add_argument("--control-hz", type=float, nargs="+", default=[80.0, 20.0],
                    help="latency: control rates (Meta-World simulates 80 Hz)")
-    p.add_argument("--episodes", type=int, default=4, help="latency: episodes per setting")
-    p.add_argument("--lead", type=int, default=2, help="latency: AsyncPolicy lead")
+    p.add_argument("--episodes", type=int, default=2, help="latency: episodes per setting")
+    p.add_argument("--lead", type=int, default=None,
+                   help="latency: AsyncPolicy lead (default: enough to hide one chunk measured "
+                        "alone, at most chunk / 2)")
     p.add_argument("--compute", default="bfloat16", choices=["float32", "bfloat16", "int8"],
                    help="latency: compile_cached precision (weights of the same format)")
+    p.add_argument("--policies", default="mt10_run,paper",
+                   help="latency: which of mt10_run (the trained run) and paper")
+    p.add_argument("--append", action="store_true", help="latency: add rows to --out")
     args = p.parse_args(argv)
     if args.what == "success":
         success(args.runs, args.workers)
     else:
-        latency(args.runs, args.out, args.control_hz, args.episodes, args.lead, args.compute)
+        latency(args.runs, args.out, args.control_hz, args.episodes, args.lead, args.compute,
+                args.policies.split(","), args.append)
     return 0
 
 

@@ -167,6 +167,46 @@ def cached_table(records: list[dict]) -> str:
     return "\n".join(rows)
 
 
+def async_table(records: list[dict]) -> str:
+    """MT10 success of each AsyncPolicy joining mode (experiments/async_eval.py success)."""
+    names = list(records[0]["variants"])
+    seeds = [r["seed"] for r in records]
+    rows = ["| runner | settings | " + " | ".join(f"seed {s}" for s in seeds) +
+            " | mean | vs sync |", "| --- | --- |" + " ---: |" * (len(seeds) + 2)]
+    sync = statistics.mean(r["variants"]["sync"]["success_mean"] for r in records)
+    for name in names:
+        rates = [r["variants"][name]["success_mean"] for r in records]
+        settings = records[0]["variants"][name]["settings"]
+        text = "synchronous, horizon = chunk" if settings is None else ", ".join(
+            f"{k}={v}" for k, v in settings.items())
+        mean = statistics.mean(rates)
+        rows.append(f"| {name} | {text} | " + " | ".join(f"{x:.3f}" for x in rates) +
+                    f" | {mean:.3f} | {mean - sync:+.3f} |")
+    episodes = records[0]["variants"]["sync"]["episodes"]
+    rows.append(f"\n{episodes} episodes per seed and runner (the same layouts and noise); "
+                f"commit {records[0]['git'][:7]}.")
+    return "\n".join(rows)
+
+
+def latency_table(result: dict) -> str:
+    """Control-step latency, synchronous vs AsyncPolicy (experiments/async_eval.py latency)."""
+    rows = ["| policy | chunk ms (alone) | control Hz | runner | step ms p50 | p99 | p99 after "
+            "step 0 | max after step 0 | mean | success | episodes |",
+            "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for r in result["rows"]:
+        runner = r["runner"] if r["async"] is None else \
+            f"async (lead {r['async']['lead']}, {r['async']['on_late']})"
+        rows.append(f"| {r['policy']} | {r['chunk_ms_alone']:.1f} | {r['control_hz']:g} | "
+                    f"{runner} | {r['step_ms_p50']:.2f} | {r['step_ms_p99']:.1f} | "
+                    f"{r['step_ms_p99_steady']:.1f} | {r['step_ms_max_steady']:.1f} | "
+                    f"{r['step_ms_mean']:.2f} | {r['success_mean']:.2f} | {r['episodes']} |")
+    cpu = result["cpu"]
+    rows.append(f"\nCPU: {cpu.get('model')}, {cpu.get('cores')} cores; compile_cached "
+                f"compute={result['compute']}; tasks {', '.join(result['tasks'])}; commit "
+                f"{result['git'][:7]}.")
+    return "\n".join(rows)
+
+
 def cost_table(cost: dict) -> str:
     rows = ["| run | batch | s / step | samples / s | 1500 steps (h) | replan ms PyTorch | "
             "replan ms compile_cached |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
@@ -205,6 +245,11 @@ COMMITTED_BLOCKS = {
     # Every inference path (fp32; bf16 and int8 weights; bf16 and int8 W8A8 compute) of a
     # checkpoint retrained on the AVX-512/AMX Xeon (experiments/cached_eval.py of 2026-12-16).
     "cached_isa": lambda: cached_table(load(HERE / "results", "*_cached_eval_isa.json")),
+    # AsyncPolicy's joining modes on the same checkpoints (experiments/async_eval.py success),
+    # and the control-loop latency with and without it (async_eval.py latency).
+    "async": lambda: async_table(load(HERE / "results", "mode_seed*_async_eval.json")),
+    "async_latency": lambda: latency_table(
+        json.loads((HERE / "results" / "async_latency.json").read_text())),
 }
 
 

@@ -15,7 +15,9 @@ eval_info.json (format "mode-eval/1"):
    "per_seed": {seed: success over tasks},
    "aggregate": {"success_mean", "success_std", "episodes", "failed_with_error", "wall_s",
                  "step_ms_mean", "replan_ms_median", "replan_ms_p95",
-                 "step_ms_p50", "step_ms_p99" (over every control step of every episode)},
+                 "step_ms_p50", "step_ms_p99" (over every control step of every episode),
+                 "step_ms_p99_steady", "step_ms_max_steady" (without each episode's first
+                 step, which waits for the first chunk)},
    "machine": {...}}
 """
 
@@ -147,6 +149,8 @@ def summarize(episodes: list[dict], tasks: list[str], seeds: list[int]) -> dict[
     per_seed = {str(s): float(np.mean(r)) for s, r in by_seed.items()}
     replans = [ms for e in episodes for ms in e.get("replan_ms", [])]
     every_step = [ms for e in episodes for ms in e.get("step_ms", [])]
+    # Without each episode's first step, which always waits for its first chunk.
+    steady = [ms for e in episodes for ms in e.get("step_ms", [])[1:]]
     steps = [e["step_ms_mean"] for e in episodes if e.get("step_ms_mean") is not None]
     aggregate = {
         "success_mean": float(np.mean(list(per_seed.values()))),
@@ -158,6 +162,8 @@ def summarize(episodes: list[dict], tasks: list[str], seeds: list[int]) -> dict[
         "replan_ms_p95": float(np.percentile(replans, 95)) if replans else None,
         "step_ms_p50": float(np.percentile(every_step, 50)) if every_step else None,
         "step_ms_p99": float(np.percentile(every_step, 99)) if every_step else None,
+        "step_ms_p99_steady": float(np.percentile(steady, 99)) if steady else None,
+        "step_ms_max_steady": float(np.max(steady)) if steady else None,
     }
     return {"per_task": per_task, "per_seed": per_seed, "aggregate": aggregate}
 

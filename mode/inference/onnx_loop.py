@@ -25,23 +25,27 @@ import numpy as np
 _LOADED: dict[str, tuple[dict, Any]] = {}
 
 
-def load(folder: str) -> tuple[dict, Any]:
+def load(folder: str, threads: int | None = None) -> tuple[dict, Any]:
     """(mode_onnx.json, onnxruntime session) of an export folder, loaded once per export (a
-    new export into the same folder is a new file, and is loaded again)."""
+    new export into the same folder is a new file, and is loaded again); `threads`:
+    onnxruntime's intra-op threads (default: its own choice, the physical cores)."""
     folder = os.path.abspath(folder)
     path = os.path.join(folder, "mode_onnx.json")
     try:
         st = os.stat(path)
     except OSError:
         raise ValueError(f"{folder}: no mode_onnx.json (not a mode.export_onnx folder)") from None
-    key = f"{folder}:{st.st_ino}:{st.st_mtime_ns}"
+    key = f"{folder}:{st.st_ino}:{st.st_mtime_ns}:{threads}"
     if key not in _LOADED:
         import onnxruntime as ort
         with open(path) as f:
             meta = json.load(f)
         if meta.get("format") != "mode-onnx/1":
             raise ValueError(f"{folder}: not a mode ONNX export (format {meta.get('format')!r})")
-        session = ort.InferenceSession(os.path.join(folder, meta["graph"]),
+        options = ort.SessionOptions()
+        if threads is not None:
+            options.intra_op_num_threads = threads
+        session = ort.InferenceSession(os.path.join(folder, meta["graph"]), options,
                                        providers=["CPUExecutionProvider"])
         _LOADED.clear()                  # one export at a time: a re-export frees the old one
         _LOADED[key] = (meta, session)
@@ -85,9 +89,9 @@ def encode(meta: dict, cond: dict) -> tuple[np.ndarray, np.ndarray | None, bool]
     return goal, ((state - mean) / std)[:, None, :], batched
 
 
-def onnx_sample(folder: str, cond: dict, noise: Any) -> np.ndarray:
+def onnx_sample(folder: str, cond: dict, noise: Any, threads: int | None = None) -> np.ndarray:
     """DDIM over the exported schedule: x = noise * sigma_0, then x <- (s'/s) x + (1 - s'/s) D(x)."""
-    meta, session = load(folder)
+    meta, session = load(folder, threads)
     goal, obs, batched = encode(meta, cond)
     noise = np.asarray(noise, dtype=np.float32)
     noise = noise if noise.ndim == 3 else noise[None]
