@@ -38,21 +38,105 @@ def parse_data(spec: str) -> tuple[str, float]:
     return spec, 1.0
 
 
+def train_settings(args: argparse.Namespace, overrides: dict[str, Any]) -> dict[str, Any]:
+    """prepare_run's arguments: the saved run's with --resume (the command line checked against
+    it), else the command line's with their defaults."""
+    from mode.train.setup import resume_settings
+    given = {"preset": args.preset, "architecture": args.arch,
+             "state_key": None if args.state_key is None else (args.state_key or None),
+             "cameras": None if args.cameras is None else
+             [c for c in args.cameras.split(",") if c], "goal": args.goal, "chunk": args.chunk,
+             "init_from": args.init, "member": args.member}
+    explicit = {k: v for k, v in given.items() if v is not None or
+                (k == "state_key" and args.state_key is not None)}
+    data = [parse_data(d) for d in args.data]
+    if args.resume:
+        saved = resume_settings(args.out, data, overrides, explicit, args.change_config)
+        if saved is not None:
+            for text in saved.pop("changed"):
+                print(f"mode train --resume: changing {text}", file=sys.stderr)
+            return {"data": data, **saved}
+    elif args.change_config:
+        raise ValueError("--change-config applies to --resume")
+    defaults = {"preset": "small", "architecture": "mode", "state_key": "state", "cameras": [],
+                "goal": "task", "chunk": 10, "init_from": None, "member": None}
+    return {"data": data, **defaults, **explicit, "overrides": overrides}
+
+
+def rollout_hook(episodes: int, data: list[str], out: str) -> Any:
+    """Every val_every steps: success of the EMA policy on `episodes` held-out Meta-World
+    layouts per task of the training data (the tasks its demonstrations name)."""
+    import h5py
+
+    from mode.eval import evaluate
+    from mode.inference import NotCacheableError, check_cacheable
+    tasks = set()
+    for spec in data:
+        with h5py.File(parse_data(spec)[0], "r") as f:
+            try:
+                env = json.loads(f["data"].attrs["env_args"])
+            except (KeyError, TypeError, ValueError):
+                env = {}
+        if env.get("benchmark") != "metaworld" or not env.get("tasks"):
+            raise ValueError(f"--val-rollouts: {spec} is not Meta-World data (mode collect "
+                             "metaworld writes its tasks in data.attrs['env_args'])")
+        tasks |= set(env["tasks"])
+
+    def hook(policy: Any, step: int) -> dict[str, float]:
+        folder = Path(out) / "val_policy"
+        policy.save_pretrained(folder)
+        try:
+            check_cacheable(policy.model)
+            compiled = True
+        except NotCacheableError:
+            compiled = False
+        info = evaluate(str(folder), sorted(tasks), episodes, seeds=[0], workers=1,
+                        compiled=compiled, progress=False)
+        return {"val_success": info["aggregate"]["success_mean"]}
+    return hook
+
+
 def cmd_train(args: argparse.Namespace) -> int:
+    from mode.data import DemoDataset
     from mode.train import Trainer, prepare_run
 
+    overrides = parse_overrides(args.overrides)
+    if args.device is not None:
+        overrides["device"] = args.device
+    if args.val_every is not None:
+        overrides["val_every"] = args.val_every
     try:
-        run = prepare_run([parse_data(d) for d in args.data], args.out, preset=args.preset, state_key=args.state_key,
-                          cameras=[c for c in args.cameras.split(",") if c], goal=args.goal,
-                          chunk=args.chunk, overrides=parse_overrides(args.overrides),
-                          architecture=args.arch, init_from=args.init, member=args.member)
+        settings = train_settings(args, overrides)
+        saved_file = Path(args.out) / "resolved_config.json"
+        saved = json.loads(saved_file.read_text()) if args.resume and saved_file.is_file() \
+            else None
+        run = prepare_run(settings["data"], args.out, preset=settings["preset"],
+                          state_key=settings["state_key"], cameras=settings["cameras"],
+                          goal=settings["goal"], chunk=settings["chunk"],
+                          overrides=settings["overrides"], architecture=settings["architecture"],
+                          init_from=settings["init_from"], member=settings["member"])
+        if saved is not None and run.resolved["policy"] != saved["policy"]:
+            raise ValueError(f"--resume: the saved policy configuration of {args.out} could not "
+                             "be rebuilt from its resolved_config.json (edited by hand?)")
+        val = None
+        if args.val_data:
+            keys = ([run.policy.config.state_key] if run.policy.config.state_key else []) + \
+                [f"{c}_image" for c in run.policy.config.cameras]
+            val = DemoDataset(args.val_data, keys, chunk=run.policy.config.model.action_horizon,
+                              goal_key=run.policy.config.state_key
+                              if run.policy.config.goal == "state" else None)
+        hook = rollout_hook(args.val_rollouts, args.data, args.out) if args.val_rollouts else None
+        if (val is not None or hook is not None) and not run.train_config.val_every:
+            raise ValueError("--val-data / --val-rollouts need --val-every N (steps)")
+        trainer = Trainer(run.policy, run.dataset, run.train_config, args.out,
+                          val_dataset=val, rollout_hook=hook)
     except (ValueError, OSError) as err:
         raise SystemExit(f"mode train: {err}") from None
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps(run.resolved, indent=2))
-    history = Trainer(run.policy, run.dataset, run.train_config, args.out).fit(resume=args.resume)
-    print(f"trained {history[-1]['step'] if history else 0} steps; final loss "
-          f"{history[-1]['loss']:.4f}; policy (EMA weights) in {args.out}/policy")
+    history = trainer.fit(resume=args.resume)
+    print(f"trained {history[-1]['step'] if history else 0} steps on {trainer.device}; final "
+          f"loss {history[-1]['loss']:.4f}; policy (EMA weights) in {args.out}/policy")
     return 0
 
 
@@ -145,15 +229,29 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument("--member", type=int, default=None,
                        help="with --init of a mixture policy: the member the data trains as")
     train.add_argument("--out", required=True, help="run directory (checkpoints, policy/)")
-    train.add_argument("--preset", default="small", choices=["small", "paper"])
-    train.add_argument("--arch", default="mode", choices=["mode", "dp-cnn", "dp-t"],
-                       help="denoiser: MoDE or the paper's baselines (Diffusion Policy CNN / "
-                            "transformer)")
-    train.add_argument("--state-key", default="state", help="obs key of the state ('' for none)")
-    train.add_argument("--cameras", default="", help="comma-separated camera names")
-    train.add_argument("--goal", default="task", choices=["task", "state"])
-    train.add_argument("--chunk", type=int, default=10)
-    train.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    train.add_argument("--preset", default=None, choices=["small", "paper"],
+                       help="model size (default small)")
+    train.add_argument("--arch", default=None, choices=["mode", "dp-cnn", "dp-t"],
+                       help="denoiser: MoDE (default) or the paper's baselines (Diffusion Policy "
+                            "CNN / transformer)")
+    train.add_argument("--state-key", default=None,
+                       help="obs key of the state (default 'state'; '' for none)")
+    train.add_argument("--cameras", default=None, help="comma-separated camera names")
+    train.add_argument("--goal", default=None, choices=["task", "state"], help="default task")
+    train.add_argument("--chunk", type=int, default=None, help="action chunk (default 10)")
+    train.add_argument("--device", default=None,
+                       help="auto (default: CUDA, else MPS, else CPU), cpu, cuda, cuda:N, mps")
+    train.add_argument("--resume", action="store_true",
+                       help="continue from the latest checkpoint with the run's saved "
+                            "configuration (a differing command line is refused)")
+    train.add_argument("--change-config", action="store_true",
+                       help="with --resume: let key=value change TrainConfig fields")
+    train.add_argument("--val-data", default=None,
+                       help="HDF5 demonstrations for the validation action MSE")
+    train.add_argument("--val-every", type=int, default=None,
+                       help="validate every N optimizer steps (TrainConfig.val_every)")
+    train.add_argument("--val-rollouts", type=int, default=0,
+                       help="Meta-World data: held-out episodes per task at each validation")
     train.add_argument("overrides", nargs="*", help="key=value for TrainConfig, PolicyConfig or "
                                                     "denoiser config fields (steps=2000 embed_dim=128)")
     collect = sub.add_parser("collect", help="record scripted-expert demonstrations")

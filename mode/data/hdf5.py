@@ -133,6 +133,7 @@ class DemoDataset(Dataset):
             raise ValueError(f"chunk={chunk}: must be >= 1")
         self.obs_keys, self.chunk, self.goal_key = list(obs_keys), chunk, goal_key
         self._file: h5py.File | None = None
+        self._pid = os.getpid()
         self.index: list[tuple[str, int]] = []
         self.lengths: dict[str, int] = {}
         self.instructions: dict[str, str] = {}
@@ -170,8 +171,10 @@ class DemoDataset(Dataset):
         return len(self.index)
 
     def _h5(self) -> h5py.File:
-        if self._file is None:                 # per process: DataLoader workers open their own
+        # Per process: a forked DataLoader worker must not read through its parent's handle.
+        if self._file is None or self._pid != os.getpid():
             self._file = h5py.File(self.path, "r")
+            self._pid = os.getpid()
         return self._file
 
     def __getstate__(self) -> dict:

@@ -29,7 +29,7 @@ def write_checkpoint(directory: str | Path, config: PolicyConfig, stats: NormSta
     from safetensors.torch import save_file
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    weights = {k: v.detach().contiguous() for k, v in weights.items()}
+    weights = {k: v.detach().cpu().contiguous() for k, v in weights.items()}   # any device
     atomic_write(directory / "model.safetensors",
                  lambda p: save_file(weights, str(p), metadata={"format": "pt"}))
     atomic_write(directory / "normalization.safetensors",

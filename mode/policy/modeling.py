@@ -100,6 +100,7 @@ class MoDEPolicy(ActionQueue, nn.Module):
             integer = not v.is_floating_point() and v.dtype != torch.uint8
             if v.dtype == torch.float64 or (integer and not image):
                 v = v.float()
+            v = v.to(self.model_device)            # observations arrive on the CPU
             if v.dim() == rank:
                 batched.add(False)
                 v = v.unsqueeze(0)
@@ -184,7 +185,12 @@ class MoDEPolicy(ActionQueue, nn.Module):
         if cfg.goal == "state":
             return self._state(obs, "observation.goal")
         encoder = self.task_table if self.task_table is not None else self.text_encoder
-        return encoder(list(obs["task"])).float()
+        # The frozen text encoder is not a submodule (it stays on the CPU): move its output.
+        return encoder(list(obs["task"])).float().to(self.model_device)
+
+    @property
+    def model_device(self) -> torch.device:
+        return next(self.model.parameters()).device
 
     def encode(self, obs: dict[str, Any]) -> dict[str, Tensor]:
         """Observation dict -> the denoiser's conditioning {"goal", "obs"}."""
@@ -242,7 +248,7 @@ class MoDEPolicy(ActionQueue, nn.Module):
         cfg = self.config
         if noise is None:
             noise = torch.randn(B, cfg.model.action_horizon, cfg.action_dim,
-                                device=next(self.model.parameters()).device)
+                                device=self.model_device)
         was_training = self.training
         self.eval()
         try:

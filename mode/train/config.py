@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..utils.validation import check_finite_numbers, check_ints
+from .device import check_device_name
 
 
 @dataclass
@@ -26,10 +27,23 @@ class TrainConfig:
     grad_accum: int = 1
     bf16: bool = False
     """bf16 autocast for the forward pass (weights and optimizer stay fp32)."""
+    fp16: bool = False
+    """fp16 autocast with a gradient scaler, for CUDA GPUs without bf16 (not with bf16)."""
+    device: str = "auto"
+    """"auto" (CUDA if available, else MPS, else the CPU), "cpu", "cuda", "cuda:N" or "mps".
+    The policy, its EMA copy, statistics, encoders and batches live there; a device that is
+    not present is an error before any work."""
+    grad_clip: float = 0.0
+    """Clip the global gradient norm to this (0 = off: the paper clips nothing). The norm
+    before clipping is logged as grad_norm either way."""
+    keep_last: int = 3
+    """Checkpoints kept in <out>/checkpoints (the newest always; 0 keeps every one)."""
     seed: int = 0
     ckpt_every: int = 500
     log_every: int = 50
     num_workers: int = 0
+    """DataLoader worker processes reading and collating batches ahead (0: in the main
+    process). The data order and the results do not depend on it."""
     val_every: int = 0
     """Every this many steps (0 = never): action MSE of sampled chunks on the validation set,
     with the EMA weights, and the rollout hook."""
@@ -43,9 +57,15 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         check_ints(self, ("steps", "batch_size", "grad_accum", "ckpt_every", "log_every"))
-        check_ints(self, ("seed", "num_workers", "val_every", "val_windows"), minimum=0)
+        check_ints(self, ("seed", "num_workers", "val_every", "val_windows", "keep_last"),
+                   minimum=0)
         check_finite_numbers(self, ("lr", "beta1", "beta2", "weight_decay", "warmup_frac",
-                                    "hold_frac", "ema_max"))
+                                    "hold_frac", "ema_max", "grad_clip"))
+        check_device_name(self.device)
+        if self.grad_clip < 0:
+            raise ValueError(f"TrainConfig.grad_clip={self.grad_clip!r}: must be >= 0 (0 = off)")
+        if self.bf16 and self.fp16:
+            raise ValueError("TrainConfig: bf16 and fp16 autocast exclude each other")
         if not self.lr > 0:
             raise ValueError(f"TrainConfig.lr={self.lr!r}: must be > 0")
         if self.weight_decay < 0:

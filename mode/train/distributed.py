@@ -19,15 +19,22 @@ import torch.distributed as dist
 from torch import Tensor, nn
 
 
+def local_rank() -> int:
+    """This process's rank on its machine under torchrun (0 otherwise)."""
+    return int(os.environ.get("LOCAL_RANK", "0"))
+
+
 class DataParallel:
-    def __init__(self) -> None:
+    """`device`: where this process trains; NCCL when it is a CUDA device, gloo otherwise."""
+
+    def __init__(self, device: torch.device = torch.device("cpu")) -> None:
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
-        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        self.local_rank = local_rank()
         if self.world > 1 and not dist.is_initialized():
-            cuda = torch.cuda.is_available()
+            cuda = device.type == "cuda"
             if cuda:
-                torch.cuda.set_device(self.local_rank)
+                torch.cuda.set_device(device)
             dist.init_process_group(backend="nccl" if cuda else "gloo")
 
     @property
@@ -63,10 +70,11 @@ class DataParallel:
         if self.active:
             dist.barrier()
 
-    def wrap(self, module: nn.Module) -> Any:
-        """DDP over the policy (unused experts in a step get no gradient: find_unused)."""
+    def wrap(self, module: nn.Module, device: torch.device = torch.device("cpu")) -> Any:
+        """DDP over the policy, which must already be on `device` (unused experts in a step
+        get no gradient: find_unused)."""
         if not self.active:
             return module
         from torch.nn.parallel import DistributedDataParallel
-        ids = [self.local_rank] if torch.cuda.is_available() else None
+        ids = [device] if device.type == "cuda" else None
         return DistributedDataParallel(module, device_ids=ids, find_unused_parameters=True)

@@ -13,10 +13,12 @@ import torch
 from ..data import DemoDataset, NormStats
 from ..data.mixture import MixtureDataset
 from ..nn import count_parameters
+from ..nn.registry import architecture_of, config_from_dict
 from ..nn.registry import preset as denoiser_preset
 from ..policy import MoDEPolicy, PolicyConfig
 from ..utils.atomic import atomic_write
 from .config import TrainConfig
+from .device import resolve_device
 
 
 @dataclass
@@ -27,33 +29,23 @@ class PreparedRun:
     resolved: dict[str, Any]
 
 
-def prepare_run(data: "str | Path | list", out: str | Path, preset: str = "small",
-                state_key: str | None = "state", cameras: list[str] | None = None,
-                goal: str = "task", chunk: int = 10, overrides: dict[str, Any] | None = None,
-                architecture: str = "mode", init_from: str | Path | None = None,
-                member: int | None = None) -> PreparedRun:
-    """Dataset, normalisation statistics, policy and TrainConfig for a run directory.
+def data_specs(data: "str | Path | list") -> list[tuple[Any, float]]:
+    """(path, weight) pairs of one path or a mixture list."""
+    return [(d, 1.0) if not isinstance(d, (tuple, list)) else (d[0], float(d[1]))
+            for d in (data if isinstance(data, list) else [data])]
 
-    `data`: one HDF5 path, or a list of paths / (path, weight) pairs for a dataset mixture
-    (per-member statistics, padded sizes, sampling by weight; see mode.data.mixture).
-    `init_from`: a saved policy to start from (fine-tuning) instead of a new one; its config and
-    normalisation statistics are kept, and for a mixture policy `member` names the member the
-    data trains as. `overrides` maps field names of TrainConfig, PolicyConfig or the
-    architecture's denoiser config (MoDEConfig, DPCNNConfig, DPTConfig) to values; an unknown
-    name raises. The resolved configuration is written to <out>/resolved_config.json."""
-    overrides = dict(overrides or {})
-    cameras = list(cameras or [])
-    state_key = state_key or None
-    specs = [(d, 1.0) if not isinstance(d, (tuple, list)) else (d[0], float(d[1]))
-             for d in (data if isinstance(data, list) else [data])]
+
+def route_overrides(overrides: dict[str, Any], architecture: str, preset: str,
+                    fine_tuning: bool) -> dict[str, dict[str, Any]]:
+    """{"train", "policy", "model"} -> {field: value}. A plain key goes to the first config
+    that has it, in the order TrainConfig, PolicyConfig, denoiser config: "steps" is the number
+    of optimizer steps, "policy.steps" the number of DDIM sampling steps. "train.", "policy."
+    and "model." prefixes route explicitly. An unknown name raises."""
     train_keys = {f.name for f in fields(TrainConfig)}
     policy_keys = {f.name for f in fields(PolicyConfig)} - {"model", "state_dim", "action_dim"}
     model_keys = {f.name for f in fields(denoiser_preset(architecture, preset))} - {"architecture"}
-    # A plain key goes to the first config that has it, in the order TrainConfig, PolicyConfig,
-    # denoiser config: "steps" is the number of optimizer steps, "policy.steps" the number of
-    # DDIM sampling steps. "train.", "policy." and "model." prefixes route explicitly.
-    groups = {"train": train_keys, "policy": set() if init_from is not None else policy_keys,
-              "model": set() if init_from is not None else model_keys}
+    groups = {"train": train_keys, "policy": set() if fine_tuning else policy_keys,
+              "model": set() if fine_tuning else model_keys}
     routed: dict[str, dict[str, Any]] = {"train": {}, "policy": {}, "model": {}}
     unknown = []
     for key, value in overrides.items():
@@ -70,8 +62,93 @@ def prepare_run(data: "str | Path | list", out: str | Path, preset: str = "small
     if unknown:
         raise ValueError(f"unknown override(s) {sorted(unknown)}" + (
             " (a fine-tuning run keeps the saved policy's config; only TrainConfig fields)"
-            if init_from is not None else ""))
+            if fine_tuning else ""))
+    return routed
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and \
+            not isinstance(a, bool) and not isinstance(b, bool):
+        return float(a) == float(b)
+    return a == b
+
+
+def resume_settings(out: str | Path, data: list, overrides: dict[str, Any],
+                    given: dict[str, Any], allow_changes: bool = False
+                    ) -> dict[str, Any] | None:
+    """The prepare_run arguments that restore a run from its <out>/resolved_config.json, or
+    None when <out> holds no run yet. `given`: the run settings the command line set
+    explicitly (preset, architecture, state_key, cameras, goal, chunk, init_from, member);
+    `overrides`: its key=value pairs. Anything given that differs from the saved run is a
+    ValueError naming the fields; with `allow_changes`, TrainConfig fields may change (steps,
+    lr, ...), never the policy's."""
+    path = Path(out) / "resolved_config.json"
+    if not path.is_file():
+        return None
+    saved = json.loads(path.read_text())
+    policy, model = saved["policy"], saved["policy"]["model"]
+    architecture = architecture_of(config_from_dict(model))
+    preset = saved.get("preset", given.get("preset") or "small")
+    current = {"preset": preset, "architecture": architecture,
+               "state_key": policy["state_key"], "cameras": policy["cameras"],
+               "goal": policy["goal"], "chunk": model["action_horizon"],
+               "init_from": saved["init_from"], "member": saved["member"]}
+    conflicts, allowed = [], []
+    for key, value in given.items():
+        if value is not None and key in current and not _same(value, current[key]):
+            conflicts.append(f"{key} (saved {current[key]!r}, command line {value!r})")
+    specs = [{"path": str(p), "weight": w} for p, w in data_specs(data)]
+    if specs != saved["data"]:
+        conflicts.append(f"data (saved {saved['data']}, command line {specs})")
+    fine_tuning = saved["init_from"] is not None
+    for group, values in route_overrides(overrides, architecture, preset, fine_tuning).items():
+        have = {"train": saved["train"], "policy": policy, "model": model}[group]
+        for name, value in values.items():
+            if not _same(value, have.get(name)):
+                text = f"{group}.{name} (saved {have.get(name)!r}, command line {value!r})"
+                (allowed if group == "train" and allow_changes else conflicts).append(text)
+                if group == "train" and allow_changes:
+                    saved["train"][name] = value
+    if conflicts:
+        hint = "" if allow_changes else (" (--change-config lets TrainConfig fields change; "
+                                         "the policy's never can)")
+        raise ValueError(f"--resume: the command line disagrees with the saved run in {out}: "
+                         f"{'; '.join(conflicts)}{hint}")
+    restored = {f"train.{k}": v for k, v in saved["train"].items()}
+    if not fine_tuning:
+        keep = {f.name for f in fields(PolicyConfig)} - {
+            "model", "state_dim", "action_dim", "format_version",
+            "state_key", "cameras", "goal"}              # the last three: run settings below
+        restored.update({f"policy.{k}": v for k, v in policy.items() if k in keep})
+        # Sizes that come from the data and the run settings are derived again, not set.
+        derived = {"architecture", "action_dim", "action_horizon", "goal_dim", "obs_dim",
+                   "n_obs_tokens"}
+        restored.update({f"model.{k}": v for k, v in model.items() if k not in derived})
+    return {**{k: current[k] for k in ("preset", "state_key", "cameras", "goal", "chunk",
+                                       "architecture", "init_from", "member")},
+            "overrides": restored, "changed": allowed}
+
+
+def prepare_run(data: "str | Path | list", out: str | Path, preset: str = "small",
+                state_key: str | None = "state", cameras: list[str] | None = None,
+                goal: str = "task", chunk: int = 10, overrides: dict[str, Any] | None = None,
+                architecture: str = "mode", init_from: str | Path | None = None,
+                member: int | None = None) -> PreparedRun:
+    """Dataset, normalisation statistics, policy and TrainConfig for a run directory.
+
+    `data`: one HDF5 path, or a list of paths / (path, weight) pairs for a dataset mixture
+    (per-member statistics, padded sizes, sampling by weight; see mode.data.mixture).
+    `init_from`: a saved policy to start from (fine-tuning) instead of a new one; its config and
+    normalisation statistics are kept, and for a mixture policy `member` names the member the
+    data trains as. `overrides` maps field names of TrainConfig, PolicyConfig or the
+    architecture's denoiser config (MoDEConfig, DPCNNConfig, DPTConfig) to values; an unknown
+    name raises. The resolved configuration is written to <out>/resolved_config.json."""
+    cameras = list(cameras or [])
+    state_key = state_key or None
+    specs = data_specs(data)
+    routed = route_overrides(overrides or {}, architecture, preset, init_from is not None)
     train_cfg = TrainConfig(**routed["train"])
+    resolve_device(train_cfg.device)           # a device that is not here: before any work
     torch.manual_seed(train_cfg.seed)          # the same seed gives the same initial weights
     if init_from is not None:
         policy = MoDEPolicy.from_pretrained(init_from)
@@ -114,7 +191,7 @@ def prepare_run(data: "str | Path | list", out: str | Path, preset: str = "small
             model_overrides=routed["model"],
             **policy_fields)
         policy = MoDEPolicy(config, stats)
-    resolved = {"policy": config.to_dict(), "train": asdict(train_cfg),
+    resolved = {"preset": preset, "policy": config.to_dict(), "train": asdict(train_cfg),
                 "data": [{"path": str(p), "weight": w} for p, w in specs],
                 "init_from": None if init_from is None else str(init_from), "member": member,
                 "windows": len(dataset), "parameters": count_parameters(policy.model)}

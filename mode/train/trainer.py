@@ -18,7 +18,7 @@ import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable
 
 import torch
 
@@ -29,7 +29,9 @@ from ..policy import MoDEPolicy
 from ..utils.atomic import atomic_write
 from ..utils.draws import BatchDraws
 from .config import TrainConfig
-from .distributed import DataParallel
+from .device import autocast, resolve_device
+from .distributed import DataParallel, local_rank
+from .loader import make_loader, step_indices
 from .optim import EMA, lr_factor, param_groups
 
 
@@ -38,20 +40,6 @@ def freeze_routers(policy: MoDEPolicy) -> None:
     if policy.config.architecture != "mode":
         raise ValueError(f"freeze_routers: a {policy.config.architecture} policy has no routers")
     policy.model.freeze_routers()
-
-
-def batches(n: int, batch_size: int, seed: int, epoch: int, pos: int) -> Iterator[tuple[list[int], int, int]]:
-    """Deterministic shuffled batches from (epoch, pos): yields (indices, epoch', pos') where
-    (epoch', pos') is the state after the batch. Partial batches at an epoch end are dropped."""
-    if n < batch_size:
-        raise ValueError(f"the dataset has {n} windows, fewer than batch_size={batch_size}")
-    while True:
-        perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch))
-        while pos + batch_size <= n:
-            idx = perm[pos: pos + batch_size].tolist()
-            pos += batch_size
-            yield idx, epoch, pos
-        epoch, pos = epoch + 1, 0
 
 
 class Trainer:
@@ -67,14 +55,20 @@ class Trainer:
         self.out = Path(out_dir)
         self.ckpt_dir = self.out / "checkpoints"
         self.on_log = on_log
+        self.device = resolve_device(config.device, local_rank())   # before any work
+        if config.fp16 and self.device.type != "cuda":
+            raise ValueError(f"TrainConfig.fp16: fp16 autocast with a gradient scaler is for "
+                             f"CUDA GPUs; on {self.device} use bf16=true")
         if config.freeze_routers:
             freeze_routers(policy)
+        policy.to(self.device)
         self.opt = torch.optim.AdamW(param_groups(policy, config.weight_decay), lr=config.lr,
                                      betas=(config.beta1, config.beta2))
         self.ema = EMA(policy, config.ema_max) if config.ema else None
-        self.dp = DataParallel()
+        self.scaler = torch.amp.GradScaler("cuda") if config.fp16 else None
+        self.dp = DataParallel(self.device)
         self.dp.shard(config.batch_size)             # fail early on an indivisible batch
-        self.net = self.dp.wrap(policy)
+        self.net = self.dp.wrap(policy, self.device)
         self.writer = None
         if config.tensorboard and self.dp.is_main:
             try:
@@ -99,12 +93,17 @@ class Trainer:
         try:
             self.policy.save_pretrained(tmp)
             if self.ema is not None:
-                save_file({k: v.contiguous() for k, v in self.ema.shadow.items()},
+                save_file({k: v.detach().cpu().contiguous() for k, v in self.ema.shadow.items()},
                           str(tmp / "ema.safetensors"))
-            torch.save({"optimizer": self.opt.state_dict(), "step": self.step,
-                        "epoch": self.epoch, "pos": self.pos, "rng": torch.get_rng_state(),
-                        "gen": self.gen.get_state(), "history": self.history,
-                        "train_config": asdict(self.cfg)}, tmp / "train_state.pt")
+            state = {"optimizer": self.opt.state_dict(), "step": self.step,
+                     "epoch": self.epoch, "pos": self.pos, "rng": torch.get_rng_state(),
+                     "gen": self.gen.get_state(), "history": self.history,
+                     "train_config": asdict(self.cfg)}
+            if self.device.type == "cuda":
+                state["cuda_rng"] = torch.cuda.get_rng_state(self.device)
+            if self.scaler is not None:
+                state["scaler"] = self.scaler.state_dict()
+            torch.save(state, tmp / "train_state.pt")
         except OSError as err:               # a full disk, a quota: keep the previous one
             shutil.rmtree(tmp, ignore_errors=True)
             previous = self.latest_checkpoint()
@@ -114,7 +113,18 @@ class Trainer:
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
         atomic_write(self.ckpt_dir / "latest", lambda p: p.write_text(final.name + "\n"))
+        self.prune_checkpoints()
         return final
+
+    def prune_checkpoints(self) -> None:
+        """Keep the newest keep_last checkpoints (all with keep_last=0); the one `latest`
+        names is the newest, so it always stays."""
+        if not self.cfg.keep_last:
+            return
+        done = sorted(p for p in self.ckpt_dir.glob("step_*")
+                      if p.is_dir() and not p.name.endswith(".tmp"))
+        for old in done[:-self.cfg.keep_last]:
+            shutil.rmtree(old, ignore_errors=True)
 
     def latest_checkpoint(self) -> Path | None:
         pointer = self.ckpt_dir / "latest"
@@ -128,11 +138,15 @@ class Trainer:
         weights = load_file(str(path / "model.safetensors"))
         self.policy.load_state_dict(weights)
         if self.ema is not None:
-            self.ema.shadow = load_file(str(path / "ema.safetensors"))
-        state = torch.load(path / "train_state.pt", weights_only=True)
+            self.ema.shadow = load_file(str(path / "ema.safetensors"), device=str(self.device))
+        state = torch.load(path / "train_state.pt", weights_only=True, map_location="cpu")
         self.opt.load_state_dict(state["optimizer"])
         self.step, self.epoch, self.pos = state["step"], state["epoch"], state["pos"]
         torch.set_rng_state(state["rng"])
+        if "cuda_rng" in state and self.device.type == "cuda":
+            torch.cuda.set_rng_state(state["cuda_rng"], self.device)
+        if self.scaler is not None and "scaler" in state:
+            self.scaler.load_state_dict(state["scaler"])
         self.gen.set_state(state["gen"])
         self.history = list(state["history"])
 
@@ -145,14 +159,19 @@ class Trainer:
             if latest is not None:
                 self.load_checkpoint(latest)
         end = min(cfg.steps, stop_at) if stop_at is not None else cfg.steps
-        weighted = hasattr(self.dataset, "batch_indices")         # a MixtureDataset
-        stream = None if weighted else batches(len(self.dataset), cfg.batch_size, cfg.seed,
-                                               self.epoch, self.pos)
+        lo, hi = self.dp.shard(cfg.batch_size)
+        # The trainer walks the index lists itself (the data-order state it checkpoints); the
+        # loader walks the same lists from the same state, its workers ahead of it.
+        state = (self.dataset, cfg.batch_size, cfg.seed, self.epoch, self.pos,
+                 self.step * cfg.grad_accum)
+        stream = step_indices(*state)
+        loader = make_loader(self.dataset, policy.config, step_indices(*state), lo, hi,
+                             cfg.num_workers, pin_memory=self.device.type == "cuda")
+        params = [p for p in policy.parameters() if p.requires_grad]
         bar = None
         if cfg.progress and self.dp.is_main:
             from ..utils.progress import progress_bar
             bar = progress_bar(cfg.steps, "train", initial=self.step)
-        lo, hi = self.dp.shard(cfg.batch_size)
         policy.train()
         t0, seen = time.perf_counter(), 0
         while self.step < end:
@@ -161,19 +180,16 @@ class Trainer:
                 group["lr"] = cfg.lr * factor
             self.opt.zero_grad(set_to_none=True)
             loss_sum, mse_sum, lb_sum = 0.0, 0.0, 0.0
-            for micro in range(cfg.grad_accum):
-                if weighted:        # a function of (seed, step): resumes exactly
-                    idx = self.dataset.batch_indices(cfg.batch_size, cfg.seed,
-                                                     self.step * cfg.grad_accum + micro)
-                else:
-                    idx, self.epoch, self.pos = next(stream)
-                batch = collate([self.dataset[i] for i in idx[lo:hi]], policy.config)
+            for _ in range(cfg.grad_accum):
+                idx, self.epoch, self.pos = next(stream)
+                batch = to_device(next(loader), self.device)
                 # Normalise by the global count of real steps / world: DDP averages gradients.
                 total = self.dp.sum(batch["action_mask"].sum()) / self.dp.world
-                draws = BatchDraws(self.gen, cfg.batch_size, lo, hi)
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                draws = BatchDraws(self.gen, cfg.batch_size, lo, hi, device=self.device)
+                with autocast(self.device, cfg.bf16, cfg.fp16):
                     loss, info = self.net(batch, generator=draws, mask_total=total)
-                (loss / cfg.grad_accum).backward()
+                scaled = loss / cfg.grad_accum
+                (self.scaler.scale(scaled) if self.scaler is not None else scaled).backward()
                 figures = self.dp.mean(torch.stack([loss.detach().float(), info["mse"].float(),
                                                     info["lb_loss"].float()]))
                 loss_sum += float(figures[0]) / cfg.grad_accum
@@ -182,12 +198,19 @@ class Trainer:
                 seen += len(idx)
             if not math.isfinite(loss_sum):
                 raise FloatingPointError(f"non-finite loss {loss_sum} at step {self.step}")
-            self.opt.step()
+            if self.scaler is not None:
+                self.scaler.unscale_(self.opt)
+            grad_norm = clip_gradients(params, cfg.grad_clip)
+            if self.scaler is not None:
+                self.scaler.step(self.opt)
+                self.scaler.update()
+            else:
+                self.opt.step()
             if self.ema is not None:
                 self.ema.update(policy, self.step)
             self.step += 1
             record = {"step": self.step, "loss": loss_sum, "mse": mse_sum, "lb_loss": lb_sum,
-                      "lr": cfg.lr * factor}
+                      "lr": cfg.lr * factor, "grad_norm": grad_norm}
             self.history.append(record)
             if bar is not None:
                 bar.update(1)
@@ -208,6 +231,7 @@ class Trainer:
                 if self.dp.is_main:
                     self.save_checkpoint()
                 self.dp.barrier()
+        del loader                                   # stops its workers
         if bar is not None:
             bar.close()
         if self.writer is not None:
@@ -246,6 +270,26 @@ class Trainer:
         return self.out / "policy"
 
 
+def to_device(batch: dict, device: torch.device) -> dict:
+    """The batch's tensors on `device` (instruction lists stay as they are)."""
+    if device.type == "cpu":
+        return batch
+    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v
+            for k, v in batch.items()}
+
+
+def clip_gradients(params: list[torch.Tensor], max_norm: float) -> float:
+    """The global L2 norm of the gradients (before clipping); scales them to `max_norm` when
+    it is exceeded (max_norm 0: no clipping, the gradients are left untouched)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return 0.0
+    norm = torch.nn.utils.get_total_norm(grads)
+    if max_norm > 0:
+        torch.nn.utils.clip_grads_with_norm_(params, max_norm, norm)
+    return float(norm)
+
+
 @torch.no_grad()
 def action_mse(policy: MoDEPolicy, dataset: DemoDataset, n: int = 256, seed: int = 0,
                batch_size: int = 64) -> float:
@@ -254,8 +298,10 @@ def action_mse(policy: MoDEPolicy, dataset: DemoDataset, n: int = 256, seed: int
     idx = torch.randperm(len(dataset), generator=g)[:n].tolist()
     total, count = 0.0, 0.0
     for start in range(0, len(idx), batch_size):
-        batch = collate([dataset[i] for i in idx[start: start + batch_size]], policy.config)
-        noise = torch.randn(batch["action"].shape, generator=g)
+        device = next(policy.parameters()).device
+        batch = to_device(collate([dataset[i] for i in idx[start: start + batch_size]],
+                                  policy.config), device)
+        noise = torch.randn(batch["action"].shape, generator=g).to(device)
         pred = policy.predict_action_chunk(batch, noise=noise)
         err = ((pred - batch["action"]) ** 2).mean(-1) * batch["action_mask"]
         total += float(err.sum())

@@ -15,11 +15,14 @@ from torch import Tensor
 
 class BatchDraws:
     def __init__(self, generator: torch.Generator | None, size: int, start: int = 0,
-                 stop: int | None = None):
+                 stop: int | None = None, device: torch.device | str | None = None):
+        """`device`: where the draws are returned (they are made on the generator's device,
+        so a run draws the same numbers whatever device it trains on)."""
         stop = size if stop is None else stop
         if not 0 <= start < stop <= size:
             raise ValueError(f"BatchDraws: shard [{start}, {stop}) outside a batch of {size}")
         self.generator, self.size, self.start, self.stop = generator, size, start, stop
+        self.device = device
 
     @property
     def local(self) -> int:
@@ -31,7 +34,8 @@ class BatchDraws:
                              f"{self.local}")
         device = self.generator.device if self.generator is not None else "cpu"
         full = fn((self.size, *shape[1:]), generator=self.generator, dtype=dtype, device=device)
-        return full[self.start: self.stop]
+        shard = full[self.start: self.stop]
+        return shard if self.device is None else shard.to(self.device)
 
     def rand(self, *shape: int, dtype: torch.dtype = torch.float32) -> Tensor:
         return self._draw(torch.rand, shape, dtype)
