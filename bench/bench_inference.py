@@ -13,6 +13,9 @@ Every method runs in the same process and run, on the same model weights, input 
                                activations too (AMX TDPBF16PS / AVX512-BF16 where the CPU has them)
   native_int8_compute   (vi-d) compile_cached(weights="int8", compute="int8"): W8A8 (AMX TDPBSSD /
                                AVX512-VNNI where the CPU has them)
+  fused_torch_fp32      (ii-b) compile_cached(backend="torch") with the routed experts of each
+                               (step, layer) merged into one SwiGLU (the paper's "single,
+                               composite MLP"): two matmuls per layer instead of two per expert
   onnxruntime_fp32      (ix)   mode.export_onnx + onnxruntime (CPU provider, torch's thread
                                count): one graph, the step an input, routed experts in If nodes
   dense_active_*        (vii)  a dense transformer with MoDE's active parameters (eager / native)
@@ -37,14 +40,16 @@ import time
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 
 import mode
+from mode.inference.folds import TorchCachedDenoiser
 from mode.bench import bench_model as setup
 from mode.bench import cpu_info, machine_peaks, step_and_chunk, timed, torch_compiled
 from mode.diffusion import get_sigmas
 from mode.eval import memory_mb
 
-METHODS = ["uncached_eager", "cached_torch_fp32", "compiled_fp32", "compiled_bf16",
+METHODS = ["uncached_eager", "cached_torch_fp32", "fused_torch_fp32", "compiled_fp32", "compiled_bf16",
            "cached_torch_bf16", "native_fp32", "native_bf16", "native_int8", "native_bf16_compute",
            "native_int8_compute", "onnxruntime_fp32", "dense_active_eager",
            "dense_active_native", "dense_total_eager", "dense_total_native"]
@@ -78,6 +83,43 @@ def flops_check(preset: str) -> dict:
             "ratio": counted / analytic_flops}
 
 
+def paper_claim(rows: list[dict], presets: list[str]) -> list[dict]:
+    """The paper's caching claim (section 3.3: "reduces the FLOPs overhead by over 80% compared
+    to standard MoE rollouts and makes it two times faster during inference") beside what this
+    run measured: FLOPs of one forward by torch.utils.flop_counter, uncached (router and
+    routed experts) against cached (the same model through the route table), and the speed-up
+    of each cached PyTorch method and of the native one over the uncached sampler."""
+    from torch.utils.flop_counter import FlopCounterMode
+    keyed = {(r["preset"], r["batch"], r["method"]): r for r in rows if "step" in r}
+    out = []
+    for preset in presets:
+        for batch in sorted({r["batch"] for r in rows if r.get("preset") == preset}):
+            cfg, model, cond, noise = setup(preset, batch)
+            fast = mode.compile_cached(model, backend="torch")
+            with torch.inference_mode():
+                with FlopCounterMode(display=False) as uncached:
+                    mode.EDM.for_model(model).denoise(model, noise, torch.full((batch,), 0.5),
+                                                      cond)
+                ct = fast.denoiser.cond_tokens(cond)
+                with FlopCounterMode(display=False) as cached:
+                    fast.denoiser(noise, ct, STEP)
+            row = {"preset": preset, "batch": batch,
+                   "flops_uncached": uncached.get_total_flops(),
+                   "flops_cached": cached.get_total_flops(), "claim_flop_saving": "> 0.80",
+                   "claim_speedup": 2.0}
+            row["flop_saving"] = 1 - row["flops_cached"] / row["flops_uncached"]
+            base = keyed.get((preset, batch, "uncached_eager"))
+            for method in ("cached_torch_fp32", "fused_torch_fp32", "native_fp32"):
+                r = keyed.get((preset, batch, method))
+                if base is None or r is None:
+                    continue
+                kind = "chunk" if "chunk" in r and "chunk" in base else "step"
+                row[f"speedup_{method}"] = base[kind]["median_s"] / r[kind]["median_s"]
+                row[f"speedup_{method}_timing"] = kind
+            out.append(row)
+    return out
+
+
 def dense_twin(cfg: mode.MoDEConfig, which: str) -> mode.MoDE:
     """Dense transformer with MoDE's active (k experts) or total (E experts) MLP width."""
     ratio = cfg.mlp_ratio * (cfg.top_k if which == "active" else cfg.n_experts)
@@ -85,9 +127,43 @@ def dense_twin(cfg: mode.MoDEConfig, which: str) -> mode.MoDE:
                                                 "mlp_ratio": ratio, "shared_expert": False}))
 
 
+class FusedTorchCachedDenoiser(TorchCachedDenoiser):
+    """The paper's cached fused MLP in PyTorch: the routed experts of each (step, layer) merged
+    into one SwiGLU, their input weights concatenated (values, then gates) and their output
+    weights side by side, the route weights applied to the hidden units; one merged copy per
+    distinct (layer, expert set)."""
+
+    def __init__(self, model: mode.MoDE, table) -> None:
+        super().__init__(model, table, torch.float32)
+        H = model.cfg.expert_hidden
+        self.merged, self.scales = {}, {}
+        for i in range(table.steps):
+            for l in range(model.cfg.n_layers):
+                ids = tuple(e for e, _ in self.routes[i][l])
+                w_in, b_in = getattr(self, f"l{l}_w_in"), getattr(self, f"l{l}_b_in")
+                w_out = getattr(self, f"l{l}_w_out")
+                if (l, ids) not in self.merged:
+                    self.merged[(l, ids)] = (
+                        torch.cat([w_in[e][:H] for e in ids] + [w_in[e][H:] for e in ids]),
+                        torch.cat([b_in[e][:H] for e in ids] + [b_in[e][H:] for e in ids]),
+                        torch.cat([w_out[e] for e in ids], dim=1))
+                self.scales[(i, l)] = (ids, torch.tensor([w for _, w in self.routes[i][l]])
+                                       .repeat_interleave(H))
+
+    def mixture(self, l: int, step: int, flat: torch.Tensor) -> torch.Tensor:
+        ids, scale = self.scales[(step, l)]
+        w_in, b_in, w_out = self.merged[(l, ids)]
+        value, gate = F.linear(flat, w_in, b_in).chunk(2, dim=-1)
+        return F.linear(value * F.silu(gate) * scale, w_out)
+
+
 def build(method: str, model: mode.MoDE, dense: dict) -> tuple[object, mode.MoDE]:
     if method == "uncached_eager":
         return None, model
+    if method == "fused_torch_fp32":
+        fast = mode.compile_cached(model, backend="torch")
+        fast.denoiser = FusedTorchCachedDenoiser(model, fast.table)
+        return fast, model
     if method.startswith("dense_"):
         _, which, kind = method.split("_")
         twin = dense[which]
@@ -218,7 +294,8 @@ def ratios(rows: list[dict]) -> list[dict]:
              ("native_bf16_compute", "compiled_bf16"), ("native_int8_compute", "compiled_bf16"),
              ("native_int8_compute", "native_fp32"), ("native_bf16_compute", "native_fp32"),
              ("onnxruntime_fp32", "native_fp32"), ("onnxruntime_fp32", "compiled_fp32"),
-             ("onnxruntime_fp32", "compiled_bf16")]
+             ("onnxruntime_fp32", "compiled_bf16"), ("fused_torch_fp32", "cached_torch_fp32"),
+             ("cached_torch_fp32", "uncached_eager"), ("fused_torch_fp32", "uncached_eager")]
     keyed = {(r["preset"], r["batch"], r["method"]): r for r in rows if "step" in r}
     rows = [r for r in rows if "method" in r]
     for preset, batch in sorted({(r["preset"], r["batch"]) for r in rows}):
@@ -308,13 +385,19 @@ def main(argv: list[str] | None = None) -> int:
                           "build": mode.build_info(), "kernel_isa": mode.inference.native.kernel_isa(),
                           **peaks},
               "args": vars(args), "rows": rows, "ratios": ratios(rows),
-              "flops_check": [flops_check(preset) for preset in args.presets.split(",")]}
+              "flops_check": [flops_check(preset) for preset in args.presets.split(",")],
+              "paper_claim": paper_claim(rows, args.presets.split(","))}
     result["plots"] = plot(rows, out.parent)
     out.write_text(json.dumps(result, indent=2))
     for r in result["ratios"]:
         chunk = f"  chunk x{r['speedup_chunk']:.2f}" if "speedup_chunk" in r else ""
         print(f"{r['preset']:5s} B={r['batch']:<4d} {r['method']} vs {r['vs']}: "
               f"step x{r['speedup_step']:.2f}{chunk}")
+    for r in result["paper_claim"]:
+        speed = ", ".join(f"{k.removeprefix('speedup_')} x{v:.2f}" for k, v in r.items()
+                          if k.startswith("speedup_") and not k.endswith("_timing"))
+        print(f"{r['preset']:5s} B={r['batch']:<4d} caching: FLOPs -{r['flop_saving']:.0%} "
+              f"(paper: over 80%), speed-up over uncached {speed or '-'} (paper: 2x)")
     print(f"wrote {out}")
     return 0
 

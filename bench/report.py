@@ -1,6 +1,8 @@
-"""Render bench/results/inference.json as the Markdown tables of bench/README.md.
+"""Render bench/results/inference.json (or train.json, from bench_train.py) as the Markdown
+tables of bench/README.md.
 
   python bench/report.py [bench/results/inference.json]
+  python bench/report.py bench/results/train.json
 """
 
 from __future__ import annotations
@@ -23,8 +25,23 @@ def cpu_line(cpu) -> str:
     return cpu or "CPU"
 
 
+def train_tables(result: dict) -> None:
+    m = result["machine"]
+    print(f"Machine: {cpu_line(m['cpu'])}, torch {m['torch']}, CUDA device "
+          f"{m['cuda'] or 'none'}.\n")
+    print("| device | preset | observations | batch | DataLoader workers | steps/s | samples/s | "
+          "s/step |")
+    print("| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |")
+    for r in result["rows"]:
+        print(f"| {r['device']} | {r['preset']} | {r['obs']} | {r['batch_size']} | "
+              f"{r['num_workers']} | {r['steps_per_s']:.2f} | {r['samples_per_s']:.1f} | "
+              f"{r['step_s_median']:.2f} |")
+
+
 def main(path: str) -> None:
     result = json.loads(Path(path).read_text())
+    if result["rows"] and "steps_per_s" in result["rows"][0]:
+        return train_tables(result)
     m = result["machine"]
     print(f"Machine: {cpu_line(m['cpu'])}, {m['threads']} threads, torch {m['torch']}, kernel "
           f"ISA {m['kernel_isa']}; measured in the same run: read {m['read_GBps']:.1f} GB/s, fp32 "

@@ -253,14 +253,78 @@ COMMITTED_BLOCKS = {
 }
 
 
+def demo_text(d: dict) -> str:
+    """The README's paragraph on `mode demo`, from docs/demo_summary.json (its own output)."""
+    tasks = d["per_task"]
+    per_task = ", ".join(f"{t.removesuffix('-v3')} {r:.2f}" for t, r in sorted(tasks.items()))
+    lat = d["latency"]
+    demos = d["collect"]["episodes"] // max(len(tasks), 1) if isinstance(
+        d["collect"].get("episodes"), int) else "?"
+    return (f"`mode demo` collects {demos} scripted-expert demonstrations for each of "
+            f"Meta-World's MT10 tasks, trains a small MoDE ({d['parameters']['total'] / 1e6:.1f}M "
+            f"parameters, {d['parameters']['active'] / 1e6:.1f}M active) for "
+            f"{d['train_steps']} steps ({d['train_minutes']:.1f} minutes) on the CPU, evaluates "
+            f"the EMA policy through `compile_cached` on {d['episodes_per_task']} held-out "
+            f"layouts per task and prints the per-task success table and the `compile_cached` "
+            f"speed-up. Measured on {d['cpu']['model']} ({d['cpu']['cores']} cores; commit "
+            f"{(d['commit'] or '?')[:7]}; `docs/demo_summary.json`, the run's own summary): "
+            f"{d['timings']['total_s'] / 60:.0f} minutes in all, mean success "
+            f"{d['success_mean']:.2f} over MT10 ({per_task}; {d['episodes']} episodes, one "
+            f"seed), chunk latency {lat['pytorch_ms']:.1f} ms in PyTorch vs "
+            f"{lat['compile_cached_ms']:.1f} ms compiled ({lat['speedup']:.1f}x).")
+
+
+README_BLOCKS = {
+    # The README's `mode demo` paragraph: `mode demo --out mode-demo && cp
+    # mode-demo/demo_summary.json docs/` then `report.py --only demo`.
+    "demo": lambda: demo_text(json.loads((HERE.parent / "docs" / "demo_summary.json")
+                                         .read_text())),
+}
+
+
+def replace_blocks(body: str, texts: dict[str, str], doc: Path) -> str:
+    for key, text in texts.items():
+        begin, end = f"<!-- RESULTS:{key} -->", f"<!-- /RESULTS:{key} -->"
+        if begin not in body or end not in body:
+            raise SystemExit(f"{doc} has no {begin} ... {end} block for these results")
+        start, stop = body.index(begin) + len(begin), body.index(end)
+        body = body[:start] + "\n" + text + "\n" + body[stop:]
+    return body
+
+
+def check(results_doc: Path, readme: Path) -> int:
+    """Regenerate every block made from committed files; 1 (naming them) if a doc differs."""
+    stale = []
+    for doc, blocks in ((results_doc, COMMITTED_BLOCKS), (readme, README_BLOCKS)):
+        body = doc.read_text()
+        for key, make in blocks.items():
+            if replace_blocks(body, {key: make()}, doc) != body:
+                stale.append(f"{doc.name}:{key}")
+    if stale:
+        print(f"stale blocks (regenerate with report.py --only KEY): {stale}", file=sys.stderr)
+        return 1
+    print(f"{len(COMMITTED_BLOCKS) + len(README_BLOCKS)} blocks match their committed files")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--runs", default=str(HERE / "runs"))
     p.add_argument("--doc", default=str(HERE.parent / "docs" / "RESULTS.md"))
     p.add_argument("--print", action="store_true")
-    p.add_argument("--only", choices=sorted(COMMITTED_BLOCKS),
+    p.add_argument("--only", choices=sorted({**COMMITTED_BLOCKS, **README_BLOCKS}),
                    help="regenerate only this block, from committed files (no runs needed)")
+    p.add_argument("--check", action="store_true",
+                   help="fail if a block made from committed files differs from the docs")
     args = p.parse_args(argv)
+    readme = HERE.parent / "README.md"
+    if args.check:
+        return check(Path(args.doc), readme)
+    if args.only in README_BLOCKS:
+        readme.write_text(replace_blocks(readme.read_text(),
+                                         {args.only: README_BLOCKS[args.only]()}, readme))
+        print(f"updated {readme}: {args.only}")
+        return 0
     runs = Path(args.runs)
     texts = {args.only: COMMITTED_BLOCKS[args.only]()} if args.only else blocks(runs)
     if not texts:
@@ -271,15 +335,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"## {key}\n\n{text}\n")
         return 0
     doc = Path(args.doc)
-    body = doc.read_text()
-    for key, text in texts.items():
-        begin, end = f"<!-- RESULTS:{key} -->", f"<!-- /RESULTS:{key} -->"
-        if begin not in body or end not in body:
-            print(f"{doc} has no {begin} ... {end} block for these results", file=sys.stderr)
-            return 1
-        start, stop = body.index(begin) + len(begin), body.index(end)
-        body = body[:start] + "\n" + text + "\n" + body[stop:]
-    doc.write_text(body)
+    doc.write_text(replace_blocks(doc.read_text(), texts, doc))
     if args.only:
         print(f"updated {doc}: {args.only}")
         return 0

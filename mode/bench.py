@@ -13,8 +13,6 @@ CPUs with AVX512-BF16 or AMX.
 from __future__ import annotations
 
 import json
-import os
-import platform
 import statistics
 import time
 from typing import Any, Callable
@@ -23,7 +21,7 @@ import torch
 
 from .diffusion import EDM, get_sigmas, sample
 from .inference import CachedMoDE, compile_cached
-from .inference.native import build_info, kernel_isa
+from .inference.native import build_info, cpu_info, kernel_isa  # noqa: F401 (cpu_info: API)
 from .nn import MoDE, MoDEConfig, count_parameters
 
 STEP = 5                                  # the repeated single step: a mid-schedule noise level
@@ -56,27 +54,6 @@ def machine_peaks(size_mb: int = 1024) -> dict[str, float]:
     bf16 = timed(lambda: ab @ bb, 3, 20)["median_s"]
     return {"read_GBps": size_mb * 2**20 / read / 1e9, "gemm_fp32_GFLOPs": 2 * 2048**3 / fp32 / 1e9,
             "gemm_bf16_GFLOPs": 2 * 1024**3 / bf16 / 1e9}
-
-
-def cpu_info() -> dict[str, Any]:
-    """The CPU model, the SIMD flags that matter to the kernels, cores and torch's threads."""
-    model, flags = platform.processor() or platform.machine(), set()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                if key.strip() == "model name":
-                    model = value.strip()
-                elif key.strip() in ("flags", "Features"):
-                    flags = set(value.split())
-                    break
-    except OSError:
-        pass
-    wanted = ("avx2", "fma", "avx512f", "avx512bw", "avx512vl", "avx512_vnni", "avx_vnni",
-              "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8", "asimd", "sve")
-    return {"model": model, "flags": [f for f in wanted if f in flags],
-            "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-            "kernel_isa": kernel_isa(), "torch": torch.__version__}
 
 
 def bench_model(preset: str, batch: int, seed: int = 0

@@ -60,7 +60,9 @@ def chunk_latency(policy: Any, fast: Any, obs: dict[str, Any], repeats: int = 20
 def run_demo(out: str | Path = "mode-demo", tasks: str = "mt10", demos_per_task: int = 25,
              train_minutes: float = 6.0, eval_episodes: int = 5, eval_seeds: tuple[int, ...] = (0,),
              workers: int = 2, fresh: bool = False) -> dict[str, Any]:
+    from . import __version__
     from .inference import compile_cached
+    from .inference.native import cpu_info
     from .envs.collect import collect_metaworld
     from .envs.metaworld import MetaWorldTask, policy_obs, resolve_tasks
     from .eval import evaluate, format_table
@@ -130,9 +132,29 @@ def run_demo(out: str | Path = "mode-demo", tasks: str = "mt10", demos_per_task:
           "mode train --data mt10.hdf5 --out runs/mt10 steps=20000 embed_dim=256; "
           "mode eval --policy runs/mt10/policy --benchmark metaworld-mt10 "
           "--episodes-per-task 50 --seeds 0 1 2 --compiled")
-    summary = {"collect": collected, "train_steps": steps, "final_loss": history[-1]["loss"],
+    summary = {"format": "mode-demo/1", "version": __version__, "commit": git_commit(),
+               "cpu": cpu_info(), "collect": collected, "train_steps": steps,
+               "train_minutes": timings["train_s"] / 60, "final_loss": history[-1]["loss"],
                "success_mean": info["aggregate"]["success_mean"],
+               "episodes": info["aggregate"]["episodes"],
+               "episodes_per_task": eval_episodes, "eval_seeds": list(eval_seeds),
                "per_task": {k: v["success_mean"] for k, v in info["per_task"].items()},
                "latency": speed, "timings": timings, "parameters": params}
     (out / "demo_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def git_commit() -> str | None:
+    """The commit of the working directory's checkout when the demo runs inside one, with
+    "-dirty" when its tracked files differ from that commit."""
+    import subprocess
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    if head.returncode != 0:
+        return None
+    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")

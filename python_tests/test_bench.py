@@ -40,3 +40,25 @@ def test_timed_stops_at_its_budget_and_reports_quartiles():
     stats = timed(lambda: calls.append(1), repeats=1000, budget_s=0.05)
     assert 2 <= stats["n"] <= 1000 and len(calls) == stats["n"] + 1      # + the warm-up
     assert stats["p25_s"] <= stats["median_s"] <= stats["p75_s"]
+
+
+def test_bench_fused_torch_baseline_equals_the_looped_one():
+    # bench/bench_inference.py's fused PyTorch cached MLP (the paper's composite MLP) computes
+    # what the per-expert loop computes, on a model whose routes change along the schedule.
+    import importlib.util
+    from pathlib import Path
+
+    import torch
+
+    import mode
+    path = Path(__file__).resolve().parents[1] / "bench" / "bench_inference.py"
+    spec = importlib.util.spec_from_file_location("bench_inference", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    cfg, model, cond, noise = bench.setup("small", 3)
+    looped = mode.compile_cached(model, backend="torch")
+    fused = mode.compile_cached(model, backend="torch")
+    fused.denoiser = bench.FusedTorchCachedDenoiser(model, fused.table)
+    assert len({tuple(r) for r in fused.table.ids[:, 0].tolist()}) > 1
+    torch.testing.assert_close(fused.sample(cond, noise), looped.sample(cond, noise),
+                               rtol=1e-5, atol=1e-5)

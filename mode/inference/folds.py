@@ -162,15 +162,19 @@ class TorchCachedDenoiser(CachedDenoiser):
             m = rms(h, eps) * g("mlp_gain")[step]
             if g("mlp_shift") is not None:
                 m = m + g("mlp_shift")[step]
-            flat = m.view(B * T, D)
-            out = None
-            for e, w in self.routes[step][l]:
-                y = self._expert(l, ("w_in", "b_in", "w_out"), e, flat) * w
-                out = y if out is None else out + y
+            out = self.mixture(l, step, m.view(B * T, D))
             if self.has_shared[l]:
-                out = out + self._expert(l, ("s_in", "s_b", "s_out"), 0, flat)
+                out = out + self._expert(l, ("s_in", "s_b", "s_out"), 0, m.view(B * T, D))
             h = (h if cfg.block_style == "prenorm" else m) + out.view(B, T, D)
         return h
+
+    def mixture(self, l: int, step: int, flat: Tensor) -> Tensor:
+        """The routed experts of (step, layer l) on flat [N, D], weighted: one after another."""
+        out = None
+        for e, w in self.routes[step][l]:
+            y = self._expert(l, ("w_in", "b_in", "w_out"), e, flat) * w
+            out = y if out is None else out + y
+        return out
 
 
 class NativeCachedDenoiser(CachedDenoiser):

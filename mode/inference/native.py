@@ -20,7 +20,10 @@ mode::cached_block_), used when torch.compile traces them.
 from __future__ import annotations
 
 import itertools
+import os
+import platform
 import weakref
+from typing import Any
 
 import numpy as np
 import torch
@@ -290,3 +293,24 @@ class DenoiserStep:
                                _cpu_view(cond_tokens.contiguous(), "cond_tokens", torch.float32),
                                int(step), _threads(threads))
         return torch.from_numpy(y)
+
+
+def cpu_info() -> dict[str, Any]:
+    """The CPU model, the SIMD flags that matter to the kernels, cores and torch's threads."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    model = value.strip()
+                elif key.strip() in ("flags", "Features"):
+                    flags = set(value.split())
+                    break
+    except OSError:
+        pass
+    wanted = ("avx2", "fma", "avx512f", "avx512bw", "avx512vl", "avx512_vnni", "avx_vnni",
+              "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8", "asimd", "sve")
+    return {"model": model, "flags": [f for f in wanted if f in flags],
+            "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "kernel_isa": kernel_isa(), "torch": torch.__version__}

@@ -8,6 +8,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 pytest.importorskip("metaworld")
@@ -110,6 +111,25 @@ def test_goal_state_policies_are_refused_with_the_reason(reach_data, tmp_path):
         evaluate(str(policy), "reach", 1, workers=1, progress=False)
     with pytest.raises(ValueError, match="no such directory"):
         evaluate(str(tmp_path / "nothing"), "reach", 1, progress=False)
+
+
+def test_training_with_validation_rollouts(reach_data, tmp_path, capsys):
+    # --val-rollouts: success of the EMA policy on held-out layouts of the data's tasks,
+    # logged in the history like the loss.
+    out = tmp_path / "run"
+    assert main(["train", "--data", str(reach_data), "--out", str(out), "--chunk", "5",
+                 "--val-every", "2", "--val-rollouts", "1", "steps=2", "batch_size=8",
+                 "embed_dim=32", "n_layers=2", "n_heads=4", "task_dim=16",
+                 "progress=false"]) == 0
+    history = json.loads((out / "history.json").read_text())
+    assert 0.0 <= history[-1]["val_success"] <= 1.0 and "val_success" not in history[0]
+    synthetic = tmp_path / "synthetic.hdf5"
+    mode.write_demos(synthetic, [{"actions": np.zeros((12, 4), np.float32),
+                                  "obs": {"state": np.zeros((12, 39), np.float32)},
+                                  "instruction": "x"}])
+    with pytest.raises(SystemExit, match="not Meta-World data"):
+        main(["train", "--data", str(synthetic), "--out", str(tmp_path / "s"),
+              "--val-every", "1", "--val-rollouts", "1", "steps=1"])
 
 
 def test_cli_collect_and_eval(tmp_path, capsys):
