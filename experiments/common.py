@@ -22,6 +22,9 @@ RUNS: dict[str, tuple[str, dict]] = {
     "dense_active": ("mode", {**MODEL, "n_experts": 1, "top_k": 1, "mlp_ratio": 8}),
     "dense_total": ("mode", {**MODEL, "n_experts": 1, "top_k": 1, "mlp_ratio": 16}),
     "token_routing": ("mode", {**MODEL, "routing": "token"}),
+    # Noise routing, but training draws an expert set per token rather than per sample (the
+    # authors' code): the alternative the 1500-step analysis needed.
+    "token_sampling": ("mode", {**MODEL, "router_sampling": "token"}),
     "top1": ("mode", {**MODEL, "top_k": 1}),
     "shared_expert": ("mode", {**MODEL, "shared_expert": True}),
     "lb_0.1": ("mode", {**MODEL, "lb_weight": 0.1}),
