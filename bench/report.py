@@ -66,6 +66,19 @@ def main(path: str) -> None:
                   f"{r['GFLOPs']:.1f} | {pct:.0f}% | {bw} | {'' if err is None else f'{err:.1e}'} | "
                   f"{r['peak_rss_mb']:.0f} |")
         print()
+    if result.get("paper_claim"):
+        print("### The paper's caching claim beside this run\n")
+        print("| preset | batch | FLOPs uncached | FLOPs cached | saving (paper: > 80%) | "
+              "cached PyTorch | fused PyTorch | native fp32 | paper |")
+        print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+        for r in result["paper_claim"]:
+            speed = [f"{r[f'speedup_{m}']:.2f}x ({r[f'speedup_{m}_timing']})"
+                     if f"speedup_{m}" in r else "" for m in
+                     ("cached_torch_fp32", "fused_torch_fp32", "native_fp32")]
+            print(f"| {r['preset']} | {r['batch']} | {r['flops_uncached'] / 1e9:.2f} G | "
+                  f"{r['flops_cached'] / 1e9:.2f} G | {r['flop_saving']:.1%} | "
+                  + " | ".join(speed) + " | 2x |")
+        print()
     print("### Speed-ups (same run)\n")
     print("| preset | batch | method | vs | per step | per chunk |")
     print("| --- | --- | --- | --- | --- | --- |")

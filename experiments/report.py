@@ -188,6 +188,34 @@ def async_table(records: list[dict]) -> str:
     return "\n".join(rows)
 
 
+def sampling_table(results: Path) -> str:
+    """Per-sample against per-token expert draws in training (router_sampling), beside dense,
+    at 1500 steps on the same seeds and data order (experiments/compare.py)."""
+    rows = ["| run | training draws | seed 0 | seed 1 | seed 2 | mean | std | loss (last 50 steps) | "
+            "train min (each seed) |", "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    what = {"mode": "one expert pair per sample", "token_sampling": "one pair per token",
+            "dense_active": "(dense: no experts)"}
+    for run, text in what.items():
+        recs = [json.loads(f.read_text()) for f in sorted(results.glob(f"{run}_seed[0-9].json"))]
+        if not recs:
+            continue
+        rates = [r["success_mean"] for r in recs]
+        minutes = ", ".join("-" if not r.get("train_wall_s") else f"{r['train_wall_s'] / 60:.1f}"
+                            for r in recs)
+        std = statistics.pstdev(rates) if len(rates) > 1 else 0.0
+        rows.append(f"| {run} | {text} | " + " | ".join(f"{x:.3f}" for x in rates) + " |" +
+                    " |" * (3 - len(rates)) + f" {statistics.mean(rates):.3f} | {std:.3f} | "
+                    f"{statistics.mean(r['final_loss'] for r in recs):.4f} | {minutes} |")
+    retrained = [json.loads(f.read_text()) for f in
+                 sorted(results.glob("mode_seed[0-9]_cached_eval_isa.json"))]
+    if retrained:
+        rates = [r["paths"]["cached_fp32"]["success_mean"] for r in retrained]
+        rows.append("| mode, retrained on the Xeon | one expert pair per sample | " +
+                    " | ".join(f"{x:.3f}" for x in rates) +
+                    f" | {statistics.mean(rates):.3f} | {statistics.pstdev(rates):.3f} | | |")
+    return "\n".join(rows)
+
+
 def latency_table(result: dict) -> str:
     """Control-step latency, synchronous vs AsyncPolicy (experiments/async_eval.py latency)."""
     rows = ["| policy | chunk ms (alone) | control Hz | runner | step ms p50 | p99 | p99 after "
@@ -248,6 +276,9 @@ COMMITTED_BLOCKS = {
     # AsyncPolicy's joining modes on the same checkpoints (experiments/async_eval.py success),
     # and the control-loop latency with and without it (async_eval.py latency).
     "async": lambda: async_table(load(HERE / "results", "mode_seed*_async_eval.json")),
+    # Training-time expert draws per sample vs per token (experiments/compare.py --runs
+    # token_sampling; result.json copied to results/token_sampling_seed<k>.json).
+    "router_sampling": lambda: sampling_table(HERE / "results"),
     "async_latency": lambda: latency_table(
         json.loads((HERE / "results" / "async_latency.json").read_text())),
 }

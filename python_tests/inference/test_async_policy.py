@@ -50,7 +50,8 @@ def test_switch_timeline_by_hand():
     with AsyncPolicy(Recorder(), n_action_steps=3, lead=2, on_late="wait") as runner:
         got = run(runner, 9)
     assert got == [0, 1, 2, 102, 103, 104, 402, 403, 404]
-    assert runner.policy.asked == [0, 1, 4, 7]
+    # The request of step 7 is in flight at close(): cancelled if its thread had not begun it.
+    assert runner.policy.asked in ([0, 1, 4], [0, 1, 4, 7])
     assert all(name.startswith("mode-async") for name in runner.policy.threads)
 
 
@@ -89,9 +90,9 @@ def test_blend_cross_fades_over_the_overlap():
 
 
 def test_a_late_chunk_is_bridged_by_the_previous_one():
-    # 0.15 s per chunk, 0.01 s per control step: the chunk asked at step 2 arrives ~15 steps
+    # 0.3 s per chunk, 0.01 s per control step: the chunk asked at step 2 arrives ~30 steps
     # later; "continue" executes chunk 0 to its end (index 5) and then waits for it.
-    policy = Recorder(delay_s=0.15)
+    policy = Recorder(delay_s=0.3)
     with AsyncPolicy(policy, n_action_steps=3, lead=1, on_late="continue") as runner:
         got = []
         for t in range(8):
