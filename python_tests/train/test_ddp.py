@@ -26,14 +26,20 @@ def test_shards_of_a_draw_are_the_rows_of_the_whole_draw():
         BatchDraws(None, 6, 0, 3).rand(4)
 
 
-def test_two_process_ddp_matches_one_process(tmp_path):
+@pytest.mark.parametrize("device", [
+    "cpu",
+    pytest.param("cuda", marks=pytest.mark.skipif(
+        torch.cuda.device_count() < 2, reason="NCCL DDP needs two CUDA GPUs (one per process)"))])
+def test_two_process_ddp_matches_one_process(tmp_path, device):
+    # On CUDA: NCCL, each process's module on its own GPU before DDP wraps it.
     torchrun = shutil.which("torchrun") or os.path.join(os.path.dirname(sys.executable),
                                                         "torchrun")
     mode_cli = shutil.which("mode") or os.path.join(os.path.dirname(sys.executable), "mode")
     data = make_file(tmp_path / "demos.hdf5", n_per_task=4)
     args = ["train", "--data", data, "--chunk", "5", "steps=6", "batch_size=16", "lr=1e-3",
             "embed_dim=32", "n_layers=2", "n_heads=4", "attn_dropout=0", "resid_dropout=0",
-            "mlp_dropout=0", "task_dim=16", "progress=false", "ckpt_every=6", "shift_pad=0"]
+            "mlp_dropout=0", "task_dim=16", "progress=false", "ckpt_every=6", "shift_pad=0",
+            "--device", "auto" if device == "cuda" else "cpu"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     runs = {"one": [mode_cli, *args, "--out", str(tmp_path / "one")],
             "two": [torchrun, "--standalone", "--nproc_per_node=2", mode_cli, *args,
