@@ -311,7 +311,9 @@ def ratios(rows: list[dict]) -> list[dict]:
     return out
 
 
-def plot(rows: list[dict], out_dir: Path) -> list[str]:
+def plot(rows: list[dict], out: Path) -> list[str]:
+    """<out stem>_<preset>.png beside `out` (results/inference_<preset>.png for the default
+    output): runs written to other files keep their own plots."""
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -333,7 +335,7 @@ def plot(rows: list[dict], out_dir: Path) -> list[str]:
                ylabel="ms per forward (one denoising step)", title=f"MoDE inference, {preset} preset")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
-        path = out_dir / f"inference_{preset}.png"
+        path = out.with_name(f"{out.stem}_{preset}.png")
         fig.tight_layout()
         fig.savefig(path, dpi=120)
         plt.close(fig)
@@ -387,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
               "args": vars(args), "rows": rows, "ratios": ratios(rows),
               "flops_check": [flops_check(preset) for preset in args.presets.split(",")],
               "paper_claim": paper_claim(rows, args.presets.split(","))}
-    result["plots"] = plot(rows, out.parent)
+    result["plots"] = plot(rows, out)
     out.write_text(json.dumps(result, indent=2))
     for r in result["ratios"]:
         chunk = f"  chunk x{r['speedup_chunk']:.2f}" if "speedup_chunk" in r else ""
