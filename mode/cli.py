@@ -42,13 +42,14 @@ def train_settings(args: argparse.Namespace, overrides: dict[str, Any]) -> dict[
     """prepare_run's arguments: the saved run's with --resume (the command line checked against
     it), else the command line's with their defaults."""
     from mode.train.setup import resume_settings
-    given = {"preset": args.preset, "architecture": args.arch,
-             "state_key": None if args.state_key is None else (args.state_key or None),
-             "cameras": None if args.cameras is None else
-             [c for c in args.cameras.split(",") if c], "goal": args.goal, "chunk": args.chunk,
+    given = {"preset": args.preset, "architecture": args.arch, "state_key": args.state_key,
+             "cameras": args.cameras, "goal": args.goal, "chunk": args.chunk,
              "init_from": args.init, "member": args.member}
-    explicit = {k: v for k, v in given.items() if v is not None or
-                (k == "state_key" and args.state_key is not None)}
+    explicit = {k: v for k, v in given.items() if v is not None}
+    if "state_key" in explicit:
+        explicit["state_key"] = explicit["state_key"] or None          # '' means no state
+    if "cameras" in explicit:
+        explicit["cameras"] = [c for c in explicit["cameras"].split(",") if c]
     data = [parse_data(d) for d in args.data]
     if args.resume:
         saved = resume_settings(args.out, data, overrides, explicit, args.change_config)
@@ -60,7 +61,7 @@ def train_settings(args: argparse.Namespace, overrides: dict[str, Any]) -> dict[
         raise ValueError("--change-config applies to --resume")
     defaults = {"preset": "small", "architecture": "mode", "state_key": "state", "cameras": [],
                 "goal": "task", "chunk": 10, "init_from": None, "member": None}
-    return {"data": data, **defaults, **explicit, "overrides": overrides}
+    return {"data": data, **defaults, **explicit, "overrides": overrides, "saved_policy": None}
 
 
 def rollout_hook(episodes: int, data: list[str], out: str) -> Any:
@@ -107,15 +108,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         overrides["val_every"] = args.val_every
     try:
         settings = train_settings(args, overrides)
-        saved_file = Path(args.out) / "resolved_config.json"
-        saved = json.loads(saved_file.read_text()) if args.resume and saved_file.is_file() \
-            else None
+        saved_policy = settings.pop("saved_policy")
         run = prepare_run(settings["data"], args.out, preset=settings["preset"],
                           state_key=settings["state_key"], cameras=settings["cameras"],
                           goal=settings["goal"], chunk=settings["chunk"],
                           overrides=settings["overrides"], architecture=settings["architecture"],
                           init_from=settings["init_from"], member=settings["member"])
-        if saved is not None and run.resolved["policy"] != saved["policy"]:
+        if saved_policy is not None and run.resolved["policy"] != saved_policy:
             raise ValueError(f"--resume: the saved policy configuration of {args.out} could not "
                              "be rebuilt from its resolved_config.json (edited by hand?)")
         val = None

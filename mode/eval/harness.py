@@ -108,10 +108,6 @@ def load_agent(policy: str, compiled: bool, weights: str, compute: str = "float3
     return agent if asynchronous is None else AsyncPolicy(agent, **asynchronous)
 
 
-def policy_config(agent: Any) -> Any:
-    return agent.config if hasattr(agent, "config") else agent.policy.config
-
-
 def memory_mb() -> tuple[float, float] | tuple[None, None]:
     """(current, peak) resident set of this process in MiB from /proc (VmHWM is reset by exec,
     unlike ru_maxrss, which a child inherits from the parent that forked it); (None, None)

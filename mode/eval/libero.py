@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ..envs.libero import LiberoTask, suite_tasks
-from .harness import check_seeds, load_agent, policy_config, rollout, run_evaluation
+from .harness import check_seeds, load_agent, rollout, run_evaluation
 
 
 def make_libero_episode(policy: str, suite: str, compiled: bool = False, weights: str = "float32",
@@ -19,7 +19,7 @@ def make_libero_episode(policy: str, suite: str, compiled: bool = False, weights
                         max_steps: int | None = None) -> Callable[[dict], dict]:
     """Episode factory for EpisodePool: job {"task_index", "layout_seed", ...} -> rollout."""
     agent = load_agent(policy, compiled, weights, compute)
-    cfg = policy_config(agent)
+    cfg = agent.config
     envs: dict[int, LiberoTask] = {}
 
     def episode(job: dict) -> dict:

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ..envs.metaworld import MT50, MetaWorldTask, ScriptedExpert, resolve_tasks
-from .harness import check_seeds, load_agent, memory_mb, policy_config, rollout, run_evaluation
+from .harness import check_seeds, load_agent, memory_mb, rollout, run_evaluation
 
 EVAL_SEED_BASE = 1_000_000_000
 MAX_EPISODES_PER_TASK = 1000
@@ -38,7 +38,7 @@ def make_agent_episode(policy: str | None, compiled: bool = False, weights: str 
     size, state = 128, True
     if policy is not None:
         agent = load_agent(policy, compiled, weights, compute, asynchronous)
-        cfg = policy_config(agent)
+        cfg = agent.config                 # MoDEPolicy, compiled policy or AsyncPolicy
         if cfg.state_key is not None and cfg.state_dim != 39:
             raise ValueError(f"{policy}: state_dim {cfg.state_dim}, Meta-World states are 39-d")
         cameras, size, state = tuple(cfg.cameras), cfg.image_size, cfg.state_key is not None

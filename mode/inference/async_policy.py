@@ -132,7 +132,6 @@ class AsyncPolicy:
         # Stops the thread if the runner is dropped without close() (and at interpreter exit).
         self._finalizer = weakref.finalize(self, self._executor.shutdown, wait=True,
                                            cancel_futures=True)
-        self._closed = False
         self._pending: tuple[Future, int, int] | None = None
         self.reset()
 
@@ -157,10 +156,9 @@ class AsyncPolicy:
     def close(self) -> None:
         """Stop the background thread; the runner cannot be used afterwards."""
         with self._lock:
-            if self._closed:
+            if not self._finalizer.alive:
                 return
             self._drop_pending()
-            self._closed = True
             self._finalizer()
 
     def __enter__(self) -> "AsyncPolicy":
@@ -183,7 +181,7 @@ class AsyncPolicy:
         observation); requests the next chunk when it is due. Raises ValueError for NaN / inf
         in the observation and AsyncPolicyError when the background computation failed."""
         with self._lock:
-            if self._closed:
+            if not self._finalizer.alive:
                 raise RuntimeError("AsyncPolicy: closed; create a new runner")
             if self._error is not None:
                 raise AsyncPolicyError("AsyncPolicy: an earlier chunk failed; call reset() "

@@ -53,9 +53,11 @@ class GraphBuilder:
         return name
 
     def op(self, op_type: str, *inputs: str, n_out: int = 1, hint: str | None = None,
-           **attrs: Any) -> Any:
+           out: str | None = None, **attrs: Any) -> Any:
+        """The output name(s) of a new node; `out` names a single output exactly."""
         from onnx import helper
-        outs = [self.name(hint or op_type.lower()) for _ in range(n_out)]
+        outs = [out] if out is not None else [self.name(hint or op_type.lower())
+                                              for _ in range(n_out)]
         self.nodes.append(helper.make_node(op_type, list(inputs), outs, **attrs))
         return outs[0] if n_out == 1 else outs
 
@@ -191,8 +193,7 @@ class DenoiserGraph:
                  g.const(np.array([self.n_tokens], np.int64)), g.const(np.array([1], np.int64)))
         h = g.op("Mul", self.rms(g, h), g.const(_numpy(den.norm_gain), "norm_gain"))
         out = self.linear(g, h, den.head_w, den.head_b, "head")
-        g.op("Add", g.op("Mul", "x", c_skip), g.op("Mul", out, c_out), hint="denoised")
-        g.nodes[-1].output[0] = "denoised"
+        g.op("Add", g.op("Mul", "x", c_skip), g.op("Mul", out, c_out), out="denoised")
         graph = g.graph("mode_cached_denoiser", inputs, [helper.make_tensor_value_info(
             "denoised", TensorProto.FLOAT, ["batch", T, A])])
         return helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],

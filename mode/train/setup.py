@@ -76,8 +76,9 @@ def _same(a: Any, b: Any) -> bool:
 def resume_settings(out: str | Path, data: list, overrides: dict[str, Any],
                     given: dict[str, Any], allow_changes: bool = False
                     ) -> dict[str, Any] | None:
-    """The prepare_run arguments that restore a run from its <out>/resolved_config.json, or
-    None when <out> holds no run yet. `given`: the run settings the command line set
+    """The prepare_run arguments that restore a run from its <out>/resolved_config.json (plus
+    "changed", the fields --change-config changes, and "saved_policy", the policy config the
+    rebuilt run must equal), or None when <out> holds no run yet. `given`: the run settings the command line set
     explicitly (preset, architecture, state_key, cameras, goal, chunk, init_from, member);
     `overrides`: its key=value pairs. Anything given that differs from the saved run is a
     ValueError naming the fields; with `allow_changes`, TrainConfig fields may change (steps,
@@ -104,11 +105,14 @@ def resume_settings(out: str | Path, data: list, overrides: dict[str, Any],
     for group, values in route_overrides(overrides, architecture, preset, fine_tuning).items():
         have = {"train": saved["train"], "policy": policy, "model": model}[group]
         for name, value in values.items():
-            if not _same(value, have.get(name)):
-                text = f"{group}.{name} (saved {have.get(name)!r}, command line {value!r})"
-                (allowed if group == "train" and allow_changes else conflicts).append(text)
-                if group == "train" and allow_changes:
-                    saved["train"][name] = value
+            if _same(value, have.get(name)):
+                continue
+            text = f"{group}.{name} (saved {have.get(name)!r}, command line {value!r})"
+            if group == "train" and allow_changes:
+                allowed.append(text)
+                saved["train"][name] = value
+            else:
+                conflicts.append(text)
     if conflicts:
         hint = "" if allow_changes else (" (--change-config lets TrainConfig fields change; "
                                          "the policy's never can)")
@@ -126,7 +130,7 @@ def resume_settings(out: str | Path, data: list, overrides: dict[str, Any],
         restored.update({f"model.{k}": v for k, v in model.items() if k not in derived})
     return {**{k: current[k] for k in ("preset", "state_key", "cameras", "goal", "chunk",
                                        "architecture", "init_from", "member")},
-            "overrides": restored, "changed": allowed}
+            "overrides": restored, "changed": allowed, "saved_policy": policy}
 
 
 def prepare_run(data: "str | Path | list", out: str | Path, preset: str = "small",

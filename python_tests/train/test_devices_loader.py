@@ -133,8 +133,9 @@ def test_resume_restores_the_saved_configuration(data, tmp_path):
     settings = resume_settings(out, [data], {}, {})
     assert settings["changed"] == []
     again = prepare_run([data], out, **{k: v for k, v in settings.items() if k not in
-                                        ("changed",)})
+                                        ("changed", "saved_policy")})
     assert again.resolved["train"] == saved["train"] and again.train_config.steps == 30
+    assert settings["saved_policy"] == saved["policy"]
     assert again.resolved["policy"] == first.resolved["policy"]
     with pytest.raises(ValueError, match=r"train.steps \(saved 30, command line 40\).*"
                                          r"--change-config"):
