@@ -4,6 +4,9 @@ demonstrations worse, or only act worse?
 
   python experiments/curves.py [--setup mt10] [--runs mode,dense_active] [--out docs/curves.png]
   python experiments/curves.py --steps 0 --runs mode,mode_3000steps   # training lengths together
+By default the curves come from the committed experiments/results/<run>_curve.json files
+(collect_results.py, 50-step windows); --runs-dir reads the runs' history.json instead. A run
+collected before there were curve files keeps the mean curve of the figure's committed JSON.
 """
 
 from __future__ import annotations
@@ -46,9 +49,36 @@ def curves(runs: Path, setup: str, names: list[str] | None, window: int,
     return out
 
 
+def committed_curves(results: Path, setup: str, names: list[str] | None,
+                     steps: int = 1500) -> dict[str, dict]:
+    """As curves(), from the committed per-run curves (window 50) and their summaries."""
+    by: dict[str, list[np.ndarray]] = {}
+    for curve_file in sorted(results.glob("*_curve.json")):
+        result = json.loads((results / f"{curve_file.stem.removesuffix('_curve')}.json").read_text())
+        name = label(result)
+        trained = result.get("train", {}).get("steps", 1500)
+        if (result.get("setup", "mt10") != setup or (names and name not in names)
+                or (steps and trained != steps)):
+            continue
+        by.setdefault(name, []).append(np.array(json.loads(curve_file.read_text())["mse"]))
+    out = {}
+    for name, seeds in by.items():
+        n = min(len(s) for s in seeds)
+        stacked = np.stack([s[:n] for s in seeds])
+        out[name] = {"steps": ((np.arange(n) + 1) * collect_window()).tolist(),
+                     "loss": stacked.mean(axis=0).tolist(), "final": stacked[:, -1].tolist()}
+    return out
+
+
+def collect_window() -> int:
+    from collect_results import WINDOW
+    return WINDOW
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--runs-dir", default=str(HERE / "runs"))
+    p.add_argument("--runs-dir", default=None,
+                   help="read experiments/runs/**/history.json (default: the committed curves)")
     p.add_argument("--setup", default="mt10")
     p.add_argument("--runs", default="", help="comma-separated run names (default: all)")
     p.add_argument("--window", type=int, default=50)
@@ -56,10 +86,21 @@ def main(argv: list[str] | None = None) -> int:
                    help="only runs trained for this many steps (0: every length)")
     p.add_argument("--out", default=str(HERE.parent / "docs" / "training_curves_mt10.png"))
     args = p.parse_args(argv)
-    data = curves(Path(args.runs_dir), args.setup, [n for n in args.runs.split(",") if n],
-                  args.window, args.steps)
+    names = [n for n in args.runs.split(",") if n]
+    if args.runs_dir:
+        data = curves(Path(args.runs_dir), args.setup, names, args.window, args.steps)
+    else:
+        if args.window != collect_window():
+            raise SystemExit(f"the committed curves have a window of {collect_window()} steps")
+        data = committed_curves(HERE / "results", args.setup, names, args.steps)
+        kept = Path(args.out).with_suffix(".json")
+        if kept.is_file():                  # runs collected before there were curve files
+            for name, c in json.loads(kept.read_text()).items():
+                if name not in data and (not names or name in names):
+                    data[name] = c
     if not data:
-        print(f"no runs of setup {args.setup} under {args.runs_dir}", file=sys.stderr)
+        print(f"no runs of setup {args.setup} in {args.runs_dir or 'experiments/results'}",
+              file=sys.stderr)
         return 1
     import matplotlib
     matplotlib.use("Agg")

@@ -1,40 +1,93 @@
-"""Tabulate experiments/runs/**/result.json, long_eval_*.json and cached_eval.json into
-docs/RESULTS.md.
+"""Rebuild the tables of docs/RESULTS.md (and the README's demo paragraph) from committed files
+only: experiments/results/*.json (run summaries, collected from experiments/runs/** by
+collect_results.py), their training curves and per-episode outcomes, and the hand-written
+annotations of experiments/notes.toml.
 
-  python experiments/report.py [--runs experiments/runs] [--print]
+  python experiments/report.py [--print] [--only KEY]   # rewrite (or print) the blocks
+  python experiments/report.py --check                  # exit 1 naming any block that differs
 Rewrites the block between each pair of markers `<!-- RESULTS:<key> -->` and
-`<!-- /RESULTS:<key> -->` of docs/RESULTS.md (or prints the blocks), where <key> is a setup of
-experiments/compare.py (mt10, mt50, images), mt10_ablations, <setup>_long
-(experiments/long_eval.py), "cached" (experiments/cached_eval.py) or "image_cost"
-(experiments/image_cost.py), and copies each run's small JSON files into
-experiments/results/ (committed; checkpoints are not).
+`<!-- /RESULTS:<key> -->`, where <key> is a setup of experiments/compare.py (mt10, mt50,
+images), mt10_ablations, <setup>_long (experiments/long_eval.py), "cached"
+(experiments/cached_eval.py), "image_cost" (experiments/image_cost.py) or one of
+COMMITTED_BLOCKS. The denoising loss of a run whose history was not kept (the runs before
+collect_results.py) comes from the committed curves of experiments/curves.py
+(docs/training_curves_<setup>.json, each seed's final 50-step mean).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import statistics
 import sys
+import tomllib
+from fnmatch import fnmatch
 from pathlib import Path
 
+from collect_results import read_episodes
 from common import label
 
 HERE = Path(__file__).parent
+RESULTS = HERE / "results"
+DOCS = HERE.parent / "docs"
 
 
-def load(runs: Path, name: str) -> list[dict]:
-    return [json.loads(p.read_text()) for p in sorted(runs.glob(f"**/{name}"))]
+def load(results: Path, pattern: str) -> list[dict]:
+    return [{**json.loads(p.read_text()), "_stem": p.stem} for p in sorted(results.glob(pattern))]
 
 
-def final_mse(result_file: Path) -> float | None:
+def notes(path: Path = HERE / "notes.toml") -> dict[str, dict]:
+    """Annotations by result stem or glob of stems: `note` (text printed under its table) and
+    `timing` ("not comparable": its training time is left out of the tables)."""
+    table = tomllib.loads(path.read_text()) if path.is_file() else {}
+    for stem, fields in table.items():
+        unknown = set(fields) - {"note", "timing"}
+        if unknown:
+            raise SystemExit(f"{path}: [{stem}] has unknown keys {sorted(unknown)}")
+    return table
+
+
+def summaries(results: Path) -> list[dict]:
+    """The run summaries (result.json copies) among the committed files, annotated."""
+    ann = notes()
+    out = []
+    for r in load(results, "*.json"):
+        if "steps_done" in r:
+            fields = {k: v for pattern, f in ann.items() if fnmatch(r["_stem"], pattern)
+                      for k, v in f.items()}
+            out.append({**r, **{f"_{k}": v for k, v in fields.items()}})
+    return out
+
+
+def final_mse(record: dict, results: Path, legacy: dict[str, dict]) -> float | None:
     """The EDM denoising loss (no load-balancing term) over a run's last 50 steps."""
-    history = result_file.parent / "history.json"
-    if not history.is_file():
-        return None
-    mse = [h["mse"] for h in json.loads(history.read_text())[-50:]]
-    return sum(mse) / len(mse)
+    curve = results / f"{record['_stem']}_curve.json"
+    if curve.is_file():
+        return json.loads(curve.read_text())["mse"][-1]
+    return legacy.get((label(record), record["seed"]))
+
+
+def legacy_finals(setup: str, records: list[dict]) -> dict[tuple[str, int], float]:
+    """(label, seed) -> final loss from docs/training_curves_<setup>[_length].json, whose
+    `final` lists the seeds in order; used only where the number of seeds matches the records'."""
+    out = {}
+    for path in sorted(DOCS.glob(f"training_curves_{setup}*.json")):
+        for name, c in json.loads(path.read_text()).items():
+            seeds = sorted(r["seed"] for r in records if label(r) == name)
+            if len(seeds) == len(c["final"]):
+                out.update({(name, s): v for s, v in zip(seeds, c["final"])})
+    return out
+
+
+def notes_text(records: list[dict]) -> str:
+    """The annotations of a table's runs, as lines under it."""
+    seeds: dict[tuple[str, str], list[int]] = {}
+    for r in records:
+        if r.get("_note"):
+            seeds.setdefault((label(r), r["_note"]), []).append(r["seed"])
+    lines = [f"- {name} seed{'s' if len(s) > 1 else ''} {', '.join(map(str, sorted(s)))}: {note}"
+             for (name, note), s in seeds.items()]
+    return "\n\nNotes (experiments/notes.toml):\n\n" + "\n".join(lines) if lines else ""
 
 
 def setup_of(record: dict) -> str:
@@ -64,7 +117,7 @@ def table(results: list[dict]) -> str:
         # Minutes for all steps at the rate of the steps timed (a resumed run times only the
         # steps after its checkpoint; the first runs recorded the wall time of the whole fit).
         walls = [r["train_s_per_step"] * r["steps_done"] if r.get("train_s_per_step")
-                 else r.get("train_wall_s") for r in rs]
+                 else r.get("train_wall_s") for r in rs if r.get("_timing") != "not comparable"]
         walls = [w for w in walls if w]
         train_txt = f"{statistics.mean(walls) / 60:.1f}" if walls else "-"
         rows.append(
@@ -84,7 +137,7 @@ def table(results: list[dict]) -> str:
         rows += ["| task | " + " | ".join(by) + " |", "| --- |" + " ---: |" * len(by)]
         rows += [f"| {t.removesuffix('-v3')} | " + " | ".join(rate(n, t) for n in by) + " |"
                  for t in tasks]
-    return "\n".join(rows)
+    return "\n".join(rows) + notes_text(results)
 
 
 # The ablations of the paper, as variants of the default MoDE run (experiments/compare.py RUNS).
@@ -248,40 +301,66 @@ def cost_table(cost: dict) -> str:
     return "\n".join(rows)
 
 
-def blocks(runs: Path) -> dict[str, str]:
-    results = [{**json.loads(f.read_text()), "final_mse": final_mse(f)}
-               for f in sorted(runs.glob("**/result.json"))]
-    out = {setup: table([r for r in results if setup_of(r) == setup])
-           for setup in sorted({setup_of(r) for r in results})}
-    mt10 = [r for r in results if setup_of(r) == "mt10"]
+def blocks(results: Path = RESULTS) -> dict[str, str]:
+    """Every block of RESULTS.md made from the run summaries and the evaluations beside them."""
+    records = summaries(results)
+    setups = sorted({setup_of(r) for r in records})
+    for setup in setups:
+        rs = [r for r in records if setup_of(r) == setup]
+        legacy = legacy_finals(setup, rs)
+        for r in rs:
+            r["final_mse"] = final_mse(r, results, legacy)
+    out = {setup: table([r for r in records if setup_of(r) == setup]) for setup in setups}
+    mt10 = [r for r in records if setup_of(r) == "mt10"]
     if any(r["run"] in ABLATIONS and r["run"] != "mode" for r in mt10):
         out["mt10_ablations"] = ablation_table(mt10)
-    longer = load(runs, "long_eval_*.json")
+    longer = load(results, "*_long_eval_*.json")
     for setup in sorted({setup_of(r) for r in longer}):
         out[f"{setup}_long"] = long_table([r for r in longer if setup_of(r) == setup])
-    cached = load(runs, "cached_eval.json")
+    cached = load(results, "*_cached_eval.json")
     if cached:
         out["cached"] = cached_table(cached)
-    cost = runs / "images" / "image_cost.json"
+    cost = results / "image_cost.json"
     if cost.is_file():
         out["image_cost"] = cost_table(json.loads(cost.read_text()))
     return out
 
 
-# Blocks regenerated from committed files alone (experiments/results/), so a clone rebuilds them.
-COMMITTED_BLOCKS = {
+def episode_mismatches(results: Path = RESULTS) -> list[str]:
+    """Runs whose committed episodes do not give their summary's success per task."""
+    bad = []
+    for r in summaries(results):
+        path = results / f"{r['_stem']}_episodes.jsonl.gz"
+        if not path.is_file():
+            continue
+        by: dict[str, list[bool]] = {}
+        for e in read_episodes(path):
+            by.setdefault(e["task"], []).append(bool(e["success"]))
+        rates = {t: sum(v) / len(v) for t, v in by.items()}
+        if (set(rates) != set(r["per_task"]) or
+                any(abs(rates[t] - r["per_task"][t]) > 1e-9 for t in rates)):
+            bad.append(r["_stem"])
+    return bad
+
+
+# Blocks of the other experiment scripts' outputs, committed by the scripts themselves.
+OTHER_BLOCKS = {
     # Every inference path (fp32; bf16 and int8 weights; bf16 and int8 W8A8 compute) of a
     # checkpoint retrained on the AVX-512/AMX Xeon (experiments/cached_eval.py of 2026-12-16).
-    "cached_isa": lambda: cached_table(load(HERE / "results", "*_cached_eval_isa.json")),
+    "cached_isa": lambda: cached_table(load(RESULTS, "*_cached_eval_isa.json")),
     # AsyncPolicy's joining modes on the same checkpoints (experiments/async_eval.py success),
     # and the control-loop latency with and without it (async_eval.py latency).
-    "async": lambda: async_table(load(HERE / "results", "mode_seed*_async_eval.json")),
+    "async": lambda: async_table(load(RESULTS, "mode_seed*_async_eval.json")),
     # Training-time expert draws per sample vs per token (experiments/compare.py --runs
-    # token_sampling; result.json copied to results/token_sampling_seed<k>.json).
-    "router_sampling": lambda: sampling_table(HERE / "results"),
-    "async_latency": lambda: latency_table(
-        json.loads((HERE / "results" / "async_latency.json").read_text())),
+    # token_sampling, collected into results/token_sampling_seed<k>.json).
+    "router_sampling": lambda: sampling_table(RESULTS),
+    "async_latency": lambda: latency_table(json.loads((RESULTS / "async_latency.json").read_text())),
 }
+
+
+def results_blocks() -> dict[str, str]:
+    """Every block of RESULTS.md, from committed files."""
+    return {**blocks(), **{key: make() for key, make in OTHER_BLOCKS.items()}}
 
 
 def demo_text(d: dict) -> str:
@@ -324,62 +403,60 @@ def replace_blocks(body: str, texts: dict[str, str], doc: Path) -> str:
 
 
 def check(results_doc: Path, readme: Path) -> int:
-    """Regenerate every block made from committed files; 1 (naming them) if a doc differs."""
+    """Regenerate every block from committed files; 1 (naming them) if a doc differs from
+    them or a run's committed episodes contradict its summary."""
     stale = []
-    for doc, blocks in ((results_doc, COMMITTED_BLOCKS), (readme, README_BLOCKS)):
+    for doc, texts in ((results_doc, results_blocks()),
+                       (readme, {k: make() for k, make in README_BLOCKS.items()})):
         body = doc.read_text()
-        for key, make in blocks.items():
-            if replace_blocks(body, {key: make()}, doc) != body:
-                stale.append(f"{doc.name}:{key}")
-    if stale:
-        print(f"stale blocks (regenerate with report.py --only KEY): {stale}", file=sys.stderr)
+        stale += [f"{doc.name}:{key}" for key, text in texts.items()
+                  if replace_blocks(body, {key: text}, doc) != body]
+        missing = [key for key in marked(body) if key not in texts]
+        stale += [f"{doc.name}:{key} (no committed files make it)" for key in missing]
+    bad = episode_mismatches()
+    if stale or bad:
+        if stale:
+            print(f"stale blocks (regenerate with report.py): {stale}", file=sys.stderr)
+        if bad:
+            print(f"episodes contradict their summaries: {bad}", file=sys.stderr)
         return 1
-    print(f"{len(COMMITTED_BLOCKS) + len(README_BLOCKS)} blocks match their committed files")
+    print(f"every block of {results_doc.name} and {readme.name} matches its committed files")
     return 0
+
+
+def marked(body: str) -> list[str]:
+    """The block keys a document marks."""
+    return [part.split(" -->")[0] for part in body.split("<!-- RESULTS:")[1:]]
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--runs", default=str(HERE / "runs"))
-    p.add_argument("--doc", default=str(HERE.parent / "docs" / "RESULTS.md"))
+    p.add_argument("--doc", default=str(DOCS / "RESULTS.md"))
     p.add_argument("--print", action="store_true")
-    p.add_argument("--only", choices=sorted({**COMMITTED_BLOCKS, **README_BLOCKS}),
-                   help="regenerate only this block, from committed files (no runs needed)")
+    p.add_argument("--only", help="regenerate only this block")
     p.add_argument("--check", action="store_true",
                    help="fail if a block made from committed files differs from the docs")
     args = p.parse_args(argv)
     readme = HERE.parent / "README.md"
+    doc = Path(args.doc)
     if args.check:
-        return check(Path(args.doc), readme)
+        return check(doc, readme)
     if args.only in README_BLOCKS:
         readme.write_text(replace_blocks(readme.read_text(),
                                          {args.only: README_BLOCKS[args.only]()}, readme))
         print(f"updated {readme}: {args.only}")
         return 0
-    runs = Path(args.runs)
-    texts = {args.only: COMMITTED_BLOCKS[args.only]()} if args.only else blocks(runs)
-    if not texts:
-        print(f"no result.json under {runs}", file=sys.stderr)
-        return 1
+    texts = results_blocks()
+    if args.only:
+        if args.only not in texts:
+            raise SystemExit(f"unknown block {args.only!r}; known: {sorted(texts)} "
+                             f"and {sorted(README_BLOCKS)}")
+        texts = {args.only: texts[args.only]}
     if args.print:
         for key, text in texts.items():
             print(f"## {key}\n\n{text}\n")
         return 0
-    doc = Path(args.doc)
     doc.write_text(replace_blocks(doc.read_text(), texts, doc))
-    if args.only:
-        print(f"updated {doc}: {args.only}")
-        return 0
-    keep = HERE / "results"
-    keep.mkdir(exist_ok=True)
-    if (runs / "images" / "image_cost.json").is_file():
-        shutil.copy(runs / "images" / "image_cost.json", keep / "image_cost.json")
-    for name in ("result.json", "cached_eval.json", "long_eval_*.json"):
-        for f in runs.glob(f"**/{name}"):
-            rel = f.parent.relative_to(runs)
-            prefix = "_".join(rel.parts)
-            suffix = "" if name == "result.json" else f"_{f.stem}"
-            shutil.copy(f, keep / f"{prefix}{suffix}.json")
     print(f"updated {doc}: {', '.join(texts)}")
     return 0
 

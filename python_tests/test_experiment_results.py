@@ -1,0 +1,98 @@
+"""experiments/collect_results.py and report.py: a finished run's small files are committed in a
+form the report reads back exactly (curves, episodes, summaries), and the report refuses what
+would not rebuild (a run of another commit, episodes that contradict the summary, a stale block)."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+sys.path.insert(0, str(EXPERIMENTS))
+import collect_results  # noqa: E402
+import report  # noqa: E402
+
+
+def fake_run(runs: Path, name: str, seed: int, git: str, successes: dict[str, list[bool]]) -> Path:
+    run = runs / f"{name}_seed{seed}"
+    (run / "eval").mkdir(parents=True)
+    history = [{"step": i + 1, "loss": 1.0 + (i // 50), "mse": 0.5 + (i // 50), "lb_loss": 2.0}
+               for i in range(120)]
+    (run / "history.json").write_text(json.dumps(history))
+    episodes = [{"task": t, "seed": 0, "episode": i, "layout_seed": 100 + i, "success": s,
+                 "length": 50, "wall_s": 0.1, "worker_pid": 1, "error": None}
+                for t, v in successes.items() for i, s in enumerate(v)]
+    (run / "eval" / "eval_info.json").write_text(json.dumps({"episodes": episodes}))
+    per_task = {t: sum(v) / len(v) for t, v in successes.items()}
+    result = {"run": name, "seed": seed, "setup": "mt10", "steps_done": 120,
+              "train_s_per_step": 0.5, "success_mean": sum(per_task.values()) / len(per_task),
+              "per_task": per_task, "episodes": len(episodes), "replan_ms_median": 10.0,
+              "parameters": {"total": 2_000_000, "active": 1_000_000},
+              "flops_per_forward": 50_000_000, "git": git}
+    (run / "result.json").write_text(json.dumps(result))
+    return run
+
+
+def test_curve_is_the_window_mean_and_drops_a_partial_window():
+    history = [{"step": i + 1, "loss": float(i), "mse": float(2 * i)} for i in range(120)]
+    c = collect_results.curve(history)
+    assert c["steps"] == [50, 100]                     # steps 101-120 make no full window
+    assert c["mse"] == [2 * 24.5, 2 * 74.5] and c["loss"] == [24.5, 74.5]
+
+
+def test_collect_then_report_reads_back_the_run(tmp_path, monkeypatch):
+    runs, keep = tmp_path / "runs", tmp_path / "results"
+    fake_run(runs, "mode", 0, "a" * 40, {"reach-v3": [True, False, True, True], "push-v3": [True] * 4})
+    written, skipped = collect_results.collect(runs, keep)
+    assert written == ["mode_seed0"] and skipped == []
+    eps = collect_results.read_episodes(keep / "mode_seed0_episodes.jsonl.gz")
+    assert [e["success"] for e in eps] == [True, False, True, True, True, True, True, True]
+    assert set(eps[0]) == set(collect_results.EPISODE_KEYS)
+    # The gzip bytes do not depend on when they were written: an unchanged run leaves git clean.
+    before = (keep / "mode_seed0_episodes.jsonl.gz").read_bytes()
+    collect_results.collect(runs, keep)
+    assert (keep / "mode_seed0_episodes.jsonl.gz").read_bytes() == before
+
+    monkeypatch.setattr(report, "notes", lambda: {"mode_seed*": {"note": "a test note"}})
+    records = report.summaries(keep)
+    assert [r["_stem"] for r in records] == ["mode_seed0"] and records[0]["_note"] == "a test note"
+    assert report.final_mse(records[0], keep, {}) == pytest.approx(1.5)   # steps 51-100
+    text = report.blocks(keep)["mt10"]
+    assert "| mode | 1 | 0.875 |" in text and "- mode seed 0: a test note" in text
+    assert report.episode_mismatches(keep) == []
+
+
+def test_collect_keeps_a_committed_run_of_another_commit(tmp_path):
+    runs, keep = tmp_path / "runs", tmp_path / "results"
+    fake_run(runs, "mode", 0, "a" * 40, {"reach-v3": [True, True]})
+    collect_results.collect(runs, keep)
+    result = runs / "mode_seed0" / "result.json"
+    retrained = {**json.loads(result.read_text()), "git": "b" * 40}
+    result.write_text(json.dumps(retrained))
+    written, skipped = collect_results.collect(runs, keep)
+    assert written == [] and "commit aaaaaaa" in skipped[0] and "bbbbbbb" in skipped[0]
+    assert json.loads((keep / "mode_seed0.json").read_text())["git"] == "a" * 40
+    assert collect_results.collect(runs, keep, replace=True)[0] == ["mode_seed0"]
+    assert json.loads((keep / "mode_seed0.json").read_text())["git"] == "b" * 40
+
+
+def test_episodes_that_contradict_the_summary_are_named(tmp_path):
+    runs, keep = tmp_path / "runs", tmp_path / "results"
+    fake_run(runs, "mode", 0, "a" * 40, {"reach-v3": [True, False]})
+    collect_results.collect(runs, keep)
+    summary = json.loads((keep / "mode_seed0.json").read_text())
+    summary["per_task"]["reach-v3"] = 1.0               # an edit by hand
+    (keep / "mode_seed0.json").write_text(json.dumps(summary))
+    assert report.episode_mismatches(keep) == ["mode_seed0"]
+
+
+def test_notes_refuse_unknown_keys(tmp_path):
+    path = tmp_path / "notes.toml"
+    path.write_text('[mode_seed0]\nnote = "x"\ntiming_ = "not comparable"\n')
+    with pytest.raises(SystemExit, match=r"unknown keys \['timing_'\]"):
+        report.notes(path)
+
+
+def test_the_committed_results_rebuild_the_committed_docs():
+    assert report.check(report.DOCS / "RESULTS.md", EXPERIMENTS.parent / "README.md") == 0
