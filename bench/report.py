@@ -1,15 +1,26 @@
-"""Render bench/results/inference.json (or train.json, from bench_train.py) as the Markdown
-tables of bench/README.md.
+"""Render bench/results/*.json as the Markdown tables of bench/README.md.
 
-  python bench/report.py [bench/results/inference.json]
-  python bench/report.py bench/results/train.json
+  python bench/report.py [bench/results/inference.json]   # print one result file's tables
+  python bench/report.py --write                          # rewrite every block of the README
+  python bench/report.py --check                          # exit 1 naming a block that differs
+A block is the text between `<!-- BENCH:<key> -->` and `<!-- /BENCH:<key> -->`; BLOCKS says
+which committed result file(s) make it. Prose around the blocks is written by hand (notes); the
+figures in the tables are program output only.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
+
+HERE = Path(__file__).parent
+RESULTS = HERE / "results"
+
+
+def read(name: str) -> dict:
+    return json.loads((RESULTS / name).read_text())
 
 
 def ms(timing: dict | None) -> str:
@@ -25,68 +36,279 @@ def cpu_line(cpu) -> str:
     return cpu or "CPU"
 
 
-def train_tables(result: dict) -> None:
+def train_tables(result: dict) -> str:
     m = result["machine"]
-    print(f"Machine: {cpu_line(m['cpu'])}, torch {m['torch']}, CUDA device "
-          f"{m['cuda'] or 'none'}.\n")
-    print("| device | preset | observations | batch | DataLoader workers | steps/s | samples/s | "
-          "s/step |")
-    print("| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |")
-    for r in result["rows"]:
-        print(f"| {r['device']} | {r['preset']} | {r['obs']} | {r['batch_size']} | "
-              f"{r['num_workers']} | {r['steps_per_s']:.2f} | {r['samples_per_s']:.1f} | "
-              f"{r['step_s_median']:.2f} |")
+    out = [f"Machine: {cpu_line(m['cpu'])}, torch {m['torch']}, CUDA device "
+           f"{m['cuda'] or 'none'}.", "",
+           "| device | preset | observations | batch | DataLoader workers | steps/s | samples/s | "
+           "s/step |", "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    out += [f"| {r['device']} | {r['preset']} | {r['obs']} | {r['batch_size']} | "
+            f"{r['num_workers']} | {r['steps_per_s']:.2f} | {r['samples_per_s']:.1f} | "
+            f"{r['step_s_median']:.2f} |" for r in result["rows"]]
+    return "\n".join(out)
 
 
-def main(path: str) -> None:
-    result = json.loads(Path(path).read_text())
-    if result["rows"] and "steps_per_s" in result["rows"][0]:
-        return train_tables(result)
+def machine_line(m: dict) -> str:
+    return (f"Machine: {cpu_line(m['cpu'])}, {m['threads']} threads, torch {m['torch']}, kernel "
+            f"ISA {m['kernel_isa']}; measured in the same run: read {m['read_GBps']:.1f} GB/s, "
+            f"fp32 GEMM {m['gemm_fp32_GFLOPs']:.1f} GFLOP/s, bf16 GEMM "
+            f"{m['gemm_bf16_GFLOPs']:.1f} GFLOP/s.")
+
+
+def inference_tables(result: dict, level: str = "###") -> str:
+    """bench_inference.py's rows per preset, the paper-claim rows and the same-run ratios."""
     m = result["machine"]
-    print(f"Machine: {cpu_line(m['cpu'])}, {m['threads']} threads, torch {m['torch']}, kernel "
-          f"ISA {m['kernel_isa']}; measured in the same run: read {m['read_GBps']:.1f} GB/s, fp32 "
-          f"GEMM {m['gemm_fp32_GFLOPs']:.1f} GFLOP/s, bf16 GEMM {m['gemm_bf16_GFLOPs']:.1f} "
-          "GFLOP/s.\n")
+    out = [machine_line(m), ""]
+    # Runs before 2026-12-16 recorded no weight bandwidth; their tables have no such column.
+    with_bw = any("GBps" in r for r in result["rows"])
     for preset in sorted({r["preset"] for r in result["rows"]}, reverse=True):
-        print(f"### {preset} preset\n")
-        print("| batch | method | ms/step (p25-p75) | ms/chunk (p25-p75) | GFLOP/s | % fp32 GEMM peak "
-              "| weight GB/s (% read) | max abs err vs uncached | peak RSS MB |")
-        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+        out += [f"{level} {preset} preset", "",
+                "| batch | method | ms/step (p25-p75) | ms/chunk (p25-p75) | GFLOP/s | % fp32 GEMM "
+                "peak |" + (" weight GB/s (% read) |" if with_bw else "") +
+                " max abs err vs uncached | peak RSS MB |",
+                "| --- | --- | --- | --- | --- | --- |" + (" --- |" if with_bw else "") +
+                " --- | --- |"]
         for r in result["rows"]:
             if r["preset"] != preset or "method" not in r:
                 continue
             if "step" not in r:
-                print(f"| {r['batch']} | {r['method']} | {r.get('skipped') or r.get('failed')} "
-                      "| | | | | | |")
+                out.append(f"| {r['batch']} | {r['method']} | {r.get('skipped') or r.get('failed')} "
+                           "| | | |" + (" |" if with_bw else "") + " | |")
                 continue
             err = r.get("max_abs_err_vs_uncached")
             pct = r["GFLOPs"] / m["gemm_fp32_GFLOPs"] * 100
             bw = f"{r['GBps']:.1f} ({r['fraction_of_read_bw'] * 100:.0f}%)" if "GBps" in r else ""
-            print(f"| {r['batch']} | {r['method']} | {ms(r['step'])} | {ms(r.get('chunk'))} | "
-                  f"{r['GFLOPs']:.1f} | {pct:.0f}% | {bw} | {'' if err is None else f'{err:.1e}'} | "
-                  f"{r['peak_rss_mb']:.0f} |")
-        print()
+            out.append(f"| {r['batch']} | {r['method']} | {ms(r['step'])} | {ms(r.get('chunk'))} | "
+                       f"{r['GFLOPs']:.1f} | {pct:.0f}% |" + (f" {bw} |" if with_bw else "") +
+                       f" {'' if err is None else f'{err:.1e}'} | {r['peak_rss_mb']:.0f} |")
+        out.append("")
     if result.get("paper_claim"):
-        print("### The paper's caching claim beside this run\n")
-        print("| preset | batch | FLOPs uncached | FLOPs cached | saving (paper: > 80%) | "
-              "cached PyTorch | fused PyTorch | native fp32 | paper |")
-        print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+        out += [f"{level} The paper's caching claim beside this run", "",
+                "| preset | batch | FLOPs uncached | FLOPs cached | saving (paper: > 80%) | "
+                "cached PyTorch | fused PyTorch | native fp32 | paper |",
+                "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
         for r in result["paper_claim"]:
-            speed = [f"{r[f'speedup_{m}']:.2f}x ({r[f'speedup_{m}_timing']})"
-                     if f"speedup_{m}" in r else "" for m in
+            speed = [f"{r[f'speedup_{k}']:.2f}x ({r[f'speedup_{k}_timing']})"
+                     if f"speedup_{k}" in r else "" for k in
                      ("cached_torch_fp32", "fused_torch_fp32", "native_fp32")]
-            print(f"| {r['preset']} | {r['batch']} | {r['flops_uncached'] / 1e9:.2f} G | "
-                  f"{r['flops_cached'] / 1e9:.2f} G | {r['flop_saving']:.1%} | "
-                  + " | ".join(speed) + " | 2x |")
-        print()
-    print("### Speed-ups (same run)\n")
-    print("| preset | batch | method | vs | per step | per chunk |")
-    print("| --- | --- | --- | --- | --- | --- |")
+            out.append(f"| {r['preset']} | {r['batch']} | {r['flops_uncached'] / 1e9:.2f} G | "
+                       f"{r['flops_cached'] / 1e9:.2f} G | {r['flop_saving']:.1%} | "
+                       + " | ".join(speed) + " | 2x |")
+        out.append("")
+    out += [f"{level} Speed-ups (same run)", "",
+            "| preset | batch | method | vs | per step | per chunk |",
+            "| --- | --- | --- | --- | --- | --- |"]
     for r in result["ratios"]:
         chunk = f"{r['speedup_chunk']:.2f}x" if "speedup_chunk" in r else ""
-        print(f"| {r['preset']} | {r['batch']} | {r['method']} | {r['vs']} | "
-              f"{r['speedup_step']:.2f}x | {chunk} |")
+        out.append(f"| {r['preset']} | {r['batch']} | {r['method']} | {r['vs']} | "
+                   f"{r['speedup_step']:.2f}x | {chunk} |")
+    return "\n".join(out)
+
+
+def before_after(pairs: list[tuple[str, str]]) -> str:
+    """A/B runs (the previous build's JSON, then the new one's): each method both sides."""
+    out = ["| preset, batch | method | before: ms/step | ms/chunk | after: ms/step | ms/chunk | "
+           "speed-up (chunk) |", "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    for base_name, dev_name in pairs:
+        base, dev = read(base_name), read(dev_name)
+        before = {(r["preset"], r["batch"], r["method"]): r for r in base["rows"] if "step" in r}
+        for r in dev["rows"]:
+            key = (r["preset"], r["batch"], r["method"])
+            if "step" not in r or key not in before or not r["method"].startswith("native"):
+                continue
+            b = before[key]
+            out.append(f"| {r['preset']}, {r['batch']} | {r['method']} | "
+                       f"{b['step']['median_s'] * 1e3:.2f} | {b['chunk']['median_s'] * 1e3:.1f} | "
+                       f"{r['step']['median_s'] * 1e3:.2f} | {r['chunk']['median_s'] * 1e3:.1f} | "
+                       f"{b['chunk']['median_s'] / r['chunk']['median_s']:.2f}x |")
+    return "\n".join(out)
+
+
+CONTENTION_ROWS = {"eager": "eager PyTorch (mode.sample)",
+                   "native_full": "compile_cached, pinned to {threads} threads",
+                   "native_auto": 'compile_cached, threads="auto" (default)',
+                   "native_one": "compile_cached, pinned to 1 thread"}
+
+
+def fmt3(x: float) -> str:
+    """About three significant figures, never an exponent."""
+    return f"{x:.0f}" if x >= 100 else f"{x:.1f}" if x >= 10 else f"{x:.2f}"
+
+
+def contention_table(result: dict) -> str:
+    def cell(t: dict) -> str:
+        digits = 0 if t["median_ms"] >= 100 else 1       # the quartiles as precise as the median
+        return (f"{t['median_ms']:.{digits}f} ({t['p25_ms']:.{digits}f}-"
+                f"{t['p75_ms']:.{digits}f})")
+    out = [f"| {result['preset']}, B={result['batch']}, ms/chunk (median, p25-p75) | beside the "
+           "neighbour | cores free |", "| --- | --- | --- |"]
+    out += [f"| {text.format(threads=result['threads'])} | {cell(result['busy'][key])} | "
+            f"{cell(result['free'][key])} |" for key, text in CONTENTION_ROWS.items()
+            if key in result["busy"]]
+    out.append(f"\nNeighbour: {result['neighbour']}; torch {result['torch']}.")
+    return "\n".join(out)
+
+
+def baselines_table(result: dict) -> str:
+    out = ["| preset | method | params total | params active | GFLOP / forward | ms / step | "
+           "ms / 10-step chunk |", "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    out += [f"| {r['preset']} | {r['method']} | {r['params_total'] / 1e6:.1f}M | "
+            f"{r['params_active'] / 1e6:.1f}M | {r['flops_per_forward'] / 1e9:.2f} | "
+            f"{r['step']['median_s'] * 1e3:.1f} | {r['chunk']['median_s'] * 1e3:.0f} |"
+            for r in result["rows"]]
+    return "\n".join(out)
+
+
+def int8_table(result: dict) -> str:
+    out = ["| preset | method | ms / step | ms / 10-step chunk | max abs action error vs uncached "
+           "fp32 | packed bytes | peak RSS |", "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    out += [f"| {r['preset']} | {r['method']} | {fmt3(r['step']['median_s'] * 1e3)} | "
+            f"{fmt3(r['chunk']['median_s'] * 1e3)} | {r['max_abs_err_vs_uncached']:.1e} | "
+            f"{r['compiled_bytes'] / 1e6:.1f} MB | {r['peak_rss_mb']:.0f} MB |"
+            for r in result["rows"] if "step" in r]
+    out.append("\n" + machine_line(result["machine"]))
+    return "\n".join(out)
+
+
+def ratio(result: dict, preset: str, batch: int, method: str, vs: str, timing: str) -> float | None:
+    for r in result["ratios"]:
+        if (r["preset"], r["batch"], r["method"], r["vs"]) == (preset, batch, method, vs):
+            return r.get(f"speedup_{timing}")
+    return None
+
+
+def row(result: dict, preset: str, batch: int, method: str) -> dict | None:
+    return next((r for r in result["rows"] if (r["preset"], r["batch"], r.get("method")) ==
+                 (preset, batch, method) and "step" in r), None)
+
+
+PYTORCH_METHODS = ("uncached_eager", "cached_torch_fp32", "fused_torch_fp32", "compiled_fp32",
+                   "compiled_bf16", "cached_torch_bf16")
+NATIVE_METHODS = ("native_fp32", "native_bf16", "native_int8", "native_bf16_compute",
+                  "native_int8_compute")
+
+
+def isa_targets(paper: dict, small: dict) -> str:
+    """The kernel issue's targets against the committed AVX-512/AMX run, and against any
+    committed run on an AVX2-only CPU (kernel_isa avx2) that timed W8A8."""
+    def verdict(value: float | None, ok: bool) -> str:
+        return "not measured" if value is None else "met" if ok else "missed"
+    out = ["| target | measured | |", "| --- | --- | --- |"]
+    b16 = ratio(paper, "paper", 1, "native_bf16_compute", "compiled_bf16", "chunk")
+    b16w = ratio(paper, "paper", 1, "native_bf16", "compiled_bf16", "chunk")
+    out.append(f"| AMX CPU, paper B=1 chunk: bf16 >= 1.3x torch.compile bf16 | {b16:.2f}x (bf16 "
+               f"compute; {b16w:.2f}x with fp32 activations) | {verdict(b16, b16 >= 1.3)} |")
+    i8 = ratio(paper, "paper", 1, "native_int8_compute", "compiled_bf16", "chunk")
+    out.append(f"| AMX CPU, paper B=1 chunk: int8 >= 2.0x torch.compile bf16 | {i8:.2f}x (W8A8) | "
+               f"{verdict(i8, i8 >= 2.0)} |")
+    bw = {m: row(paper, "paper", 1, m)["fraction_of_read_bw"]
+          for m in ("native_bf16_compute", "native_int8_compute")}
+    out.append(f"| ... each at >= 70% of the read bandwidth (one step) | bf16 "
+               f"{bw['native_bf16_compute']:.0%}, int8 {bw['native_int8_compute']:.0%} | bf16 "
+               f"{verdict(1, bw['native_bf16_compute'] >= 0.7)}, int8 "
+               f"{verdict(1, bw['native_int8_compute'] >= 0.7)} |")
+    b8 = {m: ratio(paper, "paper", 8, m, "compiled_bf16", "step")
+          for m in ("native_bf16_compute", "native_int8_compute")}
+    best8 = max(v for v in b8.values() if v is not None)
+    out.append(f"| AMX CPU, paper B=8: >= 1.3x torch.compile bf16 (step) | "
+               f"{b8['native_bf16_compute']:.2f}x (bf16), {b8['native_int8_compute']:.2f}x (int8) | "
+               f"{verdict(best8, best8 >= 1.3)} |")
+    chunk = {m: r["chunk"]["median_s"] for m in PYTORCH_METHODS + NATIVE_METHODS
+             if (r := row(small, "small", 1, m)) and r.get("chunk")}
+    torch_best = min((m for m in chunk if m in PYTORCH_METHODS), key=chunk.get)
+    native_best = min((m for m in chunk if m in NATIVE_METHODS), key=chunk.get)
+    sp = chunk[torch_best] / chunk[native_best]
+    out.append(f"| AMX CPU, small B=1 chunk: >= 2.5x the fastest PyTorch path | {sp:.2f}x "
+               f"({native_best} against {torch_best}) | {verdict(sp, sp >= 2.5)} |")
+    fastest = min((row(paper, "paper", 1, m) for m in NATIVE_METHODS
+                   if row(paper, "paper", 1, m)), key=lambda r: r["chunk"]["median_s"])
+    t = fastest["chunk"]["median_s"] * 1e3
+    out.append(f"| paper 10-step chunk <= 150 ms on 2 AMX cores | {t:.0f} ms ({fastest['method']})"
+               f" | {verdict(t, t <= 150)} |")
+    avx2 = [json.loads(f.read_text()) for f in sorted(RESULTS.rglob("*.json"))]
+    avx2 = [r for r in avx2 if isinstance(r.get("machine"), dict)
+            and r["machine"].get("kernel_isa") == "avx2"
+            and ratio(r, "paper", 1, "native_int8_compute", "native_fp32", "chunk") is not None]
+    if avx2:
+        v = ratio(avx2[-1], "paper", 1, "native_int8_compute", "native_fp32", "chunk")
+        out.append(f"| AVX2-only CPU: int8 W8A8 >= 1.5x native fp32 (paper B=1 chunk) | {v:.2f}x "
+                   f"| {verdict(v, v >= 1.5)} |")
+    else:
+        out.append("| AVX2-only CPU: int8 W8A8 >= 1.5x native fp32 | not measured: needs an "
+                   "AVX2-only CPU (no committed run with kernel_isa avx2 timed W8A8) | not measured |")
+    return "\n".join(out)
+
+
+# The README's blocks: key -> how to make it from the committed result files.
+BLOCKS = {
+    "isa_targets": lambda: isa_targets(read("isa_2026-12-16/inference_paper.json"),
+                                       read("isa_2026-12-16/inference_small.json")),
+    "isa_paper": lambda: inference_tables(read("isa_2026-12-16/inference_paper.json")),
+    "isa_small": lambda: inference_tables(read("isa_2026-12-16/inference_small.json")),
+    "caching_claim": lambda: inference_tables(
+        read("isa_2026-12-16/inference_caching_claim.json"), "####"),
+    "onnx_small": lambda: inference_tables(read("isa_2026-12-16/inference_onnx_small.json"), "####"),
+    "onnx_paper": lambda: inference_tables(read("isa_2026-12-16/inference_onnx_paper.json"), "####"),
+    "train": lambda: train_tables(read("train.json")),
+    "epyc": lambda: inference_tables(read("inference.json")),
+    "before_after": lambda: before_after([("ab_2026-12-15/small_base.json",
+                                           "ab_2026-12-15/small_dev.json"),
+                                          ("ab_2026-12-15/paper_base.json",
+                                           "ab_2026-12-15/paper_dev.json")]),
+    "contention": lambda: contention_table(read("contention.json")),
+    "baselines": lambda: baselines_table(read("baselines.json")),
+    "int8": lambda: int8_table(read("int8.json")),
+}
+
+
+def replace_blocks(body: str, texts: dict[str, str]) -> str:
+    for key, text in texts.items():
+        begin, end = f"<!-- BENCH:{key} -->", f"<!-- /BENCH:{key} -->"
+        if begin not in body or end not in body:
+            raise SystemExit(f"bench/README.md has no {begin} ... {end} block")
+        start, stop = body.index(begin) + len(begin), body.index(end)
+        body = body[:start] + "\n" + text + "\n" + body[stop:]
+    return body
+
+
+def check(readme: Path) -> int:
+    body = readme.read_text()
+    stale = [key for key, make in BLOCKS.items() if replace_blocks(body, {key: make()}) != body]
+    marked = [part.split(" -->")[0] for part in body.split("<!-- BENCH:")[1:]]
+    stale += [f"{key} (no renderer)" for key in marked if key not in BLOCKS]
+    if stale:
+        print(f"stale blocks of {readme} (python bench/report.py --write): {stale}",
+              file=sys.stderr)
+        return 1
+    print(f"all {len(BLOCKS)} blocks of {readme.name} match bench/results/")
+    return 0
+
+
+def render(path: Path) -> str:
+    result = json.loads(path.read_text())
+    if result["rows"] and "steps_per_s" in result["rows"][0]:
+        return train_tables(result)
+    return inference_tables(result)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("result", nargs="?", default=str(RESULTS / "inference.json"))
+    p.add_argument("--write", action="store_true", help="rewrite the README's blocks")
+    p.add_argument("--check", action="store_true", help="fail if a README block is stale")
+    p.add_argument("--readme", default=str(HERE / "README.md"))
+    args = p.parse_args(argv)
+    readme = Path(args.readme)
+    if args.check:
+        return check(readme)
+    if args.write:
+        readme.write_text(replace_blocks(readme.read_text(),
+                                         {k: make() for k, make in BLOCKS.items()}))
+        print(f"updated {readme}: {', '.join(BLOCKS)}")
+        return 0
+    print(render(Path(args.result)))
+    return 0
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else str(Path(__file__).parent / "results" / "inference.json"))
+    sys.exit(main())

@@ -2,6 +2,7 @@
 form the report reads back exactly (curves, episodes, summaries), and the report refuses what
 would not rebuild (a run of another commit, episodes that contradict the summary, a stale block)."""
 
+import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -9,9 +10,19 @@ from pathlib import Path
 import pytest
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
-sys.path.insert(0, str(EXPERIMENTS))
+sys.path.insert(0, str(EXPERIMENTS))       # the scripts import their neighbours by name
 import collect_results  # noqa: E402
-import report  # noqa: E402
+
+
+def script(path: Path, name: str):
+    """A script as a module under a name of its own (bench/ has a report.py too)."""
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+report = script(EXPERIMENTS / "report.py", "experiments_report")
 
 
 def fake_run(runs: Path, name: str, seed: int, git: str, successes: dict[str, list[bool]]) -> Path:
