@@ -1,4 +1,4 @@
-"""The `mode` command line: info, collect, train, eval, demo, bench."""
+"""The `mode` command line: info, collect, train, eval, demo, bench, convert."""
 
 from __future__ import annotations
 
@@ -98,7 +98,7 @@ def rollout_hook(episodes: int, data: list[str], out: str) -> Any:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from mode.data import DemoDataset
+    from mode.data import open_dataset
     from mode.train import Trainer, prepare_run
 
     overrides = parse_overrides(args.overrides)
@@ -121,9 +121,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         if args.val_data:
             keys = ([run.policy.config.state_key] if run.policy.config.state_key else []) + \
                 [f"{c}_image" for c in run.policy.config.cameras]
-            val = DemoDataset(args.val_data, keys, chunk=run.policy.config.model.action_horizon,
-                              goal_key=run.policy.config.state_key
-                              if run.policy.config.goal == "state" else None)
+            val = open_dataset(args.val_data, keys, chunk=run.policy.config.model.action_horizon,
+                               goal_key=run.policy.config.state_key
+                               if run.policy.config.goal == "state" else None)
         hook = rollout_hook(args.val_rollouts, args.data, args.out) if args.val_rollouts else None
         if (val is not None or hook is not None) and not run.train_config.val_every:
             raise ValueError("--val-data / --val-rollouts need --val-every N (steps)")
@@ -193,6 +193,31 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_convert(args: argparse.Namespace) -> int:
+    """HDF5 demonstrations -> a LeRobotDataset v3 folder, or a v3 folder -> HDF5."""
+    from mode.data import DatasetError
+    from mode.data.lerobot_v3 import is_v3_dataset
+    from mode.data.lerobot_v3_writer import hdf5_to_v3, v3_to_hdf5
+    src, out = Path(args.src), Path(args.out)
+    try:
+        if src.is_dir():
+            if not is_v3_dataset(src):
+                raise DatasetError(f"{src}: a folder without meta/info.json (not a v3 dataset)")
+            n = v3_to_hdf5(src, out)
+            print(f"wrote {n} episodes to {out} (HDF5)")
+        elif src.is_file():
+            if args.fps is None:
+                raise SystemExit("mode convert: --fps is required for HDF5 -> v3 (the files do "
+                                 "not record their control rate; Meta-World's is 80, LIBERO's 20)")
+            n = hdf5_to_v3(src, out, fps=args.fps, video=args.video)
+            print(f"wrote {n} episodes to {out} (LeRobotDataset v3)")
+        else:
+            raise DatasetError(f"{src}: no such file or folder")
+    except (DatasetError, ValueError) as err:
+        raise SystemExit(f"mode convert: {err}") from None
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from mode.demo import run_demo
 
@@ -219,10 +244,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="mode", description="MoDE diffusion policies")
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("info", help="print the native build and the installed version")
-    train = sub.add_parser("train", help="train a MoDE policy on HDF5 demonstrations")
+    train = sub.add_parser("train", help="train a MoDE policy on HDF5 or LeRobot v3 demonstrations")
     train.add_argument("--data", action="append", required=True,
-                       help="robomimic/LIBERO-layout HDF5 file, FILE:WEIGHT for a mixture "
-                            "member (repeat --data)")
+                       help="robomimic/LIBERO-layout HDF5 file or local LeRobotDataset v3 "
+                            "folder; PATH:WEIGHT for a mixture member (repeat --data)")
     train.add_argument("--init", default=None,
                        help="fine-tune: start from this saved policy (its config and stats)")
     train.add_argument("--member", type=int, default=None,
@@ -304,6 +329,14 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--eval-episodes", type=positive(int), default=5)
     demo.add_argument("--workers", type=int, default=2)
     demo.add_argument("--fresh", action="store_true", help="recollect even if demos exist")
+    convert = sub.add_parser("convert", help="HDF5 demonstrations <-> LeRobotDataset v3 "
+                                             "(direction from SRC: a file or a v3 folder)")
+    convert.add_argument("src", help="an HDF5 file (-> v3 folder) or a v3 folder (-> HDF5)")
+    convert.add_argument("out", help="the folder (v3) or file (HDF5) to write")
+    convert.add_argument("--fps", type=positive(int), default=None,
+                         help="HDF5 -> v3: the demonstrations' control rate")
+    convert.add_argument("--video", action="store_true",
+                         help="HDF5 -> v3: cameras as AV1 mp4 (lossy) instead of PNG frames")
     bench = sub.add_parser("bench", help="a one-minute side-by-side of MoDE inference on this "
                                          "CPU: PyTorch against compile_cached in each format")
     bench.add_argument("--presets", default="small,paper", help="comma-separated presets")
@@ -341,6 +374,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"mode {args.command}: needs the simulator extra: pip install "
                   "\"mode-policy[sim]\" (metaworld, mujoco, gymnasium)", file=sys.stderr)
             return 2
+    if args.command == "convert":
+        return cmd_convert(args)
     return {"collect": cmd_collect, "eval": cmd_eval, "demo": cmd_demo}[args.command](args)
 
 

@@ -119,6 +119,20 @@ class NormStats:
         return cls(torch.tensor(lo, dtype=torch.float32), torch.tensor(hi, dtype=torch.float32),
                    mean, std)
 
+    @classmethod
+    def from_lerobot(cls, stats: dict, state_features: dict[str, str]) -> "NormStats":
+        """From a LeRobot meta/stats.json ({feature: {min, max, mean, std, ...}}): actions from
+        "action", each state key from its feature (e.g. {"state": "observation.state"})."""
+        def get(feature: str, kind: str) -> Tensor:
+            try:
+                return torch.tensor(stats[feature][kind], dtype=torch.float32).reshape(-1)
+            except KeyError:
+                raise ValueError(f"LeRobot statistics have no {feature}/{kind}; they cover "
+                                 f"{sorted(stats)}") from None
+        return cls(get("action", "min"), get("action", "max"),
+                   {k: get(f, "mean") for k, f in state_features.items()},
+                   {k: get(f, "std") for k, f in state_features.items()})
+
     def normalize_actions(self, a: Tensor, member: Member = None) -> Tensor:
         lo, hi = self._row(self.action_min, member, a), self._row(self.action_max, member, a)
         return 2 * (a - lo) / (hi - lo).clamp_min(MIN_RANGE) - 1

@@ -10,7 +10,7 @@ from typing import Any
 
 import torch
 
-from ..data import DemoDataset, NormStats
+from ..data import DemoDataset, NormStats, open_dataset
 from ..data.mixture import MixtureDataset
 from ..nn import count_parameters
 from ..nn.registry import architecture_of, config_from_dict
@@ -140,7 +140,8 @@ def prepare_run(data: "str | Path | list", out: str | Path, preset: str = "small
                 member: int | None = None) -> PreparedRun:
     """Dataset, normalisation statistics, policy and TrainConfig for a run directory.
 
-    `data`: one HDF5 path, or a list of paths / (path, weight) pairs for a dataset mixture
+    `data`: one HDF5 file or LeRobotDataset v3 folder (mode.data.open_dataset), or a list of
+    them / (path, weight) pairs for a dataset mixture
     (per-member statistics, padded sizes, sampling by weight; see mode.data.mixture).
     `init_from`: a saved policy to start from (fine-tuning) instead of a new one; its config and
     normalisation statistics are kept, and for a mixture policy `member` names the member the
@@ -159,8 +160,8 @@ def prepare_run(data: "str | Path | list", out: str | Path, preset: str = "small
         config, stats = policy.config, policy.stats
         obs_keys = ([config.state_key] if config.state_key else []) + \
             [f"{c}_image" for c in config.cameras]
-        members = [DemoDataset(p, obs_keys, chunk=config.model.action_horizon,
-                               goal_key=config.state_key if config.goal == "state" else None)
+        members = [open_dataset(p, obs_keys, chunk=config.model.action_horizon,
+                                goal_key=config.state_key if config.goal == "state" else None)
                    for p, _ in specs]
         if stats.is_mixture:
             if member is None or len(members) != 1:
@@ -177,8 +178,8 @@ def prepare_run(data: "str | Path | list", out: str | Path, preset: str = "small
         policy.train()
     else:
         obs_keys = ([state_key] if state_key else []) + [f"{c}_image" for c in cameras]
-        members = [DemoDataset(p, obs_keys, chunk=chunk,
-                               goal_key=state_key if goal == "state" else None)
+        members = [open_dataset(p, obs_keys, chunk=chunk,
+                                goal_key=state_key if goal == "state" else None)
                    for p, _ in specs]
         if len(members) == 1:
             dataset = members[0]
