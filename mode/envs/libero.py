@@ -114,7 +114,7 @@ class LiberoTask:
         raw = self.env.set_init_state(self.init_states[(layout_seed % 1000) % len(self.init_states)])
         for _ in range(SETTLE_STEPS):
             raw, _, _, _ = self.env.step([0.0] * 6 + [-1.0])
-        self.t = 0
+        self.t, self.reward = 0, 0.0
         self._last = raw
         return raw
 
@@ -122,8 +122,9 @@ class LiberoTask:
         action = np.asarray(action, dtype=np.float64).reshape(-1)
         if action.shape != (7,) or not np.isfinite(action).all():
             raise ValueError(f"{self.name}: action must be 7 finite numbers, got {action!r}")
-        raw, _, done, _ = self.env.step(action.tolist())
+        raw, reward, done, _ = self.env.step(action.tolist())
         self.t += 1
+        self.reward = float(reward)
         self._last = raw
         success = bool(done)                     # LIBERO's env is done exactly at success
         return raw, success, success or self.t >= self.max_steps

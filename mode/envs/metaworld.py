@@ -151,7 +151,7 @@ class MetaWorldTask:
     def reset(self, seed: int) -> dict[str, np.ndarray]:
         self.env.seed(int(seed))
         state, _ = self.env.reset()
-        self.t = 0
+        self.t, self.reward = 0, 0.0
         return self.observe(state)
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool, bool]:
@@ -160,8 +160,9 @@ class MetaWorldTask:
         if action.shape != (ACTION_DIM,) or not np.isfinite(action).all():
             raise ValueError(f"{self.name}: action must be {ACTION_DIM} finite numbers, got "
                              f"{action!r}")
-        state, _, _, truncated, info = self.env.step(np.clip(action, -1.0, 1.0))
+        state, reward, _, truncated, info = self.env.step(np.clip(action, -1.0, 1.0))
         self.t += 1
+        self.reward = float(reward)                # the last step's (lerobot-eval's metrics)
         success = bool(info["success"])
         return self.observe(state), success, success or truncated or self.t >= self.max_steps
 

@@ -10,7 +10,8 @@ eval_info.json (format "mode-eval/1"):
    "async" (the AsyncPolicy settings, or null), "control_hz", "tasks",
    "seeds", "episodes_per_task",
    "episodes": [{"task", "seed", "episode", "layout_seed", "success", "length", "wall_s",
-                 "step_ms_mean", "replans", "replan_ms_median", "error", "video"}],
+                 "step_ms_mean", "replans", "replan_ms_median", "sum_reward", "max_reward",
+                 "error", "video"}],
    "per_task": {task: {"success_mean", "success_std", "per_seed", "mean_length", "episodes"}},
    "per_seed": {seed: success over tasks},
    "aggregate": {"success_mean", "success_std", "episodes", "failed_with_error", "wall_s",
@@ -18,12 +19,13 @@ eval_info.json (format "mode-eval/1"):
                  "step_ms_p50", "step_ms_p99" (over every control step of every episode),
                  "step_ms_p99_steady", "step_ms_max_steady" (without each episode's first
                  step, which waits for the first chunk)},
-   "machine": {...}}
+   "overall", "per_group": lerobot-eval's fields (mode.eval.lerobot_info), "machine": {...}}
+Beside it, lerobot_eval_info.json holds lerobot-eval's eval_info exactly (its "per_task" list
+would collide with mode's "per_task" dict here). Both are strict JSON: no value is a bare NaN.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import time
@@ -35,6 +37,7 @@ import numpy as np
 from ..envs.runner import EpisodePool
 from ..inference import AsyncPolicy, compile_cached
 from ..policy import MoDEPolicy
+from .lerobot_info import lerobot_eval_info, strict_json
 from .plots import plot_success
 
 FORMAT = "mode-eval/1"
@@ -56,6 +59,7 @@ def rollout(env: Any, agent: Any, layout_seed: int, video: str | None = None,
     frames = [env.render(video_camera, video_size)] if video else []
     step_s: list[float] = []
     replan_s: list[float] = []
+    rewards: list[float] = []
     success = done = False
     t0 = time.perf_counter()
     tick = t0
@@ -69,6 +73,8 @@ def rollout(env: Any, agent: Any, layout_seed: int, video: str | None = None,
         if replans:
             replan_s.append(dt)
         obs, success, done = env.step(np.asarray(action, dtype=np.float64).reshape(-1))
+        if getattr(env, "reward", None) is not None:
+            rewards.append(env.reward)
         if video:
             frames.append(env.render(video_camera, video_size))
         if control_hz:
@@ -79,6 +85,8 @@ def rollout(env: Any, agent: Any, layout_seed: int, video: str | None = None,
            "step_ms": [1e3 * s for s in step_s],
            "replan_ms": [1e3 * s for s in replan_s],
            "replan_ms_median": 1e3 * float(np.median(replan_s)) if replan_s else None,
+           "sum_reward": float(np.sum(rewards)) if rewards else None,
+           "max_reward": float(np.max(rewards)) if rewards else None,
            "video": None}
     if video:
         out["video"] = write_video(video, frames)
@@ -197,7 +205,7 @@ def run_evaluation(factory: str, factory_args: dict[str, Any], jobs: list[dict],
             if result is None:
                 record.update(success=False, length=0, wall_s=None, step_ms_mean=None,
                               replans=0, replan_ms=[], step_ms=[], replan_ms_median=None,
-                              video=None)
+                              sum_reward=None, max_reward=None, video=None)
             else:
                 record.update(result)
             record["error"] = error
@@ -216,9 +224,13 @@ def run_evaluation(factory: str, factory_args: dict[str, Any], jobs: list[dict],
         e.pop("replan_ms", None)
         e.pop("step_ms", None)
     info["episodes"] = episodes
+    lerobot = lerobot_eval_info(episodes, tasks, str(meta.get("benchmark", "mode")),
+                                info["aggregate"]["wall_s"])
+    info["overall"], info["per_group"] = lerobot["overall"], lerobot["per_group"]
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "eval_info.json").write_text(json.dumps(info, indent=2) + "\n")
+        (out / "eval_info.json").write_text(strict_json(info) + "\n")
+        (out / "lerobot_eval_info.json").write_text(strict_json(lerobot) + "\n")
         info["plot"] = plot_success(info, out / "success.png")
     return info
 

@@ -32,12 +32,17 @@ class PolicyConfig(DictConfig):
     cameras: list[str] = field(default_factory=list)
     """Camera names; dataset key "<camera>_image" [T, H, W, 3] uint8."""
     image_size: int = 128
+    """Side of the square images the encoders see; others are centre-cropped to a square and
+    resized (mode.policy.processor.fit_image)."""
     resnet_depth: int = 18
     goal: str = "task"
     """"task": instructions through goal_encoder; "state": a goal state (normalised like the state)."""
     goal_encoder: str = "task-table"
     task_dim: int = 512
     task_vocab: list[str] = field(default_factory=list)
+    task_names: list[str] = field(default_factory=list)
+    """The training dataset's tasks by LeRobot task_index (v3 datasets), so that a batch may
+    name its goal by "task_index"; empty for HDF5 data."""
     steps: int = 10
     schedule: str = "exponential"
     sigma_min: float = 1e-3

@@ -28,6 +28,7 @@ from ..inference import ActionQueue
 from ..nn.encoders import FiLMResNet, random_shift
 from ..nn.registry import build_denoiser
 from .checkpoint import check_weights, read_checkpoint, write_checkpoint
+from .processor import lerobot_inputs
 from .config import PolicyConfig
 from .language import FrozenTextEncoder, TaskTable
 
@@ -77,6 +78,7 @@ class MoDEPolicy(ActionQueue, nn.Module):
         cfg = self.config
         if not isinstance(obs, dict):
             raise ValueError(f"observation: expected a dict, got {type(obs).__name__}")
+        obs = lerobot_inputs(obs, cfg)
         ranks = {f"observation.images.{c}": 3 for c in cfg.cameras}
         if cfg.state_key:
             ranks["observation.state"] = 1
@@ -214,7 +216,10 @@ class MoDEPolicy(ActionQueue, nn.Module):
         """batch: observation keys + "action" [B, chunk, A] (+ "action_mask" [B, chunk]).
 
         `generator`: a torch.Generator or a mode.utils.draws.BatchDraws (a data-parallel shard);
-        `mask_total`: real action steps over all shards (see EDM.loss)."""
+        `mask_total`: real action steps over all shards (see EDM.loss). LeRobot's keys
+        (action_is_pad, observation.image, task_index) are accepted (mode.policy.processor)."""
+        if isinstance(batch, dict):
+            batch = lerobot_inputs(batch, self.config)
         B = self.check_observation(batch)
         actions = batch.get("action")
         shape = (B, self.config.model.action_horizon, self.config.action_dim)

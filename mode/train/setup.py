@@ -189,6 +189,8 @@ def prepare_run(data: "str | Path | list", out: str | Path, preset: str = "small
             stats = dataset.stats([state_key] if state_key else [])
         policy_fields = dict(routed["policy"])
         policy_fields.setdefault("task_vocab", sorted(set(dataset.instructions.values())))
+        if hasattr(dataset, "tasks"):             # a LeRobot v3 dataset: its task_index order
+            policy_fields.setdefault("task_names", list(dataset.tasks))
         state_dim = dataset.obs_shapes[state_key][0] if state_key else 0
         config = PolicyConfig.create(
             preset, state_dim=state_dim, action_dim=dataset.action_dim, chunk=chunk,

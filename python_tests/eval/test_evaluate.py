@@ -58,6 +58,17 @@ def test_eval_info_schema_with_compiled_policy_in_workers(reach_data, tmp_path):
     assert len({e["layout_seed"] for e in saved["episodes"]}) == 4
     task = saved["per_task"]["reach-v3"]
     assert set(task["per_seed"]) == {"0", "1"} and 0 <= task["success_mean"] <= 1
+    # lerobot-eval's fields: beside mode's, and exactly in lerobot_eval_info.json.
+    lerobot = json.loads((out / "lerobot_eval_info.json").read_text())
+    assert saved["overall"] == lerobot["overall"] and saved["per_group"] == lerobot["per_group"]
+    successes = [e["success"] for e in saved["episodes"]]
+    assert lerobot["overall"]["pc_success"] == pytest.approx(100 * np.mean(successes))
+    assert lerobot["overall"]["n_episodes"] == 4
+    assert lerobot["per_task"][0]["task_group"] == "metaworld" and lerobot["per_task"][0]["task_id"] == 0
+    metrics = lerobot["per_task"][0]["metrics"]
+    assert metrics["successes"] == successes
+    assert metrics["sum_rewards"] == [e["sum_reward"] for e in saved["episodes"]]
+    assert all(e["max_reward"] <= e["sum_reward"] + 1e-9 for e in saved["episodes"])
     agg = saved["aggregate"]
     assert agg["episodes"] == 4 and agg["replan_ms_median"] > 0 and agg["wall_s"] > 0
     videos = [e["video"] for e in saved["episodes"] if e["video"]]

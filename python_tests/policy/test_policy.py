@@ -130,8 +130,11 @@ def test_image_policy_with_film_resnet(tmp_path):
     assert policy.image_encoders["corner"].films[0].weight.grad.abs().sum() > 0
     obs = {k: v for k, v in batch.items() if not k.startswith("action")}
     assert policy.predict_action_chunk(obs).shape == (4, 5, 3)
+    # Another size is fitted (mode.policy.processor); another channel count is refused.
+    assert policy.predict_action_chunk(
+        {**obs, "observation.images.corner": torch.zeros(4, 3, 16, 16)}).shape == (4, 5, 3)
     with pytest.raises(ValueError, match="observation.images.corner: expected shape"):
-        policy.predict_action_chunk({**obs, "observation.images.corner": torch.zeros(4, 3, 16, 16)})
+        policy.predict_action_chunk({**obs, "observation.images.corner": torch.zeros(4, 1, 32, 32)})
 
 
 @pytest.mark.parametrize("depth", [18, 50])
