@@ -1,4 +1,5 @@
-"""Normalisation statistics: actions min-max to [-1, 1], states mean-std; saved with the policy.
+"""Normalisation statistics: actions min-max to [-1, 1], states mean-std or min-max to [-1, 1]
+(the policy's state_norm); saved with the policy.
 
 Statistics are computed once by streaming the demonstrations (no full load) and travel with the
 checkpoint; a policy without them refuses to run instead of silently acting un-normalised.
@@ -34,6 +35,8 @@ class NormStats:
     state_std: dict[str, Tensor] = field(default_factory=dict)
     action_dims: Tensor | None = None                        # [M] real sizes (mixtures)
     state_dims: dict[str, Tensor] = field(default_factory=dict)
+    state_min: dict[str, Tensor] = field(default_factory=dict)   # for state_norm="min_max"
+    state_max: dict[str, Tensor] = field(default_factory=dict)
 
     @property
     def n_members(self) -> int:
@@ -56,12 +59,15 @@ class NormStats:
         def pad(ts: list[Tensor], fill: float) -> Tensor:
             n = max(t.shape[0] for t in ts)
             return torch.stack([torch.cat([t, t.new_full((n - t.shape[0],), fill)]) for t in ts])
+        ranged = {k for k in keys if all(k in m.state_min for m in members)}
         return cls(pad([m.action_min for m in members], -1.0),
                    pad([m.action_max for m in members], 1.0),
                    {k: pad([m.state_mean[k] for m in members], 0.0) for k in keys},
                    {k: pad([m.state_std[k] for m in members], 1.0) for k in keys},
                    torch.tensor([m.action_min.shape[0] for m in members]),
-                   {k: torch.tensor([m.state_mean[k].shape[0] for m in members]) for k in keys})
+                   {k: torch.tensor([m.state_mean[k].shape[0] for m in members]) for k in keys},
+                   {k: pad([m.state_min[k] for m in members], -1.0) for k in ranged},
+                   {k: pad([m.state_max[k] for m in members], 1.0) for k in ranged})
 
     def _row(self, t: Tensor, member: Member, like: Tensor) -> Tensor:
         """The statistics row(s) for `member`, shaped to broadcast against `like` [B, ..., n]."""
@@ -95,11 +101,12 @@ class NormStats:
                 raise ValueError(f"member {m}: these statistics have one dataset")
             return self
         a = int(self.action_dims[m])
+
+        def rows(d: dict[str, Tensor]) -> dict[str, Tensor]:
+            return {k: v[m, : int(self.state_dims[k][m])].clone() for k, v in d.items()}
         return NormStats(self.action_min[m, :a].clone(), self.action_max[m, :a].clone(),
-                         {k: v[m, : int(self.state_dims[k][m])].clone()
-                          for k, v in self.state_mean.items()},
-                         {k: v[m, : int(self.state_dims[k][m])].clone()
-                          for k, v in self.state_std.items()})
+                         rows(self.state_mean), rows(self.state_std),
+                         state_min=rows(self.state_min), state_max=rows(self.state_max))
 
     @classmethod
     def compute(cls, dataset: DemoDataset, state_keys: list[str]) -> "NormStats":
@@ -107,17 +114,21 @@ class NormStats:
         for a in dataset.iter_arrays("actions"):
             lo = a.min(0) if lo is None else np.minimum(lo, a.min(0))
             hi = a.max(0) if hi is None else np.maximum(hi, a.max(0))
-        mean, std = {}, {}
+        mean, std, smin, smax = {}, {}, {}, {}
         for key in state_keys:
-            n, s1, s2 = 0, 0.0, 0.0
+            n, s1, s2, x_lo, x_hi = 0, 0.0, 0.0, None, None
             for x in dataset.iter_arrays(key):
                 x = x.reshape(len(x), -1)
                 n, s1, s2 = n + len(x), s1 + x.sum(0), s2 + (x * x).sum(0)
+                x_lo = x.min(0) if x_lo is None else np.minimum(x_lo, x.min(0))
+                x_hi = x.max(0) if x_hi is None else np.maximum(x_hi, x.max(0))
             m = s1 / n
             mean[key] = torch.tensor(m, dtype=torch.float32)
             std[key] = torch.tensor(np.sqrt(np.maximum(s2 / n - m * m, 0.0)), dtype=torch.float32)
+            smin[key] = torch.tensor(x_lo, dtype=torch.float32)
+            smax[key] = torch.tensor(x_hi, dtype=torch.float32)
         return cls(torch.tensor(lo, dtype=torch.float32), torch.tensor(hi, dtype=torch.float32),
-                   mean, std)
+                   mean, std, state_min=smin, state_max=smax)
 
     @classmethod
     def from_lerobot(cls, stats: dict, state_features: dict[str, str]) -> "NormStats":
@@ -131,7 +142,9 @@ class NormStats:
                                  f"{sorted(stats)}") from None
         return cls(get("action", "min"), get("action", "max"),
                    {k: get(f, "mean") for k, f in state_features.items()},
-                   {k: get(f, "std") for k, f in state_features.items()})
+                   {k: get(f, "std") for k, f in state_features.items()},
+                   state_min={k: get(f, "min") for k, f in state_features.items()},
+                   state_max={k: get(f, "max") for k, f in state_features.items()})
 
     def normalize_actions(self, a: Tensor, member: Member = None) -> Tensor:
         lo, hi = self._row(self.action_min, member, a), self._row(self.action_max, member, a)
@@ -141,19 +154,36 @@ class NormStats:
         lo, hi = self._row(self.action_min, member, a), self._row(self.action_max, member, a)
         return (a + 1) / 2 * (hi - lo).clamp_min(MIN_RANGE) + lo
 
-    def normalize_state(self, key: str, x: Tensor, member: Member = None) -> Tensor:
+    def state_affine(self, key: str, norm: str = "mean_std") -> tuple[Tensor, Tensor]:
+        """(shift, scale) with normalised = (x - shift) / scale: (mean, std) for "mean_std";
+        the range's centre and half-width for "min_max" (to [-1, 1], as the actions)."""
         if key not in self.state_mean:
             raise KeyError(f"no normalisation statistics for state {key!r}; have "
                            f"{sorted(self.state_mean)}")
-        mean = self._row(self.state_mean[key], member, x)
-        std = self._row(self.state_std[key], member, x)
-        return (x - mean) / std.clamp_min(MIN_STD)
+        if norm == "mean_std":
+            return self.state_mean[key], self.state_std[key].clamp_min(MIN_STD)
+        if norm != "min_max":
+            raise ValueError(f"state normalisation {norm!r}: 'mean_std' or 'min_max'")
+        if key not in self.state_min:
+            raise ValueError(f"state_norm='min_max' needs the state's min / max, which these "
+                             f"statistics lack (computed before mode kept them); recompute them "
+                             f"with NormStats.compute")
+        lo, hi = self.state_min[key], self.state_max[key]
+        return (hi + lo) / 2, ((hi - lo) / 2).clamp_min(MIN_RANGE / 2)
+
+    def normalize_state(self, key: str, x: Tensor, member: Member = None,
+                        norm: str = "mean_std") -> Tensor:
+        shift, scale = self.state_affine(key, norm)
+        return (x - self._row(shift, member, x)) / self._row(scale, member, x)
 
     def to_tensors(self) -> dict[str, Tensor]:
         out = {"action.min": self.action_min, "action.max": self.action_max}
         for key in self.state_mean:
             out[f"state.{key}.mean"] = self.state_mean[key]
             out[f"state.{key}.std"] = self.state_std[key]
+            if key in self.state_min:
+                out[f"state.{key}.min"] = self.state_min[key]
+                out[f"state.{key}.max"] = self.state_max[key]
         if self.is_mixture:
             out["action.dims"] = self.action_dims
             for key, dims in self.state_dims.items():
@@ -164,15 +194,22 @@ class NormStats:
     def from_tensors(cls, tensors: dict[str, Tensor]) -> "NormStats":
         if "action.min" not in tensors or "action.max" not in tensors:
             raise ValueError("normalisation statistics: missing action.min / action.max")
-        mean, std, dims = {}, {}, {}
+        mean, std, dims, smin, smax = {}, {}, {}, {}, {}
+        kinds = {"mean": mean, "std": std, "dims": dims, "min": smin, "max": smax}
         for name, t in tensors.items():
             if name.startswith("state."):
                 key, kind = name[len("state."):].rsplit(".", 1)
-                {"mean": mean, "std": std, "dims": dims}[kind][key] = t
+                if kind not in kinds:
+                    raise ValueError(f"normalisation statistics: unknown entry {name!r}")
+                kinds[kind][key] = t
         if set(mean) != set(std):
             raise ValueError(f"normalisation statistics: mean keys {sorted(mean)} != std keys "
                              f"{sorted(std)}")
         lo = tensors["action.min"]
         if lo.dim() == 2 and ("action.dims" not in tensors or set(dims) != set(mean)):
             raise ValueError("normalisation statistics: a mixture without its member sizes")
-        return cls(lo, tensors["action.max"], mean, std, tensors.get("action.dims"), dims)
+        if set(smin) != set(smax) or not set(smin) <= set(mean):
+            raise ValueError(f"normalisation statistics: state min keys {sorted(smin)} / max "
+                             f"keys {sorted(smax)} do not match the states {sorted(mean)}")
+        return cls(lo, tensors["action.max"], mean, std, tensors.get("action.dims"), dims,
+                   smin, smax)

@@ -13,6 +13,7 @@ from .language import FrozenTextEncoder
 
 FORMAT_VERSION = 1
 GOALS = ("task", "state")
+STATE_NORMS = ("mean_std", "min_max")
 
 
 @dataclass
@@ -51,6 +52,9 @@ class PolicyConfig(DictConfig):
     """Actions executed from each predicted chunk before replanning (the paper: the whole chunk)."""
     shift_pad: int = 4
     """DrQ random-shift padding in training (0 disables)."""
+    state_norm: str = "mean_std"
+    """How states (and goal states) are normalised: "mean_std" (mode's default) or "min_max"
+    to [-1, 1] (LeRobot's diffusion-policy default for states). Actions are always min-max."""
     format_version: int = FORMAT_VERSION
 
     def __post_init__(self) -> None:
@@ -70,6 +74,8 @@ class PolicyConfig(DictConfig):
             raise ValueError(f"PolicyConfig: {e}") from None
         if self.goal not in GOALS:
             fail("goal", f"must be one of {GOALS}")
+        if self.state_norm not in STATE_NORMS:
+            fail("state_norm", f"must be one of {STATE_NORMS}")
         if self.state_key is None and not self.cameras:
             fail("cameras", "a policy needs a state or at least one camera")
         if self.resnet_depth not in (18, 50):

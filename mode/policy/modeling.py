@@ -70,6 +70,7 @@ class MoDEPolicy(ActionQueue, nn.Module):
             if mean is None or mean.shape[-1] != cfg.state_dim:
                 raise ValueError(f"normalisation statistics lack state {cfg.state_key!r} of size "
                                  f"{cfg.state_dim}")
+            stats.state_affine(cfg.state_key, cfg.state_norm)   # min_max needs min / max
 
     # ---- observations -------------------------------------------------------------------
     def prepare_observation(self, obs: dict[str, Any]) -> tuple[dict[str, Any], bool]:
@@ -180,7 +181,8 @@ class MoDEPolicy(ActionQueue, nn.Module):
         x = obs[key]
         if x.shape[-1] < self.config.state_dim:
             x = torch.nn.functional.pad(x, (0, self.config.state_dim - x.shape[-1]))
-        return self.stats.normalize_state(self.config.state_key, x, self._member(obs))
+        return self.stats.normalize_state(self.config.state_key, x, self._member(obs),
+                                          self.config.state_norm)
 
     def goal_embedding(self, obs: dict[str, Any]) -> Tensor:
         cfg = self.config

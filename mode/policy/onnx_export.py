@@ -8,7 +8,7 @@ from typing import Any
 
 import torch
 
-from ..data.normalize import MIN_RANGE, MIN_STD
+from ..data.normalize import MIN_RANGE
 from ..inference.onnx_export import export_denoiser
 from ..nn import MoDE
 from .modeling import MoDEPolicy
@@ -28,10 +28,11 @@ def policy_description(policy: MoDEPolicy, tasks: list[str] | None) -> dict[str,
     if stats.is_mixture:
         raise ValueError("export_onnx: mixture policies (several datasets' statistics) are not "
                          "exported; export policy.model and pass its conditioning")
+    # Either state normalisation is an affine map: the graph's loop applies (x - mean) / std.
+    shift, scale = stats.state_affine(cfg.state_key, cfg.state_norm)
     out: dict[str, Any] = {
         "state_key": cfg.state_key, "state_dim": cfg.state_dim, "goal": cfg.goal,
-        "state_mean": stats.state_mean[cfg.state_key].tolist(),
-        "state_std": stats.state_std[cfg.state_key].clamp_min(MIN_STD).tolist(),
+        "state_mean": shift.tolist(), "state_std": scale.tolist(),
         "action_lo": stats.action_min.tolist(),
         "action_range": (stats.action_max - stats.action_min).clamp_min(MIN_RANGE).tolist()}
     if cfg.goal == "task":

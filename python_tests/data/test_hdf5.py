@@ -124,3 +124,25 @@ print(hwm() - before)
     assert out.returncode == 0, out.stderr[-2000:]
     growth = float(out.stdout.strip().splitlines()[-1])
     assert growth < 0.15 * file_mb, (growth, file_mb)
+
+
+def test_min_max_state_normalisation(tmp_path):
+    eps = [{"actions": np.zeros((3, 1), np.float32),
+            "obs": {"state": np.array([[0.0, 10.0], [2.0, 10.0], [4.0, 10.0]], np.float32)},
+            "instruction": "a"}]
+    mode.write_demos(tmp_path / "d.hdf5", eps)
+    stats = mode.NormStats.compute(mode.DemoDataset(tmp_path / "d.hdf5", ["state"]), ["state"])
+    x = torch.tensor([[0.0, 10.0], [3.0, 10.0], [4.0, 10.0]])
+    # [0, 4] -> [-1, 1]; a constant dimension maps to 0 (its half-range is clamped, not 0).
+    out = stats.normalize_state("state", x, norm="min_max")
+    torch.testing.assert_close(out, torch.tensor([[-1.0, 0.0], [0.5, 0.0], [1.0, 0.0]]))
+    again = mode.NormStats.from_tensors(stats.to_tensors())
+    torch.testing.assert_close(again.normalize_state("state", x, norm="min_max"), out)
+    old = {k: v for k, v in stats.to_tensors().items() if not k.endswith((".min", ".max"))
+           or k.startswith("action")}
+    legacy = mode.NormStats.from_tensors(old)          # a checkpoint from before min / max
+    legacy.normalize_state("state", x)                 # mean-std still works
+    with pytest.raises(ValueError, match="needs the state's min / max"):
+        legacy.normalize_state("state", x, norm="min_max")
+    with pytest.raises(ValueError, match="'mean_std' or 'min_max'"):
+        stats.normalize_state("state", x, norm="minmax")

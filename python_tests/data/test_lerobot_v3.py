@@ -186,3 +186,26 @@ def test_v3_to_hdf5_of_a_lerobot_written_dataset(tmp_path):
     assert list(ds.lengths.values()) == EXPECTED["lengths"].tolist()
     np.testing.assert_array_equal(ds[6]["obs"]["cam_image"].numpy(), EXPECTED["image"][6])
     assert ds[5]["instruction"] == EXPECTED["tasks"][1]
+
+
+def test_lerobot_min_max_stats_and_a_min_max_policy(tmp_path):
+    ds = open_dataset(FIXTURES / "state", ["state"], chunk=4)
+    from_meta = NormStats.from_lerobot(ds.lerobot_stats(), {"state": "observation.state"})
+    torch.testing.assert_close(from_meta.state_min["state"],
+                               torch.from_numpy(EXPECTED["state"].min(0)))
+    run = prepare_run(str(FIXTURES / "state"), tmp_path / "run", chunk=4,
+                      overrides={"embed_dim": 32, "n_layers": 2, "n_heads": 4, "task_dim": 16,
+                                 "state_norm": "min_max", "steps": 2, "progress": False})
+    policy = run.policy
+    assert policy.config.state_norm == "min_max"
+    assert policy.config.task_names == EXPECTED["tasks"][:2].tolist()
+    state = torch.from_numpy(EXPECTED["state"][:1])
+    lo, hi = state.new_tensor(EXPECTED["state"].min(0)), state.new_tensor(EXPECTED["state"].max(0))
+    torch.testing.assert_close(policy._state({"observation.state": state}, "observation.state"),
+                               2 * (state - lo) / (hi - lo) - 1)
+    policy.save_pretrained(tmp_path / "saved")
+    again = mode.MoDEPolicy.from_pretrained(tmp_path / "saved")
+    obs = {"observation.state": state, "task_index": torch.tensor([1])}
+    noise = torch.randn(1, 4, 2)
+    torch.testing.assert_close(again.predict_action_chunk(obs, noise=noise),
+                               policy.predict_action_chunk(obs, noise=noise))

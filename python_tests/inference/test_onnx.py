@@ -86,10 +86,11 @@ def test_policy_export_takes_observations_as_simulators_give_them(dataset, tmp_p
                          noise2.numpy())
 
 
-def test_goal_state_policy_export(tmp_path):
+@pytest.mark.parametrize("state_norm", ["mean_std", "min_max"])
+def test_goal_state_policy_export(tmp_path, state_norm):
     path = make_file(tmp_path / "demos.hdf5", n_per_task=3)
     ds = mode.DemoDataset(path, ["state"], chunk=5, goal_key="state")
-    policy = tiny_policy(ds, goal="state").eval()
+    policy = tiny_policy(ds, goal="state", state_norm=state_norm).eval()
     folder = mode.export_onnx(policy, tmp_path / "policy")
     obs = {"observation.state": np.ones(6, np.float32), "observation.goal": np.zeros(6)}
     noise = torch.randn(1, 5, 3)
