@@ -194,13 +194,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_convert(args: argparse.Namespace) -> int:
-    """HDF5 demonstrations -> a LeRobotDataset v3 folder, or a v3 folder -> HDF5."""
+    """HDF5 demonstrations -> a LeRobotDataset v3 folder, a v3 folder -> HDF5, or a saved policy
+    -> LeRobot's pretrained-model layout."""
     from mode.data import DatasetError
     from mode.data.lerobot_v3 import is_v3_dataset
     from mode.data.lerobot_v3_writer import hdf5_to_v3, v3_to_hdf5
     src, out = Path(args.src), Path(args.out)
     try:
-        if src.is_dir():
+        if src.is_dir() and (src / "config.json").is_file() and not is_v3_dataset(src):
+            from mode.policy import MoDEPolicy
+            from mode.policy.lerobot_layout import save_lerobot_layout
+            save_lerobot_layout(MoDEPolicy.from_pretrained(src), out)
+            print(f"wrote {src} as a LeRobot pretrained model (policy type 'mode') to {out}")
+        elif src.is_dir():
             if not is_v3_dataset(src):
                 raise DatasetError(f"{src}: a folder without meta/info.json (not a v3 dataset)")
             n = v3_to_hdf5(src, out)
@@ -329,9 +335,10 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--eval-episodes", type=positive(int), default=5)
     demo.add_argument("--workers", type=int, default=2)
     demo.add_argument("--fresh", action="store_true", help="recollect even if demos exist")
-    convert = sub.add_parser("convert", help="HDF5 demonstrations <-> LeRobotDataset v3 "
-                                             "(direction from SRC: a file or a v3 folder)")
-    convert.add_argument("src", help="an HDF5 file (-> v3 folder) or a v3 folder (-> HDF5)")
+    convert = sub.add_parser("convert", help="HDF5 demonstrations <-> LeRobotDataset v3, or a "
+                                             "saved policy -> LeRobot's layout (by what SRC is)")
+    convert.add_argument("src", help="an HDF5 file (-> v3 folder), a v3 folder (-> HDF5) or a "
+                                     "saved policy folder (-> LeRobot pretrained-model folder)")
     convert.add_argument("out", help="the folder (v3) or file (HDF5) to write")
     convert.add_argument("--fps", type=positive(int), default=None,
                          help="HDF5 -> v3: the demonstrations' control rate")

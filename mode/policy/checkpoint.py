@@ -1,6 +1,9 @@
 """Policy checkpoints on disk: config.json + model.safetensors + normalization.safetensors.
 
-Each file is written atomically; reading never executes code from the directory (JSON and
+A folder in LeRobot's layout, saved by the lerobot_policy_mode plugin (config.json with "type":
+"mode" and mode's config in "mode_config_json"; one model.safetensors whose "mode." entries are
+the policy's weights and "norm." entries its statistics), reads as well. Each file is written
+atomically; reading never executes code from the directory (JSON and
 safetensors only) and names the file and the problem when one is missing, corrupt or made for
 another architecture.
 """
@@ -17,6 +20,7 @@ from ..utils.atomic import atomic_write
 from .config import FORMAT_VERSION, PolicyConfig
 
 FILES = ("config.json", "model.safetensors", "normalization.safetensors")
+LEROBOT_SEP = "__"          # the plugin's "." in statistics names (buffer names hold no dots)
 
 
 class CheckpointError(ValueError):
@@ -43,13 +47,17 @@ def read_checkpoint(directory: str | Path) -> tuple[PolicyConfig, NormStats, dic
     from safetensors import SafetensorError
     from safetensors.torch import load_file
     directory = Path(directory)
-    for name in FILES:
-        if not (directory / name).is_file():
-            raise CheckpointError(f"{directory}: missing {name}")
+    if not (directory / "config.json").is_file():
+        raise CheckpointError(f"{directory}: missing config.json")
     try:
         raw = json.loads((directory / "config.json").read_text())
     except json.JSONDecodeError as err:
         raise CheckpointError(f"{directory}/config.json: invalid JSON ({err})") from None
+    if isinstance(raw, dict) and "type" in raw:
+        return read_lerobot_checkpoint(directory, raw)
+    for name in FILES:
+        if not (directory / name).is_file():
+            raise CheckpointError(f"{directory}: missing {name}")
     if raw.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"{directory}: format_version {raw.get('format_version')!r}, "
                               f"this mode reads {FORMAT_VERSION}")
@@ -75,3 +83,26 @@ def check_weights(directory: str | Path, expected: dict[str, Tensor],
         raise CheckpointError(f"{directory}: weights do not match the config (missing "
                               f"{missing[:5]}, unexpected {unexpected[:5]}, wrong shape "
                               f"{wrong[:5]})")
+
+
+def read_lerobot_checkpoint(directory: Path, raw: dict) -> tuple[PolicyConfig, NormStats,
+                                                                 dict[str, Tensor]]:
+    """(config, stats, weights) of a folder the LeRobot plugin saved (see the module docstring)."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+    if raw["type"] != "mode" or not raw.get("mode_config_json"):
+        raise CheckpointError(f"{directory}: a LeRobot policy of type {raw['type']!r}, not one "
+                              "saved by lerobot_policy_mode (type 'mode' with mode_config_json)")
+    if not (directory / "model.safetensors").is_file():
+        raise CheckpointError(f"{directory}: missing model.safetensors")
+    try:
+        config = PolicyConfig.from_dict(json.loads(raw["mode_config_json"]))
+        tensors = load_file(str(directory / "model.safetensors"))
+        stats = NormStats.from_tensors({k[len("norm."):].replace(LEROBOT_SEP, "."): v
+                                        for k, v in tensors.items() if k.startswith("norm.")})
+    except (SafetensorError, OSError) as err:
+        raise CheckpointError(f"{directory}: corrupt or truncated file ({err})") from None
+    except ValueError as err:
+        raise CheckpointError(f"{directory}: {err}") from None
+    weights = {k[len("mode."):]: v for k, v in tensors.items() if k.startswith("mode.")}
+    return config, stats, weights

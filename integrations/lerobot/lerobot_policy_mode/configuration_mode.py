@@ -1,0 +1,91 @@
+"""ModeConfig: the LeRobot configuration of a MoDE policy (registered as policy type "mode").
+
+Every field maps onto mode's PolicyConfig / MoDEConfig; input and output features come from the
+dataset as for LeRobot's own policies. Normalisation happens inside the policy, with mode's rules
+(actions min-max to [-1, 1]; states by `state_norm`) from the dataset's statistics, so the
+processors only rename, batch and move tensors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.optim.optimizers import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+
+
+@PreTrainedConfig.register_subclass("mode")
+@dataclass
+class ModeConfig(PreTrainedConfig):
+    preset: str = "small"
+    """mode's denoiser preset: "small" (D=256, 4 layers) or "paper" (D=1024, 8 layers)."""
+    chunk_size: int = 10
+    """Actions predicted per chunk (the denoiser's action_horizon)."""
+    n_action_steps: int = 10
+    """Actions executed from each chunk before the next is computed."""
+    embed_dim: int | None = None
+    """Overrides of the preset's denoiser (None keeps the preset's value)."""
+    n_layers: int | None = None
+    n_heads: int | None = None
+    n_experts: int | None = None
+    top_k: int | None = None
+    goal_encoder: str = "task-table"
+    """How the task string becomes the goal: "task-table" (a learned table over the dataset's
+    tasks) or "minilm" (the frozen MiniLM sentence encoder, needs mode[lang])."""
+    task_dim: int = 512
+    image_size: int = 128
+    """Camera frames are centre-cropped and resized to this square (mode.policy.processor)."""
+    state_norm: str = "min_max"
+    """"min_max" (LeRobot's diffusion default) or "mean_std" (mode's default)."""
+    num_inference_steps: int = 10
+    """DDIM steps of the sampler."""
+    compile_rollouts: bool = True
+    """select_action runs through mode.compile_cached (the cached native kernels)."""
+    optimizer_lr: float = 1e-4
+    optimizer_weight_decay: float = 0.05
+    optimizer_betas: tuple[float, float] = (0.9, 0.95)
+    scheduler_warmup_steps: int = 500
+    scheduler_decay_steps: int = 100_000
+    task_vocab: list[str] = field(default_factory=list)
+    """The dataset's tasks (filled in at the first construction from the dataset, then saved)."""
+    mode_config_json: str = ""
+    """mode's own PolicyConfig as JSON (filled in at construction): what makes the saved folder
+    loadable by mode.MoDEPolicy.from_pretrained as well."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.state_norm not in ("min_max", "mean_std"):
+            raise ValueError(f"ModeConfig.state_norm={self.state_norm!r}: 'min_max' or 'mean_std'")
+        if not 1 <= self.n_action_steps <= self.chunk_size:
+            raise ValueError(f"ModeConfig.n_action_steps={self.n_action_steps}: must be in "
+                             f"[1, chunk_size={self.chunk_size}]")
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(lr=self.optimizer_lr, betas=self.optimizer_betas,
+                           weight_decay=self.optimizer_weight_decay)
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            peak_lr=self.optimizer_lr, decay_lr=self.optimizer_lr * 0.1,
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps)
+
+    def validate_features(self) -> None:
+        if self.robot_state_feature is None and not self.image_features:
+            raise ValueError("mode needs observation.state or at least one camera among the "
+                             "input features")
+        if self.action_feature is None:
+            raise ValueError("mode needs an 'action' output feature")
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None                         # one observation step (history 1, as in the paper)
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
