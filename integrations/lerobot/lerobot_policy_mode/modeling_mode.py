@@ -108,13 +108,27 @@ class ModePolicy(PreTrainedPolicy):
             self._fast = mode.compile_cached(self.mode.eval())
         return self._fast
 
+    def _goal(self, batch: dict[str, Any]) -> dict[str, Any]:
+        """LeRobot's envs without a task description (pusht, aloha) send task "" to every
+        policy; a policy trained on one task reads that as its task. With several tasks an
+        empty one is refused (mode's task-table names the unknown instruction)."""
+        tasks = batch.get("task")
+        vocab = self.mode.config.task_vocab
+        if self.mode.config.goal_encoder == "task-table" and len(vocab) == 1 and tasks is not None:
+            if isinstance(tasks, str):
+                tasks = vocab[0] if tasks == "" else tasks
+            else:
+                tasks = [vocab[0] if t == "" else t for t in tasks]
+            batch = {**batch, "task": tasks}
+        return batch
+
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
-        return self._runner().predict_action_chunk(batch, noise=kwargs.get("noise"))
+        return self._runner().predict_action_chunk(self._goal(batch), noise=kwargs.get("noise"))
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
-        return self._runner().select_action(batch)
+        return self._runner().select_action(self._goal(batch))
 
     def train(self, mode_: bool = True) -> "ModePolicy":
         self._fast = None                    # weights may change: recompile for the next rollout

@@ -94,3 +94,54 @@ def test_a_policy_trained_by_mode_runs_as_a_lerobot_policy(tmp_path):
     noise = torch.randn(1, 4, 2)
     torch.testing.assert_close(theirs.predict_action_chunk(batch, noise=noise),
                                mode.compile_cached(ours).predict_action_chunk(batch, noise=noise))
+
+
+def test_lerobot_eval_runs_a_mode_policy_and_its_info_is_the_schema_mode_writes(tmp_path):
+    """lerobot-eval in PushT (gym-pusht): a policy lerobot-train made from frames of that env,
+    and lerobot-eval's eval_info.json has the fields mode's lerobot_eval_info.json has."""
+    gym = pytest.importorskip("gymnasium")
+    pytest.importorskip("gym_pusht")
+    import json
+
+    import numpy as np
+    from mode.data.lerobot_v3_writer import write_v3
+    from mode.eval.lerobot_info import lerobot_eval_info
+    env = gym.make("gym_pusht/PushT-v0", obs_type="pixels_agent_pos")
+    rng = np.random.default_rng(0)
+    episodes = []
+    for e in range(3):
+        obs, _ = env.reset(seed=e)
+        frames, states, actions = [], [], []
+        for _ in range(12):
+            action = obs["agent_pos"] + rng.normal(0, 10, 2)
+            frames.append(obs["pixels"])
+            states.append(obs["agent_pos"].astype(np.float32))
+            actions.append(action.astype(np.float32))
+            obs, *_ = env.step(action)
+        episodes.append({"actions": np.stack(actions), "instruction": "push the T",
+                         "obs": {"state": np.stack(states), "image": np.stack(frames)}})
+    write_v3(tmp_path / "pusht", episodes, fps=10)
+    cmd = ["lerobot-train", "--policy.type=mode", "--policy.embed_dim=32", "--policy.n_layers=2",
+           "--policy.n_heads=4", "--policy.task_dim=16", "--policy.chunk_size=4",
+           "--policy.n_action_steps=4", "--policy.image_size=32", "--policy.push_to_hub=false",
+           "--policy.device=cpu", "--dataset.repo_id=local/pusht",
+           f"--dataset.root={tmp_path / 'pusht'}", "--steps=2", "--batch_size=4",
+           "--num_workers=0", "--save_freq=2", f"--output_dir={tmp_path / 'run'}",
+           "--wandb.enable=false"]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+    saved = tmp_path / "run" / "checkpoints" / "last" / "pretrained_model"
+    done = subprocess.run(["lerobot-eval", f"--policy.path={saved}", "--env.type=pusht",
+                           "--env.episode_length=12", "--eval.n_episodes=1",
+                           "--eval.batch_size=1", "--policy.device=cpu",
+                           f"--output_dir={tmp_path / 'eval'}"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+    theirs = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert theirs["overall"]["n_episodes"] == 1 and 0 <= theirs["overall"]["pc_success"] <= 100
+    ours = lerobot_eval_info([{"task": "t", "success": False, "sum_reward": 0.0,
+                               "max_reward": 0.0, "video": None}], ["t"], "g", 1.0)
+    assert set(ours) == set(theirs) and set(ours["overall"]) == set(theirs["overall"])
+    assert set(ours["per_task"][0]) >= set(theirs["per_task"][0])
+    assert set(ours["per_task"][0]["metrics"]) >= set(theirs["per_task"][0]["metrics"])
+    group = next(iter(theirs["per_group"].values()))
+    assert set(ours["per_group"]["g"]) == set(group)
