@@ -140,13 +140,19 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from mode.envs.collect import collect_metaworld
-
+    cameras = [c for c in args.cameras.split(",") if c]
     try:
-        summary = collect_metaworld(args.tasks, args.episodes, args.out,
-                                    cameras=[c for c in args.cameras.split(",") if c],
-                                    size=args.size, workers=args.workers)
-    except ValueError as err:
+        if args.benchmark == "libero":
+            from mode.envs.libero_collect import collect_libero
+            tasks = None if args.tasks in ("all", "mt10") else [
+                int(t) for t in args.tasks.split(",")]
+            summary = collect_libero(args.suite, args.episodes, args.out, tasks=tasks,
+                                     cameras=cameras, size=args.size, workers=args.workers)
+        else:
+            from mode.envs.collect import collect_metaworld
+            summary = collect_metaworld(args.tasks, args.episodes, args.out, cameras=cameras,
+                                        size=args.size, workers=args.workers)
+    except (ValueError, ImportError) as err:
         raise SystemExit(f"mode collect: {err}") from None
     for task, r in summary["tasks"].items():
         print(f"{task:<30} kept {r['kept']:>4} of {r['attempts']:>4} attempts "
@@ -163,12 +169,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     out = args.out or str(Path(args.policy) / "eval")
     if args.benchmark.startswith("libero"):
         from mode.eval.libero import evaluate_libero
-        if args.policy == "expert":
-            raise SystemExit("mode eval: LIBERO ships no scripted expert; pass --policy DIR")
         if args.async_join is not None or args.control_hz is not None:
             raise SystemExit("mode eval: --async and --control-hz run on Meta-World only")
         try:
-            info = evaluate_libero(args.policy, args.benchmark, args.episodes_per_task,
+            # "expert": the scripted pick-and-place expert (mode.envs.libero_expert).
+            info = evaluate_libero(None if args.policy == "expert" else args.policy,
+                                   args.benchmark, args.episodes_per_task,
                                    args.seeds, out=out, workers=args.workers,
                                    compiled=args.compiled, weights=args.weights,
                                    compute=args.compute,
@@ -285,8 +291,12 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument("overrides", nargs="*", help="key=value for TrainConfig, PolicyConfig or "
                                                     "denoiser config fields (steps=2000 embed_dim=128)")
     collect = sub.add_parser("collect", help="record scripted-expert demonstrations")
-    collect.add_argument("benchmark", choices=["metaworld"])
-    collect.add_argument("--tasks", default="mt10", help="mt10 | mt50 | comma-separated names")
+    collect.add_argument("benchmark", choices=["metaworld", "libero"])
+    collect.add_argument("--tasks", default="mt10",
+                         help="Meta-World: mt10 | mt50 | comma-separated names; LIBERO: all "
+                              "(the default) or comma-separated task indices")
+    collect.add_argument("--suite", default="libero_object",
+                         help="LIBERO suite (libero_object, libero_spatial, libero_goal)")
     collect.add_argument("--episodes", type=positive(int), default=50,
                          help="successful demonstrations per task")
     collect.add_argument("--out", required=True, help="HDF5 file to write")
@@ -374,7 +384,7 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as err:
             raise SystemExit(f"mode bench: {err}") from None
     if args.command in ("collect", "eval", "demo") and not (
-            args.command == "eval" and args.benchmark.startswith("libero")):
+            args.command in ("eval", "collect") and args.benchmark.startswith("libero")):
         try:
             import metaworld  # noqa: F401
         except ImportError:

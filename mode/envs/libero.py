@@ -14,7 +14,13 @@ recorded, so training and evaluation see the same orientation.
 
 Episodes: for evaluation seed s and episode k, the task starts from LIBERO's official initial
 state k (of 50 per task) with the simulator seeded by layout_seed = s * 1000 + k; the episode ends
-at success or after the suite's step limit (MAX_STEPS, LIBERO's evaluation settings).
+at success or after the suite's step limit (MAX_STEPS, LIBERO's evaluation settings). Collection
+(mode.envs.libero_collect) starts instead from a layout freshly sampled from the task's placement
+regions (reset(seed, official=False)), so the official initial states stay held out.
+
+Without cameras the simulator runs with no renderer at all (about 20x faster). The state part
+"object_states" is robosuite's object-state vector (each object's position, orientation and
+pose relative to the gripper): a state-only policy needs it to know where the objects are.
 """
 
 from __future__ import annotations
@@ -51,6 +57,7 @@ STATE_PARTS: dict[str, Callable[[dict[str, Any]], np.ndarray]] = {
     "ee_ori": lambda o: quat_to_axis_angle(o["robot0_eef_quat"]),
     "ee_states": lambda o: np.concatenate([o["robot0_eef_pos"],
                                            quat_to_axis_angle(o["robot0_eef_quat"])]),
+    "object_states": lambda o: o["object-state"],
 }
 
 
@@ -90,7 +97,7 @@ class LiberoTask:
                  max_steps: int | None = None):
         benchmark = require_libero()
         from libero.libero import get_libero_path  # type: ignore[import-not-found]
-        from libero.libero.envs import OffScreenRenderEnv  # type: ignore[import-not-found]
+        from libero.libero.envs.env_wrapper import ControlEnv  # type: ignore[import-not-found]
         if suite not in SUITES:
             raise ValueError(f"unknown LIBERO suite {suite!r}; use one of {list(SUITES)}")
         bad = [c for c in cameras if c not in CAMERAS]
@@ -101,17 +108,25 @@ class LiberoTask:
         self.name, self.instruction = task.name, task.language
         self.init_states = bench.get_task_init_states(task_index)
         bddl = Path(get_libero_path("bddl_files")) / task.problem_folder / task.bddl_file
-        self.env = OffScreenRenderEnv(bddl_file_name=str(bddl), camera_heights=size,
-                                      camera_widths=size)
+        render = bool(cameras)
+        self.env = ControlEnv(bddl_file_name=str(bddl), camera_heights=size, camera_widths=size,
+                              use_camera_obs=render, has_offscreen_renderer=render,
+                              has_renderer=False)
+        self.parsed_problem = self.env.env.parsed_problem
         self.cameras, self.size, self.state_key = tuple(cameras), size, state_key
         self.max_steps = max_steps or MAX_STEPS[suite]
-        self.t = 0
+        self.t, self.layout_seed, self.expose_raw = 0, 0, False
         self._last: dict[str, Any] = {}
 
-    def reset(self, layout_seed: int) -> dict[str, Any]:
+    def reset(self, layout_seed: int, official: bool = True) -> dict[str, Any]:
+        """Start an episode: from official initial state (layout_seed % 1000) of the task's 50,
+        or (official=False) from a layout the simulator samples with seed layout_seed."""
         self.env.seed(int(layout_seed))
-        self.env.reset()
-        raw = self.env.set_init_state(self.init_states[(layout_seed % 1000) % len(self.init_states)])
+        self.layout_seed = int(layout_seed)
+        raw = self.env.reset()
+        if official:
+            raw = self.env.set_init_state(
+                self.init_states[(layout_seed % 1000) % len(self.init_states)])
         for _ in range(SETTLE_STEPS):
             raw, _, _, _ = self.env.step([0.0] * 6 + [-1.0])
         self.t, self.reward = 0, 0.0
@@ -132,6 +147,8 @@ class LiberoTask:
     def policy_obs(self, raw: dict[str, Any]) -> dict[str, Any]:
         import torch
         out: dict[str, Any] = {"task": [self.instruction]}
+        if self.expose_raw:                      # for the scripted expert (privileged poses)
+            out["libero.raw"] = raw
         if self.state_key:
             out["observation.state"] = torch.from_numpy(state_vector(raw, self.state_key))[None]
         for cam in self.cameras:
@@ -141,6 +158,9 @@ class LiberoTask:
 
     def render(self, camera: str, size: int | None = None) -> np.ndarray:
         key = CAMERAS.get(camera, CAMERAS["agentview"])
+        if key not in self._last:
+            raise ValueError(f"{self.name}: no {camera} frames (the task was made without "
+                             "cameras, so the simulator does not render)")
         return np.ascontiguousarray(self._last[key])
 
     def close(self) -> None:

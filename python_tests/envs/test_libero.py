@@ -83,8 +83,9 @@ def test_state_parts_rebuilt_from_simulator_observations():
     np.testing.assert_allclose(state_vector(raw, "joint_states+gripper_states"),
                                [0, 1, 2, 3, 4, 5, 6, 0.1, -0.1], rtol=1e-6)
     assert state_vector(raw, "ee_states").shape == (6,)
+    assert state_vector({**raw, "object-state": np.arange(5.0)}, "object_states").shape == (5,)
     with pytest.raises(ValueError, match="can rebuild"):
-        state_vector(raw, "object_states")
+        state_vector(raw, "wrist_force")
 
 
 def test_missing_package_gives_an_install_hint(monkeypatch):
@@ -103,7 +104,7 @@ def test_missing_package_gives_an_install_hint(monkeypatch):
 
 def test_libero_rollout_when_installed(tmp_path):
     pytest.importorskip("libero.libero")
-    from mode.envs.libero import evaluate_libero
+    from mode.eval.libero import evaluate_libero
     path = libero_file(tmp_path / "task_demo.hdf5", size=64)
     run = prepare_run(path, tmp_path / "run", state_key="joint_states+gripper_states",
                       cameras=["agentview"], chunk=4,
@@ -115,3 +116,68 @@ def test_libero_rollout_when_installed(tmp_path):
     (episode,) = info["episodes"]
     assert episode["error"] is None and episode["length"] == 3
     assert (tmp_path / "eval" / "eval_info.json").is_file()
+
+
+def test_expert_goals_and_phases_without_the_simulator():
+    from mode.envs.libero_expert import NoExpertError, PickPlaceExpert, goal_of
+    g = goal_of({"goal_state": [["in", "milk_1", "basket_1_contain_region"]]})
+    assert (g.relation, g.obj, g.target) == ("in", "milk_1", "basket_1")
+    assert goal_of({"goal_state": [("on", "akita_black_bowl_1", "plate_1")]}).target == "plate_1"
+    for goal in ([["open", "wooden_cabinet_1_middle_region"]], [["turnon", "flat_stove_1"]],
+                 [["on", "a", "b"], ["on", "c", "d"]]):
+        with pytest.raises(NoExpertError, match="no scripted expert"):
+            goal_of({"goal_state": goal})
+    # A kinematic stand-in for the arm: the gripper moves 2 cm per unit of action, and a closed
+    # gripper at the object carries it. The script visits its phases in order and leaves the
+    # object over the basket.
+    expert = PickPlaceExpert(g, np.random.default_rng(0))
+    raw = {"robot0_eef_pos": np.array([0.0, 0.0, 0.3]), "milk_1_pos": np.array([0.2, 0.0, 0.05]),
+           "basket_1_pos": np.array([-0.2, 0.3, 0.0])}
+    first = expert.act(raw)
+    assert first[0] == 1.0 and first[6] == -1.0 and first[2] < 0      # toward it, open
+    seen, held = [], False
+    for _ in range(400):
+        if expert.done:
+            break
+        phase = expert.PHASES[expert.phase]
+        action = expert.act(raw)
+        seen.append(phase) if not seen or seen[-1] != phase else None
+        assert action[6] == (1.0 if phase in ("grasp", "lift", "carry", "lower") else -1.0)
+        raw["robot0_eef_pos"] = raw["robot0_eef_pos"] + 0.02 * action[:3]
+        held = action[6] > 0 and (held or np.linalg.norm(
+            raw["robot0_eef_pos"] - raw["milk_1_pos"]) < 0.02)
+        if held:
+            raw["milk_1_pos"] = raw["robot0_eef_pos"] - [0, 0, 0.005]
+    assert seen == list(expert.PHASES) and expert.done
+    np.testing.assert_allclose(raw["milk_1_pos"][:2], raw["basket_1_pos"][:2], atol=0.02)
+    assert expert.lift_z == pytest.approx(0.28)           # max(object + 0.15, basket + carry)
+
+
+def test_libero_expert_collection_training_and_evaluation_when_installed(tmp_path):
+    """The scripted expert on official initial states, a collected demonstration read back, and a
+    tiny policy trained on it evaluated in the same simulator (state only, no renderer)."""
+    pytest.importorskip("libero.libero")
+    from mode.envs.libero_collect import RECORDED, SEED_BASE, collect_libero
+    from mode.eval.libero import evaluate_libero
+    info = evaluate_libero(None, "libero_object", 2, task_indices=[0], workers=0,
+                           progress=False, out=tmp_path / "expert")
+    assert info["agent"] == "scripted-expert" and info["aggregate"]["success_mean"] == 1.0
+    out = tmp_path / "demos.hdf5"
+    summary = collect_libero("libero_object", 1, out, tasks=[0], workers=0, progress=False)
+    assert summary["episodes"] == 1 and summary["tasks"][next(iter(summary["tasks"]))]["kept"] == 1
+    key = "ee_states+gripper_states+object_states"
+    ds = mode.DemoDataset(out, [key], chunk=4)
+    (name,) = ds.lengths
+    import h5py
+    with h5py.File(out) as f:
+        g = f["data"][name]
+        assert set(g["obs"]) == set(RECORDED) and g.attrs["seed"] >= SEED_BASE
+        assert g.attrs["instruction"] == "pick up the alphabet soup and place it in the basket"
+    run = prepare_run(str(out), tmp_path / "run", state_key=key, chunk=4,
+                      overrides=dict(embed_dim=32, n_layers=1, n_heads=4, task_dim=16,
+                                     batch_size=8, steps=2, progress=False))
+    run.policy.save_pretrained(tmp_path / "policy")
+    info = evaluate_libero(str(tmp_path / "policy"), "libero_object", 1, task_indices=[0],
+                           max_steps=8, workers=0, progress=False, compiled=True)
+    (episode,) = info["episodes"]
+    assert episode["error"] is None and episode["length"] == 8

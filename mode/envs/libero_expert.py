@@ -1,0 +1,127 @@
+"""Scripted pick-and-place experts for LIBERO, from the simulator's privileged object poses through
+LIBERO's OSC_POSE controller (actions: end-effector position deltas, no rotation, and the gripper).
+
+The task's goal comes from its BDDL problem (`parsed_problem["goal_state"]`), not from the
+instruction text: a single ("in", object, "<target>_contain_region") or ("on", object, target)
+predicate names the exact object instance and its target (LIBERO-Spatial's two black bowls are
+told apart there). Phases: above the object, descend, close the gripper, lift, carry above the
+target, lower, open. Until the grasp the gripper turns to the object's yaw (modulo a half turn,
+the nearer way), so that its fingers, which close along the gripper's y axis, close along the
+object's y axis (the short side of LIBERO's boxes). Each episode draws small offsets of its waypoints from its own generator, so
+demonstrations of one layout differ. Goals of any other form (drawers, stoves, two predicates)
+have no expert: `goal_of` raises NoExpertError naming the goal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+POS_SCALE = 0.05       # OSC_POSE: an action of 1 moves the target 5 cm (robosuite's output_max)
+ROT_SCALE = 0.5        # ... and turns it 0.5 rad
+XY_TOLERANCE = 0.004   # the descent waits while the gripper is further than this off the object:
+                       # flat boxes leave the open fingers a few millimetres a side
+CARRY = {"in": 0.28, "on": 0.20}       # height above the target's origin to carry at
+RELEASE = {"in": 0.18, "on": 0.10}     # ... and to open the gripper at
+GRASP_STEPS, RELEASE_STEPS, PHASE_TIMEOUT = 12, 10, 80
+STALL_STEPS = 6        # a descent that stops moving (fingers on the object) ends there
+
+
+class NoExpertError(ValueError):
+    """A LIBERO task whose goal is not a single pick-and-place predicate."""
+
+
+@dataclass(frozen=True)
+class PickPlaceGoal:
+    relation: str          # "in" or "on"
+    obj: str               # body name whose "<obj>_pos" the observation carries
+    target: str
+
+
+def yaw(q: np.ndarray) -> float:
+    """Heading about the world z axis of a robosuite quaternion (x, y, z, w)."""
+    x, y, z, w = (float(v) for v in q)
+    return float(np.arctan2(2 * (x * y + z * w), 1 - 2 * (y * y + z * z)))
+
+
+def wrap(angle: float, period: float = 2 * np.pi) -> float:
+    return (angle + period / 2) % period - period / 2
+
+
+def goal_of(parsed_problem: dict) -> PickPlaceGoal:
+    goal = [list(g) for g in parsed_problem.get("goal_state", [])]
+    if len(goal) != 1 or len(goal[0]) != 3 or goal[0][0] not in CARRY:
+        raise NoExpertError(f"no scripted expert for the goal {goal} (only a single 'in' or "
+                            "'on' predicate: pick one object and place it)")
+    relation, obj, target = goal[0]
+    return PickPlaceGoal(relation, obj, target.removesuffix("_contain_region"))
+
+
+class PickPlaceExpert:
+    """One episode of the pick-and-place script; act(raw) -> a 7-d action in [-1, 1]."""
+
+    PHASES = ("above", "descend", "grasp", "lift", "carry", "lower", "release")
+
+    def __init__(self, goal: PickPlaceGoal, rng: np.random.Generator):
+        self.goal = goal
+        self.jitter = rng.normal(0.0, 0.005, 3)            # waypoint offsets of this episode
+        self.carry_extra = float(rng.uniform(-0.02, 0.02))
+        self.phase, self.count = 0, 0
+        self.lift_z: float | None = None       # fixed when the lift starts (the object rises)
+        self.last_z, self.stalled = None, 0
+
+    @property
+    def done(self) -> bool:
+        return self.PHASES[self.phase] == "release" and self.count > RELEASE_STEPS
+
+    def act(self, raw: dict) -> np.ndarray:
+        g = self.goal
+        eef = np.asarray(raw["robot0_eef_pos"], dtype=np.float64)
+        obj = np.asarray(raw[f"{g.obj}_pos"], dtype=np.float64)
+        target = np.asarray(raw[f"{g.target}_pos"], dtype=np.float64)
+        name = self.PHASES[self.phase]
+        centring = False
+        gripper = 1.0 if name in ("grasp", "lift", "carry", "lower") else -1.0
+        if name == "above":
+            goal = obj + [0.0, 0.0, 0.10] + self.jitter * [1, 1, 0]
+        elif name in ("descend", "grasp"):
+            goal = obj + [self.jitter[0] / 2, self.jitter[1] / 2, 0.005]
+            centring = bool(np.linalg.norm((goal - eef)[:2]) > XY_TOLERANCE)
+            if centring:
+                goal[2] = eef[2]                    # centre first, then go down
+        elif name == "lift":
+            if self.lift_z is None:
+                self.lift_z = max(obj[2] + 0.15, target[2] + CARRY[g.relation])
+            goal = np.array([eef[0], eef[1], self.lift_z])
+        elif name == "carry":
+            goal = target + [0.0, 0.0, CARRY[g.relation] + self.carry_extra]
+        else:                                           # lower, release
+            goal = target + [0.0, 0.0, RELEASE[g.relation]]
+        delta = goal - eef
+        action = np.zeros(7)
+        action[:3] = np.clip(delta / POS_SCALE, -1.0, 1.0)
+        action[6] = gripper
+        if name in ("above", "descend") and f"{g.obj}_quat" in raw:
+            # The fingers are symmetric: a half turn is the same grasp, so turn the short way.
+            turn = wrap(yaw(raw[f"{g.obj}_quat"]) - yaw(raw["robot0_eef_quat"]), np.pi)
+            action[5] = np.clip(turn / ROT_SCALE, -1.0, 1.0)
+        self._advance(name, float(np.linalg.norm(delta)), float(eef[2]), centring)
+        return action
+
+    def _advance(self, name: str, distance: float, z: float, centring: bool) -> None:
+        self.count += 1
+        if name == "descend":                      # a stall while going down: contact
+            self.stalled = self.stalled + 1 if self.last_z is not None and not centring and \
+                abs(z - self.last_z) < 1e-3 else 0
+            self.last_z = z
+        if name == "grasp":
+            reached = self.count > GRASP_STEPS
+        elif name == "release":
+            return
+        else:
+            close = distance < {"descend": 0.01, "above": 0.01}.get(name, 0.02)
+            stalled = name == "descend" and self.stalled >= STALL_STEPS
+            reached = ((close or stalled) and not centring) or self.count > PHASE_TIMEOUT
+        if reached:
+            self.phase, self.count = self.phase + 1, 0
