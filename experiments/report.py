@@ -179,6 +179,30 @@ def ablation_table(results: list[dict]) -> str:
     return "\n".join(rows)
 
 
+def length_table(records: list[dict]) -> str:
+    """The main pair at 1500 and 3000 steps, seed by seed (runs <name> and <name>_3000steps)."""
+    by = {(label(r), r["seed"]): r for r in records}
+    rows = ["| run | seed | success at 1500 steps | at 3000 steps | denoising loss, last 50 steps: "
+            "1500 / 3000 | tasks below 1.0 at 3000 steps | train min (3000) |",
+            "| --- | ---: | ---: | ---: | ---: | --- | ---: |"]
+    seeds = sorted({s for (n, s) in by if n.endswith("_3000steps")})
+    for seed in seeds:
+        for name in ("mode", "dense_active"):
+            long, short = by.get((f"{name}_3000steps", seed)), by.get((name, seed))
+            if long is None:
+                continue
+            below = sorted(((v, t) for t, v in long["per_task"].items() if v < 1.0))
+            tasks = ", ".join(f"{t.removesuffix('-v3')} {v:.2f}" for v, t in below) or "-"
+            losses = " / ".join("-" if r is None or r.get("final_mse") is None else
+                                f"{r['final_mse']:.3f}" for r in (short, long))
+            timed = long.get("_timing") != "not comparable" and long.get("train_s_per_step")
+            minutes = f"{long['train_s_per_step'] * long['steps_done'] / 60:.1f}" if timed else "-"
+            before = "-" if short is None else f"{short['success_mean']:.3f}"
+            rows.append(f"| `{name}` | {seed} | {before} | {long['success_mean']:.3f} | "
+                        f"{losses} | {tasks} | {minutes} |")
+    return "\n".join(rows)
+
+
 def long_table(records: list[dict]) -> str:
     """long_eval.py summaries: success over more layouts per task, beside the same checkpoints'
     20-layout success; the standard error is the binomial one of all episodes pooled."""
@@ -314,6 +338,8 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
     mt10 = [r for r in records if setup_of(r) == "mt10"]
     if any(r["run"] in ABLATIONS and r["run"] != "mode" for r in mt10):
         out["mt10_ablations"] = ablation_table(mt10)
+    if any(label(r).endswith("_3000steps") for r in mt10):
+        out["mt10_length"] = length_table(mt10)
     longer = load(results, "*_long_eval_*.json")
     for setup in sorted({setup_of(r) for r in longer}):
         out[f"{setup}_long"] = long_table([r for r in longer if setup_of(r) == setup])
@@ -343,6 +369,43 @@ def episode_mismatches(results: Path = RESULTS) -> list[str]:
     return bad
 
 
+def expert_table(records: list[dict]) -> str:
+    """LIBERO's scripted experts on each suite's official initial states (`mode eval --policy
+    expert --benchmark <suite>`; eval_info.json without its episode list)."""
+    rows = ["| suite | task | success | episodes | mean length |",
+            "| --- | --- | ---: | ---: | ---: |"]
+    for r in records:
+        for task, t in r["per_task"].items():
+            rows.append(f"| {r['benchmark']} | {task.replace('_', ' ')} | "
+                        f"{t['success_mean']:.2f} | {t['episodes']} | {t['mean_length']:.0f} |")
+        a = r["aggregate"]
+        rows.append(f"| {r['benchmark']} | **all tasks** | **{a['success_mean']:.3f}** | "
+                    f"{a['episodes']} | |")
+    cpu = records[0]["machine"] if records else {}
+    rows.append(f"\nEach episode starts from one of the task's 50 official initial states; "
+                f"episodes end at success or at the suite's step limit. torch "
+                f"{cpu.get('torch', '?')}, {cpu.get('cores', '?')} cores.")
+    return "\n".join(rows)
+
+
+def usage_table(runs: dict[str, str]) -> str:
+    """Router sharpness per load-balancing weight (seed 0), from experiments/expert_usage.py's
+    committed maps (docs/expert_usage_mt10_<run>_seed0.json) and the runs' success."""
+    rows = ["| gamma_LB | MT10 success | mean / largest router probability over sigma, per "
+            "layer | distinct pairs in the 10-step schedule, per layer |",
+            "| --- | ---: | --- | --- |"]
+    for run, gamma in runs.items():
+        usage = json.loads((DOCS / f"expert_usage_mt10_{run}_seed0.json").read_text())
+        top = [[max(p) for p in layer] for layer in usage["probs"]]       # [L][S]
+        pairs = [len({tuple(sorted(e)) for e in layer}) for layer in usage["schedule_experts"]]
+        success = json.loads((RESULTS / f"{run}_seed0.json").read_text())["success_mean"]
+        rows.append(f"| {gamma} | {success:.3f} | "
+                    + " ".join(f"{statistics.mean(t):.2f}" for t in top) + " / "
+                    + " ".join(f"{max(t):.2f}" for t in top) + " | "
+                    + " ".join(map(str, pairs)) + " |")
+    return "\n".join(rows)
+
+
 # Blocks of the other experiment scripts' outputs, committed by the scripts themselves.
 OTHER_BLOCKS = {
     # Every inference path (fp32; bf16 and int8 weights; bf16 and int8 W8A8 compute) of a
@@ -355,6 +418,11 @@ OTHER_BLOCKS = {
     # token_sampling, collected into results/token_sampling_seed<k>.json).
     "router_sampling": lambda: sampling_table(RESULTS),
     "async_latency": lambda: latency_table(json.loads((RESULTS / "async_latency.json").read_text())),
+    "lb_usage": lambda: usage_table({"lb_0.1": "0.1 (`lb_0.1`)",
+                                     "mode": "0.01 (`mode`, the paper's default)",
+                                     "lb_0.001": "0.001 (`lb_0.001`)"}),
+    # The scripted LIBERO experts (mode eval --policy expert --benchmark libero_object ...).
+    "libero_expert": lambda: expert_table(load(RESULTS, "libero_*_expert_eval.json")),
 }
 
 

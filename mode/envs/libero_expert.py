@@ -9,7 +9,10 @@ target, lower, open. Until the grasp the gripper turns to the object's yaw (modu
 the nearer way), so that its fingers, which close along the gripper's y axis, close along the
 object's y axis (the short side of LIBERO's boxes). Each episode draws small offsets of its waypoints from its own generator, so
 demonstrations of one layout differ. Goals of any other form (drawers, stoves, two predicates)
-have no expert: `goal_of` raises NoExpertError naming the goal.
+have no expert: `goal_of` raises NoExpertError naming the goal, and so does the first action
+when the target is a region with no pose in the observation (LIBERO-Goal's stove, cabinet top
+and rack). A bowl is grasped by its rim wall (RIM), carried so that the bowl, not the gripper,
+ends over the target.
 """
 
 from __future__ import annotations
@@ -20,11 +23,15 @@ import numpy as np
 
 POS_SCALE = 0.05       # OSC_POSE: an action of 1 moves the target 5 cm (robosuite's output_max)
 ROT_SCALE = 0.5        # ... and turns it 0.5 rad
-XY_TOLERANCE = 0.004   # the descent waits while the gripper is further than this off the object:
+XY_TOLERANCE = 0.002   # the descent waits while the gripper is further than this off the object:
                        # flat boxes leave the open fingers a few millimetres a side
 CARRY = {"in": 0.28, "on": 0.20}       # height above the target's origin to carry at
 RELEASE = {"in": 0.18, "on": 0.10}     # ... and to open the gripper at
 GRASP_STEPS, RELEASE_STEPS, PHASE_TIMEOUT = 12, 10, 80
+YAW_TOLERANCE = 0.08   # rad: the gripper is turned to the object before it descends
+# Where to grasp, from the object's origin, by a word of its name: a bowl by its rim wall (its
+# centre is empty); everything else at its origin, turned to its yaw.
+RIM = {"bowl": np.array([0.0, 0.047, 0.045])}
 STALL_STEPS = 6        # a descent that stops moving (fingers on the object) ends there
 
 
@@ -65,11 +72,15 @@ class PickPlaceExpert:
 
     def __init__(self, goal: PickPlaceGoal, rng: np.random.Generator):
         self.goal = goal
+        self.grasp = next((v for k, v in RIM.items() if k in goal.obj), None)
+        # Where the gripper is relative to the object's origin once it holds it (xy): carrying
+        # the gripper there puts the object itself over the target.
+        self.held = np.zeros(3) if self.grasp is None else self.grasp * [1, 1, 0]
         self.jitter = rng.normal(0.0, 0.005, 3)            # waypoint offsets of this episode
         self.carry_extra = float(rng.uniform(-0.02, 0.02))
         self.phase, self.count = 0, 0
         self.lift_z: float | None = None       # fixed when the lift starts (the object rises)
-        self.last_z, self.stalled = None, 0
+        self.last_z, self.stalled, self.turn = None, 0, 0.0
 
     @property
     def done(self) -> bool:
@@ -77,16 +88,24 @@ class PickPlaceExpert:
 
     def act(self, raw: dict) -> np.ndarray:
         g = self.goal
+        if f"{g.target}_pos" not in raw:
+            raise NoExpertError(f"the target {g.target!r} is a region without a pose in the "
+                                "observation (a stove, a cabinet top, a rack): no expert")
         eef = np.asarray(raw["robot0_eef_pos"], dtype=np.float64)
         obj = np.asarray(raw[f"{g.obj}_pos"], dtype=np.float64)
         target = np.asarray(raw[f"{g.target}_pos"], dtype=np.float64)
         name = self.PHASES[self.phase]
-        centring = False
+        centring, self.turn = False, 0.0
         gripper = 1.0 if name in ("grasp", "lift", "carry", "lower") else -1.0
         if name == "above":
             goal = obj + [0.0, 0.0, 0.10] + self.jitter * [1, 1, 0]
+            if self.grasp is not None:
+                goal = obj + self.grasp + [0.0, 0.0, 0.08]
         elif name in ("descend", "grasp"):
-            goal = obj + [self.jitter[0] / 2, self.jitter[1] / 2, 0.005]
+            # The grasp point keeps a fifth of the jitter: boxes leave millimetres to spare.
+            goal = obj + [self.jitter[0] / 5, self.jitter[1] / 5, 0.005]
+            if self.grasp is not None:
+                goal = obj + self.grasp
             centring = bool(np.linalg.norm((goal - eef)[:2]) > XY_TOLERANCE)
             if centring:
                 goal[2] = eef[2]                    # centre first, then go down
@@ -95,17 +114,17 @@ class PickPlaceExpert:
                 self.lift_z = max(obj[2] + 0.15, target[2] + CARRY[g.relation])
             goal = np.array([eef[0], eef[1], self.lift_z])
         elif name == "carry":
-            goal = target + [0.0, 0.0, CARRY[g.relation] + self.carry_extra]
+            goal = target + self.held + [0.0, 0.0, CARRY[g.relation] + self.carry_extra]
         else:                                           # lower, release
-            goal = target + [0.0, 0.0, RELEASE[g.relation]]
+            goal = target + self.held + [0.0, 0.0, RELEASE[g.relation]]
         delta = goal - eef
         action = np.zeros(7)
         action[:3] = np.clip(delta / POS_SCALE, -1.0, 1.0)
         action[6] = gripper
-        if name in ("above", "descend") and f"{g.obj}_quat" in raw:
+        if name in ("above", "descend") and f"{g.obj}_quat" in raw and self.grasp is None:
             # The fingers are symmetric: a half turn is the same grasp, so turn the short way.
-            turn = wrap(yaw(raw[f"{g.obj}_quat"]) - yaw(raw["robot0_eef_quat"]), np.pi)
-            action[5] = np.clip(turn / ROT_SCALE, -1.0, 1.0)
+            self.turn = wrap(yaw(raw[f"{g.obj}_quat"]) - yaw(raw["robot0_eef_quat"]), np.pi)
+            action[5] = np.clip(self.turn / ROT_SCALE, -1.0, 1.0)
         self._advance(name, float(np.linalg.norm(delta)), float(eef[2]), centring)
         return action
 
@@ -122,6 +141,8 @@ class PickPlaceExpert:
         else:
             close = distance < {"descend": 0.01, "above": 0.01}.get(name, 0.02)
             stalled = name == "descend" and self.stalled >= STALL_STEPS
-            reached = ((close or stalled) and not centring) or self.count > PHASE_TIMEOUT
+            aligned = name != "above" or abs(self.turn) < YAW_TOLERANCE   # turned before going down
+            reached = ((close or stalled) and aligned and not centring) or \
+                self.count > PHASE_TIMEOUT
         if reached:
             self.phase, self.count = self.phase + 1, 0
