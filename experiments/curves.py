@@ -52,7 +52,7 @@ def curves(runs: Path, setup: str, names: list[str] | None, window: int,
 def committed_curves(results: Path, setup: str, names: list[str] | None,
                      steps: int = 1500) -> dict[str, dict]:
     """As curves(), from the committed per-run curves (window 50) and their summaries."""
-    by: dict[str, list[np.ndarray]] = {}
+    by: dict[str, list[tuple[int, np.ndarray]]] = {}
     for curve_file in sorted(results.glob("*_curve.json")):
         result = json.loads((results / f"{curve_file.stem.removesuffix('_curve')}.json").read_text())
         name = label(result)
@@ -60,14 +60,35 @@ def committed_curves(results: Path, setup: str, names: list[str] | None,
         if (result.get("setup", "mt10") != setup or (names and name not in names)
                 or (steps and trained != steps)):
             continue
-        by.setdefault(name, []).append(np.array(json.loads(curve_file.read_text())["mse"]))
+        by.setdefault(name, []).append(
+            (result["seed"], np.array(json.loads(curve_file.read_text())["mse"])))
     out = {}
-    for name, seeds in by.items():
-        n = min(len(s) for s in seeds)
-        stacked = np.stack([s[:n] for s in seeds])
+    for name, runs in by.items():
+        runs.sort(key=lambda r: r[0])
+        n = min(len(c) for _, c in runs)
+        stacked = np.stack([c[:n] for _, c in runs])
         out[name] = {"steps": ((np.arange(n) + 1) * collect_window()).tolist(),
-                     "loss": stacked.mean(axis=0).tolist(), "final": stacked[:, -1].tolist()}
+                     "loss": stacked.mean(axis=0).tolist(), "final": stacked[:, -1].tolist(),
+                     "final_seeds": [seed for seed, _ in runs]}
     return out
+
+
+def merge(kept: dict, new: dict, seeds_of: list[int]) -> dict:
+    """A committed mean curve of runs whose histories were not kept, joined with the committed
+    per-run curves of the label's other seeds (a seed-count-weighted mean). `seeds_of`: every
+    seed the label has a summary for; the kept curve's seeds are those without a curve file."""
+    if set(new["final_seeds"]) >= set(seeds_of):       # every seed has its own curve now
+        return new
+    old_seeds = kept.get("final_seeds") or sorted(set(seeds_of) - set(new["final_seeds"]))
+    if len(old_seeds) != len(kept["final"]) or set(old_seeds) & set(new["final_seeds"]):
+        raise SystemExit(f"cannot join the committed curve (seeds {old_seeds}, "
+                         f"{len(kept['final'])} finals) with new seeds {new['final_seeds']}")
+    a, b = len(old_seeds), len(new["final_seeds"])
+    n = min(len(kept["loss"]), len(new["loss"]))
+    loss = (np.asarray(kept["loss"][:n]) * a + np.asarray(new["loss"][:n]) * b) / (a + b)
+    finals = dict(zip(old_seeds, kept["final"])) | dict(zip(new["final_seeds"], new["final"]))
+    return {"steps": kept["steps"][:n], "loss": loss.tolist(),
+            "final": [finals[s] for s in sorted(finals)], "final_seeds": sorted(finals)}
 
 
 def collect_window() -> int:
@@ -95,9 +116,15 @@ def main(argv: list[str] | None = None) -> int:
         data = committed_curves(HERE / "results", args.setup, names, args.steps)
         kept = Path(args.out).with_suffix(".json")
         if kept.is_file():                  # runs collected before there were curve files
+            seeds: dict[str, list[int]] = {}
+            for f in sorted((HERE / "results").glob("*.json")):
+                r = json.loads(f.read_text())
+                if "steps_done" in r:
+                    seeds.setdefault(label(r), []).append(r["seed"])
             for name, c in json.loads(kept.read_text()).items():
-                if name not in data and (not names or name in names):
-                    data[name] = c
+                if names and name not in names:
+                    continue
+                data[name] = c if name not in data else merge(c, data[name], seeds.get(name, []))
     if not data:
         print(f"no runs of setup {args.setup} in {args.runs_dir or 'experiments/results'}",
               file=sys.stderr)

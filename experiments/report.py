@@ -68,12 +68,12 @@ def final_mse(record: dict, results: Path, legacy: dict[str, dict]) -> float | N
 
 
 def legacy_finals(setup: str, records: list[dict]) -> dict[tuple[str, int], float]:
-    """(label, seed) -> final loss from docs/training_curves_<setup>[_length].json, whose
-    `final` lists the seeds in order; used only where the number of seeds matches the records'."""
+    """(label, seed) -> final loss from docs/training_curves_<setup>[_length].json: by its
+    `final_seeds` where it names them, else the seeds in order where their number matches."""
     out = {}
     for path in sorted(DOCS.glob(f"training_curves_{setup}*.json")):
         for name, c in json.loads(path.read_text()).items():
-            seeds = sorted(r["seed"] for r in records if label(r) == name)
+            seeds = c.get("final_seeds") or sorted(r["seed"] for r in records if label(r) == name)
             if len(seeds) == len(c["final"]):
                 out.update({(name, s): v for s, v in zip(seeds, c["final"])})
     return out
