@@ -51,6 +51,7 @@ add_library(mode_kernels STATIC
   csrc/kernels/packed.cpp
   csrc/kernels/cached_block.cpp
   csrc/kernels/denoiser_step.cpp
+  csrc/kernels/scratch.cpp
   csrc/build_info.cpp)
 target_include_directories(mode_kernels PUBLIC csrc)
 target_link_libraries(mode_kernels PUBLIC Eigen3::Eigen OpenMP::OpenMP_CXX)

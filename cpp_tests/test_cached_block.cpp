@@ -9,9 +9,11 @@
 #include <memory>
 #include <random>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include "kernels/cached_block.h"
+#include "kernels/scratch.h"
 #include "kernels/isa.h"
 #include "kernels/packed.h"
 
@@ -182,6 +184,23 @@ void run_block_case(mode::WeightType type, bool shared, bool prenorm, std::mt199
                   mode::kernel_isa().c_str(), shared, prenorm, (long long)s, err);
       if (!ok) ++failures;
     }
+    // The per-thread scratch: a warm call allocates nothing, and what a larger call left in the
+    // buffers never reaches a later result (bitwise equal to a fresh thread's).
+    Vec first = h0, again = h0, other = h0, big(5 * T * D, 0.5f);
+    block.forward(first.data(), B, T, 1, 2);
+    const size_t held = mode::scratch_bytes();
+    block.forward(again.data(), B, T, 1, 2);
+    const bool warm = mode::scratch_bytes() == held;
+    block.forward(big.data(), 5, T, 1, 2);
+    again = h0;
+    block.forward(again.data(), B, T, 1, 2);
+    std::thread([&] { block.forward(other.data(), B, T, 1, 2); }).join();
+    const bool same = std::memcmp(first.data(), again.data(), first.size() * 4) == 0 &&
+                      std::memcmp(first.data(), other.data(), first.size() * 4) == 0;
+    std::printf("%s scratch %s %s: warm call allocates nothing=%d, reuse and threads bitwise "
+                "equal=%d\n", warm && same ? "ok  " : "FAIL", mode::weight_type_name(type).c_str(),
+                mode::kernel_isa().c_str(), warm, same);
+    if (!(warm && same)) ++failures;
   }
   mode::set_kernel_isa("auto");
 }

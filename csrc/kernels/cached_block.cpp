@@ -7,6 +7,7 @@
 #include <string>
 
 #include "kernels/check.h"
+#include "kernels/scratch.h"
 
 namespace mode {
 namespace {
@@ -19,12 +20,11 @@ void causal_attention(const float* qkv, int64_t batch, int64_t tokens, int64_t h
   const int64_t D = heads * hd, jobs = batch * heads;
   const float scale = 1.0f / std::sqrt(static_cast<float>(hd));
   const int nt = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(num_threads, jobs)));
-  std::vector<float> scratch(static_cast<size_t>(nt) * (2 * tokens * hd + tokens));
+  float* work = scratch(Slot::kAttention, static_cast<size_t>(nt) * (2 * tokens * hd + tokens));
 #pragma omp parallel for num_threads(nt) schedule(static)
   for (int64_t job = 0; job < jobs; ++job) {
     const int64_t b = job / heads, hh = job % heads;
-    float* qn = scratch.data() + static_cast<size_t>(omp_get_thread_num()) *
-                                     (2 * tokens * hd + tokens);
+    float* qn = work + static_cast<size_t>(omp_get_thread_num()) * (2 * tokens * hd + tokens);
     float* kn = qn + tokens * hd;
     float* p = kn + tokens * hd;
     for (int64_t t = 0; t < tokens; ++t) {
@@ -111,26 +111,27 @@ void CachedBlock::forward(float* h, int64_t batch, int64_t tokens, int64_t step,
   const int64_t M = batch * tokens, D = c_.dim;
   if (M == 0) return;
   const int nt = num_threads > 0 ? num_threads : omp_get_max_threads();
-  std::vector<float> a(M * D), qkv(M * 3 * D), out(M * D);
+  float* a = scratch(Slot::kBlockNormed, M * D);
+  float* qkv = scratch(Slot::kBlockQkv, M * 3 * D);
+  float* out = scratch(Slot::kBlockOut, M * D);
 
-  rms_norm(h, M, D, &c_.attn_gain[step * D], nullptr, c_.eps, a.data());
-  packed_linear(a.data(), M, D, qkv_, &c_.qkv_bias[step * 3 * D], qkv.data(), 3 * D, nt);
-  causal_attention(qkv.data(), batch, tokens, c_.n_heads, D / c_.n_heads, c_.q_gain.data(),
-                   c_.k_gain.data(), c_.eps, a.data(), nt);
-  packed_linear(a.data(), M, D, proj_, nullptr, out.data(), D, nt);
+  rms_norm(h, M, D, &c_.attn_gain[step * D], nullptr, c_.eps, a);
+  packed_linear(a, M, D, qkv_, &c_.qkv_bias[step * 3 * D], qkv, 3 * D, nt);
+  causal_attention(qkv, batch, tokens, c_.n_heads, D / c_.n_heads, c_.q_gain.data(),
+                   c_.k_gain.data(), c_.eps, a, nt);
+  packed_linear(a, M, D, proj_, nullptr, out, D, nt);
   for (int64_t i = 0; i < M * D; ++i) h[i] += out[i];
 
   const float* shift = c_.mlp_shift.empty() ? nullptr : &c_.mlp_shift[step * D];
-  rms_norm(h, M, D, &c_.mlp_gain[step * D], shift, c_.eps, a.data());
-  experts_->forward(a.data(), M, &c_.ids[step * c_.k], &c_.weights[step * c_.k], c_.k, out.data(),
-                    nt);
+  rms_norm(h, M, D, &c_.mlp_gain[step * D], shift, c_.eps, a);
+  experts_->forward(a, M, &c_.ids[step * c_.k], &c_.weights[step * c_.k], c_.k, out, nt);
   if (shared_) {
     const int64_t zero = 0;
     const float one = 1.0f;
-    shared_->forward(a.data(), M, &zero, &one, 1, qkv.data(), nt);
+    shared_->forward(a, M, &zero, &one, 1, qkv, nt);
     for (int64_t i = 0; i < M * D; ++i) out[i] += qkv[i];
   }
-  const float* base = c_.prenorm ? h : a.data();
+  const float* base = c_.prenorm ? h : a;
   for (int64_t i = 0; i < M * D; ++i) h[i] = base[i] + out[i];
 }
 

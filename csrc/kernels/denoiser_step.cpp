@@ -7,6 +7,7 @@
 #include <string>
 
 #include "kernels/check.h"
+#include "kernels/scratch.h"
 
 namespace mode {
 
@@ -50,30 +51,32 @@ void DenoiserStep::forward(const float* x, const float* cond, int64_t batch, int
   const int64_t D = c_.dim, A = c_.action_dim, H = c_.horizon, T = tokens();
   const int64_t lead = T - H;                     // noise token + conditioning tokens
   const int nt = num_threads > 0 ? num_threads : omp_get_max_threads();
-  std::vector<float> xin(batch * H * A), act(batch * H * D), h(batch * T * D);
+  float* xin = scratch(Slot::kStepInput, batch * H * A);
+  float* act = scratch(Slot::kStepActions, batch * H * D);
+  float* h = scratch(Slot::kStepTokens, batch * T * D);
 
   const float c_in = c_.c_in[step];
   for (int64_t i = 0; i < batch * H * A; ++i) xin[i] = c_in * x[i];
-  packed_linear(xin.data(), batch * H, A, action_, nullptr, act.data(), D, nt);
+  packed_linear(xin, batch * H, A, action_, nullptr, act, D, nt);
   for (int64_t b = 0; b < batch; ++b) {
-    float* row = h.data() + b * T * D;
+    float* row = h + b * T * D;
     if (!c_.noise_token.empty()) {
       std::memcpy(row, &c_.noise_token[step * D], D * sizeof(float));
       row += D;
     }
     std::memcpy(row, cond + b * c_.n_cond * D, c_.n_cond * D * sizeof(float));
     row += c_.n_cond * D;
-    const float* a = act.data() + b * H * D;
+    const float* a = act + b * H * D;
     for (int64_t i = 0; i < H * D; ++i) row[i] = a[i] + c_.action_pos[i];
   }
 
-  for (const auto& block : blocks_) block->forward(h.data(), batch, T, step, nt);
+  for (const auto& block : blocks_) block->forward(h, batch, T, step, nt);
 
   // The head reads the action tokens only; their normalised rows reuse `act`.
   for (int64_t b = 0; b < batch; ++b)
-    rms_norm(h.data() + (b * T + lead) * D, H, D, c_.norm_gain.data(), nullptr, c_.eps,
-             act.data() + b * H * D);
-  packed_linear(act.data(), batch * H, D, head_, c_.head_bias.data(), xin.data(), A, nt);
+    rms_norm(h + (b * T + lead) * D, H, D, c_.norm_gain.data(), nullptr, c_.eps,
+             act + b * H * D);
+  packed_linear(act, batch * H, D, head_, c_.head_bias.data(), xin, A, nt);
   const float c_skip = c_.c_skip[step], c_out = c_.c_out[step];
   for (int64_t i = 0; i < batch * H * A; ++i) out[i] = c_skip * x[i] + c_out * xin[i];
 }

@@ -11,6 +11,7 @@
 #include "kernels/check.h"
 #include "kernels/int8.h"
 #include "kernels/isa.h"
+#include "kernels/scratch.h"
 #include "kernels/microkernels.h"
 
 namespace mode {
@@ -281,13 +282,13 @@ void packed_linear(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w
   const int nt = resolve_threads(num_threads, blocks * panels);
   // Per-thread accumulators and prepared activations made here: nothing may throw inside the
   // parallel region.
-  std::vector<float> accs(static_cast<size_t>(nt) * mb * kPanel);
+  float* accs = scratch(Slot::kLinearAcc, static_cast<size_t>(nt) * mb * kPanel);
   const bool dot = w.layout() != Layout::kRows;
   PreparedRows prepared;
   if (dot) prepare_rows(x, m, ldx, w.cols(), w.layout(), prepared);
 #pragma omp parallel num_threads(nt)
   {
-    float* acc = accs.data() + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
+    float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
     // Jobs run row-block-major, so each thread keeps its rows of x in cache across panels.
 #pragma omp for schedule(static)
     for (int64_t job = 0; job < blocks * panels; ++job) {
@@ -355,9 +356,9 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   const int64_t down_panels = down_[0].panels();
   const int64_t mb = block_rows(m), blocks = (m + mb - 1) / mb;
   const int64_t up_jobs = blocks * k * up_panels, down_jobs = blocks * down_panels;
-  std::vector<float> hidden(static_cast<size_t>(m) * KH);
+  float* hidden = scratch(Slot::kExpertHidden, static_cast<size_t>(m) * KH);
   const int nt = resolve_threads(num_threads, std::max(up_jobs, down_jobs));
-  std::vector<float> accs(static_cast<size_t>(nt) * mb * kPanel);
+  float* accs = scratch(Slot::kExpertAcc, static_cast<size_t>(nt) * mb * kPanel);
   const Layout layout = up_[0].layout();
   const bool dot = layout != Layout::kRows;
   PreparedRows px;
@@ -372,7 +373,7 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
     else
       panel_kernel(x + m0 * dim_, mc, dim_, up_[e], p, acc, false);
     swiglu_epilogue(acc, mc, up_bias_[e].data() + p * kPanel, weights[j],
-                    hidden.data() + m0 * KH + j * Hp + p * 8, KH);
+                    hidden + m0 * KH + j * Hp + p * 8, KH);
   };
   auto down = [&](float* acc, int64_t job) {
     const int64_t m0 = (job / down_panels) * mb, mc = std::min(mb, m - m0);
@@ -381,7 +382,7 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
       if (dot)
         panel_kernel(ph[j], m0, mc, down_[ids[j]], q, acc, j > 0);
       else
-        panel_kernel(hidden.data() + m0 * KH + j * Hp, mc, KH, down_[ids[j]], q, acc, j > 0);
+        panel_kernel(hidden + m0 * KH + j * Hp, mc, KH, down_[ids[j]], q, acc, j > 0);
     }
     const int64_t n0 = q * kPanel, nv = std::min<int64_t>(kPanel, dim_ - n0);
     for (int64_t r = 0; r < mc; ++r)
@@ -391,7 +392,7 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   if (!dot) {
 #pragma omp parallel num_threads(nt)
     {
-      float* acc = accs.data() + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
+      float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
 #pragma omp for schedule(static)
       for (int64_t job = 0; job < up_jobs; ++job) up(acc, job);
       // (implicit barrier: every hidden unit is ready before the down-projection)
@@ -404,15 +405,15 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   // the two projections (outside the parallel regions: preparing may throw).
 #pragma omp parallel num_threads(nt)
   {
-    float* acc = accs.data() + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
+    float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
 #pragma omp for schedule(static)
     for (int64_t job = 0; job < up_jobs; ++job) up(acc, job);
     release_tiles();
   }
-  for (int64_t j = 0; j < k; ++j) prepare_rows(hidden.data() + j * Hp, m, KH, Hp, layout, ph[j]);
+  for (int64_t j = 0; j < k; ++j) prepare_rows(hidden + j * Hp, m, KH, Hp, layout, ph[j]);
 #pragma omp parallel num_threads(nt)
   {
-    float* acc = accs.data() + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
+    float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
 #pragma omp for schedule(static)
     for (int64_t job = 0; job < down_jobs; ++job) down(acc, job);
     release_tiles();
