@@ -10,14 +10,12 @@ from the evaluation seeds (see mode.eval.metaworld).
 
 from __future__ import annotations
 
-import json
-import time
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import numpy as np
 
-from ..data.hdf5 import write_demos
+from .collection import collect_episodes
 from .metaworld import (INSTRUCTIONS, MT50, MetaWorldTask, ScriptedExpert, policy_obs,
                         resolve_tasks)
 from .runner import EpisodePool
@@ -65,47 +63,13 @@ def collect_metaworld(tasks: str | list[str], episodes: int, out: str | Path,
     if episodes < 1:
         raise ValueError(f"episodes={episodes}: must be >= 1")
     cameras = list(cameras or [])
-    report: dict[str, dict[str, Any]] = {t: {"kept": 0, "attempts": 0, "errors": 0}
-                                         for t in names}
-    t0 = time.perf_counter()
     pool = EpisodePool("mode.envs.collect:make_expert_episode",
                        {"cameras": cameras, "size": size}, workers=workers, timeout_s=timeout_s)
-    for task in names:
-        for k in range(episodes):
-            pool.submit({"task": task, "seed": collect_seed(task, k)})
-        report[task]["attempts"] = episodes
-    bar = None
-    if progress:
-        from ..utils.progress import progress_bar
-        bar = progress_bar(episodes * len(names), "collect")
-
-    def stream() -> Iterator[dict[str, Any]]:
-        for _, job, result, error in pool.results():
-            r = report[job["task"]]
-            if result is not None and result["success"]:
-                r["kept"] += 1
-                if bar is not None:
-                    bar.update(1)
-                yield {k: v for k, v in result.items() if k != "success"}
-                continue
-            r["errors"] += error is not None
-            if r["attempts"] < max_attempts * episodes:     # replace the failed attempt
-                pool.submit({"task": job["task"], "seed": collect_seed(job["task"],
-                                                                       r["attempts"])})
-                r["attempts"] += 1
-
-    with pool:
-        count = write_demos(out, stream(), attrs={
+    jobs = [{"task": task, "seed": collect_seed(task, k)} for task in names
+            for k in range(episodes)]
+    return collect_episodes(
+        pool, jobs, lambda job, attempt: {**job, "seed": collect_seed(job["task"], attempt)},
+        episodes, out, max_attempts=max_attempts, progress=progress, attrs={
             "env_args": {"benchmark": "metaworld", "version": "3.1.1", "tasks": names,
                          "cameras": cameras, "image_size": size},
             "instructions": {t: INSTRUCTIONS[t] for t in names}})
-    if bar is not None:
-        bar.close()
-    for task, r in report.items():
-        r["expert_success_rate"] = r["kept"] / max(r["attempts"], 1)
-    summary = {"file": str(out), "episodes": count, "tasks": report,
-               "expert_success_rate": sum(r["kept"] for r in report.values()) /
-               max(sum(r["attempts"] for r in report.values()), 1),
-               "wall_s": time.perf_counter() - t0}
-    Path(str(out) + ".json").write_text(json.dumps(summary, indent=2) + "\n")
-    return summary
