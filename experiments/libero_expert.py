@@ -2,9 +2,9 @@
 
   python experiments/libero_expert.py --suite libero_object [--episodes 50] [--workers 2]
   python experiments/report.py --only libero_expert      # -> the expert table of RESULTS.md
-Needs `pip install ".[libero]"`. Writes experiments/results/libero_<suite>_expert_eval.json (the
-eval_info.json summary, no episode list) and libero_<suite>_expert_episodes.jsonl.gz (one line
-per episode); the raw eval folder goes to experiments/runs/libero/<suite>_expert/.
+Needs `pip install ".[libero]"`. Writes experiments/results/<suite>_expert_eval.json (the
+eval_info.json summary, no episode list) and <suite>_expert_episodes.jsonl.gz (one line per
+episode); the raw eval folder goes to experiments/runs/libero/<suite>_expert/.
 """
 
 from __future__ import annotations
@@ -35,9 +35,9 @@ def main(argv: list[str] | None = None) -> int:
     keep = HERE / "results"
     summary = {k: v for k, v in info.items() if k not in ("episodes", "plot")}
     summary["git"] = git_commit()
-    (keep / f"libero_{args.suite}_expert_eval.json").write_text(
+    (keep / f"{args.suite}_expert_eval.json").write_text(
         json.dumps(summary, indent=1) + "\n")
-    (keep / f"libero_{args.suite}_expert_episodes.jsonl.gz").write_bytes(episodes_jsonl_gz(info))
+    (keep / f"{args.suite}_expert_episodes.jsonl.gz").write_bytes(episodes_jsonl_gz(info))
     for task, t in info["per_task"].items():
         print(f"{task:<70} {t['success_mean']:.2f} ({t['episodes']} episodes)")
     print(f"{args.suite}: {info['aggregate']['success_mean']:.3f}")
