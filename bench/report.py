@@ -255,6 +255,8 @@ BLOCKS = {
                                            "ab_2026-12-15/small_dev.json"),
                                           ("ab_2026-12-15/paper_base.json",
                                            "ab_2026-12-15/paper_dev.json")]),
+    "before_after_scratch": lambda: before_after([("ab_2026-12-16_scratch/before.json",
+                                                   "ab_2026-12-16_scratch/after.json")]),
     "contention": lambda: contention_table(read("contention.json")),
     "baselines": lambda: baselines_table(read("baselines.json")),
     "int8": lambda: int8_table(read("int8.json")),
