@@ -15,6 +15,8 @@ import json
 import sys
 from pathlib import Path
 
+from mode.utils import doc_blocks
+
 HERE = Path(__file__).parent
 RESULTS = HERE / "results"
 
@@ -264,19 +266,13 @@ BLOCKS = {
 
 
 def replace_blocks(body: str, texts: dict[str, str]) -> str:
-    for key, text in texts.items():
-        begin, end = f"<!-- BENCH:{key} -->", f"<!-- /BENCH:{key} -->"
-        if begin not in body or end not in body:
-            raise SystemExit(f"bench/README.md has no {begin} ... {end} block")
-        start, stop = body.index(begin) + len(begin), body.index(end)
-        body = body[:start] + "\n" + text + "\n" + body[stop:]
-    return body
+    return doc_blocks.replace_blocks(body, texts, "BENCH", "bench/README.md")
 
 
 def check(readme: Path) -> int:
     body = readme.read_text()
     stale = [key for key, make in BLOCKS.items() if replace_blocks(body, {key: make()}) != body]
-    marked = [part.split(" -->")[0] for part in body.split("<!-- BENCH:")[1:]]
+    marked = doc_blocks.marked_keys(body, "BENCH")
     stale += [f"{key} (no renderer)" for key in marked if key not in BLOCKS]
     if stale:
         print(f"stale blocks of {readme} (python bench/report.py --write): {stale}",

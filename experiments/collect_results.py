@@ -27,15 +27,16 @@ WINDOW = 50                 # steps per point of a committed curve (the tables' 
 EPISODE_KEYS = ("task", "seed", "episode", "layout_seed", "success", "length", "error")
 
 
-def curve(history: list[dict]) -> dict:
-    """Window means of the denoising loss (mse, no load-balancing term) and the total loss."""
-    n = len(history) // WINDOW * WINDOW
-    out: dict = {"window": WINDOW, "steps": [], "mse": [], "loss": []}
-    for start in range(0, n, WINDOW):
-        part = history[start:start + WINDOW]
-        out["steps"].append(part[-1]["step"] if "step" in part[-1] else start + WINDOW)
-        out["mse"].append(sum(h["mse"] for h in part) / WINDOW)
-        out["loss"].append(sum(h["loss"] for h in part) / WINDOW)
+def curve(history: list[dict], window: int = WINDOW) -> dict:
+    """Window means of the denoising loss (mse, no load-balancing term) and the total loss; a
+    last partial window is left out."""
+    n = len(history) // window * window
+    out: dict = {"window": window, "steps": [], "mse": [], "loss": []}
+    for start in range(0, n, window):
+        part = history[start:start + window]
+        out["steps"].append(part[-1]["step"] if "step" in part[-1] else start + window)
+        out["mse"].append(sum(h["mse"] for h in part) / window)
+        out["loss"].append(sum(h["loss"] for h in part) / window)
     return out
 
 

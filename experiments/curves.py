@@ -5,84 +5,81 @@ demonstrations worse, or only act worse?
   python experiments/curves.py [--setup mt10] [--runs mode,dense_active] [--out docs/curves.png]
   python experiments/curves.py --steps 0 --runs mode,mode_3000steps   # training lengths together
 By default the curves come from the committed experiments/results/<run>_curve.json files
-(collect_results.py, 50-step windows); --runs-dir reads the runs' history.json instead. A run
-collected before there were curve files keeps the mean curve of the figure's committed JSON.
+(collect_results.py, 50-step windows); --runs-dir reads the runs' history.json instead. Runs
+collected before there were curve files contribute their committed mean curve
+(experiments/results/legacy_curves.json).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from common import label
+from collect_results import WINDOW, curve
+from common import DEFAULT_STEPS, label
 
 HERE = Path(__file__).parent
 
 
-def curves(runs: Path, setup: str, names: list[str] | None, window: int,
-           steps: int = 1500) -> dict[str, dict]:
-    """name -> {"steps": [S], "loss": [S] mean over seeds of the loss averaged over `window`
-    steps, "final": the last window's mean per seed}, for the runs trained for `steps` (0: any)."""
-    by: dict[str, list[np.ndarray]] = {}
-    for result_file in sorted(runs.glob("**/result.json")):
-        result = json.loads(result_file.read_text())
-        name = label(result)                              # <run>_<steps>steps when not 1500
-        trained = result.get("train", {}).get("steps", 1500)
-        if (result.get("setup", "mt10") != setup or (names and name not in names)
-                or (steps and trained != steps)):
-            continue
-        history = json.loads((result_file.parent / "history.json").read_text())
-        loss = np.array([h["mse"] for h in history])      # without the load-balancing term
-        n = len(loss) // window * window
-        by.setdefault(name, []).append(loss[:n].reshape(-1, window).mean(axis=1))
-    out = {}
-    for name, seeds in by.items():
-        n = min(len(s) for s in seeds)
-        stacked = np.stack([s[:n] for s in seeds])
-        out[name] = {"steps": ((np.arange(n) + 1) * window).tolist(),
-                     "loss": stacked.mean(axis=0).tolist(),
-                     "final": stacked[:, -1].tolist()}
-    return out
+def selected(result: dict, setup: str, names: list[str] | None, steps: int) -> bool:
+    """Whether a run's summary belongs in the figure: its setup, its name, its training length."""
+    trained = result.get("train", {}).get("steps", 1500)
+    return (result.get("setup", "mt10") == setup and (not names or label(result) in names)
+            and (not steps or trained == steps))
 
 
-def committed_curves(results: Path, setup: str, names: list[str] | None,
-                     steps: int = 1500) -> dict[str, dict]:
-    """As curves(), from the committed per-run curves (window 50) and their summaries."""
-    by: dict[str, list[tuple[int, np.ndarray]]] = {}
-    for curve_file in sorted(results.glob("*_curve.json")):
-        result = json.loads((results / f"{curve_file.stem.removesuffix('_curve')}.json").read_text())
-        name = label(result)
-        trained = result.get("train", {}).get("steps", 1500)
-        if (result.get("setup", "mt10") != setup or (names and name not in names)
-                or (steps and trained != steps)):
-            continue
-        by.setdefault(name, []).append(
-            (result["seed"], np.array(json.loads(curve_file.read_text())["mse"])))
+def mean_curves(by: dict[str, list[tuple[int, list[float]]]], window: int) -> dict[str, dict]:
+    """name -> {"steps", "loss" (the mean over seeds), "final" (each seed's last point),
+    "final_seeds"} from each seed's windowed curve."""
     out = {}
     for name, runs in by.items():
         runs.sort(key=lambda r: r[0])
         n = min(len(c) for _, c in runs)
-        stacked = np.stack([c[:n] for _, c in runs])
-        out[name] = {"steps": ((np.arange(n) + 1) * collect_window()).tolist(),
+        stacked = np.stack([np.asarray(c[:n]) for _, c in runs])
+        out[name] = {"steps": ((np.arange(n) + 1) * window).tolist(),
                      "loss": stacked.mean(axis=0).tolist(), "final": stacked[:, -1].tolist(),
                      "final_seeds": [seed for seed, _ in runs]}
     return out
 
 
-def merge(kept: dict, new: dict, seeds_of: list[int]) -> dict:
-    """A committed mean curve of runs whose histories were not kept, joined with the committed
-    per-run curves of the label's other seeds (a seed-count-weighted mean). `seeds_of`: every
-    seed the label has a summary for; the kept curve's seeds are those without a curve file."""
-    if set(new["final_seeds"]) >= set(seeds_of):       # every seed has its own curve now
-        return new
-    old_seeds = kept.get("final_seeds") or sorted(set(seeds_of) - set(new["final_seeds"]))
-    if len(old_seeds) != len(kept["final"]) or set(old_seeds) & set(new["final_seeds"]):
-        raise SystemExit(f"cannot join the committed curve (seeds {old_seeds}, "
-                         f"{len(kept['final'])} finals) with new seeds {new['final_seeds']}")
+def curves(runs: Path, setup: str, names: list[str] | None, window: int,
+           steps: int = 1500) -> dict[str, dict]:
+    """mean_curves of the runs' history.json (the denoising loss averaged over `window` steps),
+    for the runs trained for `steps` (0: any)."""
+    by: dict[str, list[tuple[int, list[float]]]] = {}
+    for result_file in sorted(runs.glob("**/result.json")):
+        result = json.loads(result_file.read_text())
+        if selected(result, setup, names, steps):
+            history = json.loads((result_file.parent / "history.json").read_text())
+            by.setdefault(label(result), []).append((result["seed"], curve(history, window)["mse"]))
+    return mean_curves(by, window)
+
+
+def committed_curves(results: Path, setup: str, names: list[str] | None,
+                     steps: int = 1500) -> dict[str, dict]:
+    """As curves(), from the committed per-run curves (window WINDOW) and their summaries."""
+    by: dict[str, list[tuple[int, list[float]]]] = {}
+    for curve_file in sorted(results.glob("*_curve.json")):
+        result = json.loads((results / f"{curve_file.stem.removesuffix('_curve')}.json").read_text())
+        if selected(result, setup, names, steps):
+            by.setdefault(label(result), []).append(
+                (result["seed"], json.loads(curve_file.read_text())["mse"]))
+    return mean_curves(by, WINDOW)
+
+
+def merge(kept: dict, new: dict) -> dict:
+    """A legacy mean curve (experiments/results/legacy_curves.json: runs whose histories were not
+    kept) joined with the committed per-run curves of the label's other seeds, a seed-count-
+    weighted mean."""
+    old_seeds = kept["final_seeds"]
+    if set(old_seeds) & set(new["final_seeds"]):
+        raise SystemExit(f"seeds {sorted(set(old_seeds) & set(new['final_seeds']))} have both a "
+                         "legacy curve and a committed one")
     a, b = len(old_seeds), len(new["final_seeds"])
     n = min(len(kept["loss"]), len(new["loss"]))
     loss = (np.asarray(kept["loss"][:n]) * a + np.asarray(new["loss"][:n]) * b) / (a + b)
@@ -91,9 +88,12 @@ def merge(kept: dict, new: dict, seeds_of: list[int]) -> dict:
             "final": [finals[s] for s in sorted(finals)], "final_seeds": sorted(finals)}
 
 
-def collect_window() -> int:
-    from collect_results import WINDOW
-    return WINDOW
+def legacy_curves(setup: str) -> dict[str, dict]:
+    """The committed mean curves of runs collected before there were per-run curve files:
+    experiments/results/legacy_curves.json, a copy of docs/training_curves_*.json as curves.py
+    made them from those runs' histories (commit d9d0d63), with the seeds each one covers."""
+    path = HERE / "results" / "legacy_curves.json"
+    return json.loads(path.read_text()).get(setup, {}) if path.is_file() else {}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,20 +111,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.runs_dir:
         data = curves(Path(args.runs_dir), args.setup, names, args.window, args.steps)
     else:
-        if args.window != collect_window():
-            raise SystemExit(f"the committed curves have a window of {collect_window()} steps")
+        if args.window != WINDOW:
+            raise SystemExit(f"the committed curves have a window of {WINDOW} steps")
         data = committed_curves(HERE / "results", args.setup, names, args.steps)
-        kept = Path(args.out).with_suffix(".json")
-        if kept.is_file():                  # runs collected before there were curve files
-            seeds: dict[str, list[int]] = {}
-            for f in sorted((HERE / "results").glob("*.json")):
-                r = json.loads(f.read_text())
-                if "steps_done" in r:
-                    seeds.setdefault(label(r), []).append(r["seed"])
-            for name, c in json.loads(kept.read_text()).items():
-                if names and name not in names:
-                    continue
-                data[name] = c if name not in data else merge(c, data[name], seeds.get(name, []))
+        # Runs collected before there were curve files; a label names its length (run_label).
+        for name, c in legacy_curves(args.setup).items():
+            match = re.fullmatch(r".*_(\d+)steps", name)
+            trained = int(match[1]) if match else DEFAULT_STEPS
+            if (names and name not in names) or (args.steps and trained != args.steps):
+                continue
+            data[name] = c if name not in data else merge(c, data[name])
     if not data:
         print(f"no runs of setup {args.setup} in {args.runs_dir or 'experiments/results'}",
               file=sys.stderr)

@@ -10,8 +10,8 @@ Rewrites the block between each pair of markers `<!-- RESULTS:<key> -->` and
 images), mt10_ablations, <setup>_long (experiments/long_eval.py), "cached"
 (experiments/cached_eval.py), "image_cost" (experiments/image_cost.py) or one of
 COMMITTED_BLOCKS. The denoising loss of a run whose history was not kept (the runs before
-collect_results.py) comes from the committed curves of experiments/curves.py
-(docs/training_curves_<setup>.json, each seed's final 50-step mean).
+collect_results.py) comes from experiments/results/legacy_curves.json (each seed's final
+50-step mean, as experiments/curves.py computed it from the histories).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from fnmatch import fnmatch
 from pathlib import Path
 
 from collect_results import read_episodes
+from mode.utils import doc_blocks
 from common import label
 
 HERE = Path(__file__).parent
@@ -67,16 +68,13 @@ def final_mse(record: dict, results: Path, legacy: dict[str, dict]) -> float | N
     return legacy.get((label(record), record["seed"]))
 
 
-def legacy_finals(setup: str, records: list[dict]) -> dict[tuple[str, int], float]:
-    """(label, seed) -> final loss from docs/training_curves_<setup>[_length].json: by its
-    `final_seeds` where it names them, else the seeds in order where their number matches."""
-    out = {}
-    for path in sorted(DOCS.glob(f"training_curves_{setup}*.json")):
-        for name, c in json.loads(path.read_text()).items():
-            seeds = c.get("final_seeds") or sorted(r["seed"] for r in records if label(r) == name)
-            if len(seeds) == len(c["final"]):
-                out.update({(name, s): v for s, v in zip(seeds, c["final"])})
-    return out
+def legacy_finals(setup: str) -> dict[tuple[str, int], float]:
+    """(label, seed) -> final loss of the runs collected before there were per-run curve files
+    (experiments/results/legacy_curves.json, see curves.py)."""
+    path = RESULTS / "legacy_curves.json"
+    legacy = json.loads(path.read_text()).get(setup, {}) if path.is_file() else {}
+    return {(name, seed): v for name, c in legacy.items()
+            for seed, v in zip(c["final_seeds"], c["final"])}
 
 
 def notes_text(records: list[dict]) -> str:
@@ -331,7 +329,7 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
     setups = sorted({setup_of(r) for r in records})
     for setup in setups:
         rs = [r for r in records if setup_of(r) == setup]
-        legacy = legacy_finals(setup, rs)
+        legacy = legacy_finals(setup)
         for r in rs:
             r["final_mse"] = final_mse(r, results, legacy)
     out = {setup: table([r for r in records if setup_of(r) == setup]) for setup in setups}
@@ -461,13 +459,7 @@ README_BLOCKS = {
 
 
 def replace_blocks(body: str, texts: dict[str, str], doc: Path) -> str:
-    for key, text in texts.items():
-        begin, end = f"<!-- RESULTS:{key} -->", f"<!-- /RESULTS:{key} -->"
-        if begin not in body or end not in body:
-            raise SystemExit(f"{doc} has no {begin} ... {end} block for these results")
-        start, stop = body.index(begin) + len(begin), body.index(end)
-        body = body[:start] + "\n" + text + "\n" + body[stop:]
-    return body
+    return doc_blocks.replace_blocks(body, texts, "RESULTS", str(doc))
 
 
 def check(results_doc: Path, readme: Path) -> int:
@@ -479,7 +471,7 @@ def check(results_doc: Path, readme: Path) -> int:
         body = doc.read_text()
         stale += [f"{doc.name}:{key}" for key, text in texts.items()
                   if replace_blocks(body, {key: text}, doc) != body]
-        missing = [key for key in marked(body) if key not in texts]
+        missing = [key for key in doc_blocks.marked_keys(body, "RESULTS") if key not in texts]
         stale += [f"{doc.name}:{key} (no committed files make it)" for key in missing]
     bad = episode_mismatches()
     if stale or bad:
@@ -490,11 +482,6 @@ def check(results_doc: Path, readme: Path) -> int:
         return 1
     print(f"every block of {results_doc.name} and {readme.name} matches its committed files")
     return 0
-
-
-def marked(body: str) -> list[str]:
-    """The block keys a document marks."""
-    return [part.split(" -->")[0] for part in body.split("<!-- RESULTS:")[1:]]
 
 
 def main(argv: list[str] | None = None) -> int:

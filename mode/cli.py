@@ -139,19 +139,26 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def parse_indices(text: str) -> list[int]:
+    try:
+        return [int(t) for t in text.split(",")]
+    except ValueError:
+        raise ValueError(f"--tasks {text!r}: LIBERO tasks are 'all' or comma-separated "
+                         "indices of the suite") from None
+
+
 def cmd_collect(args: argparse.Namespace) -> int:
     cameras = [c for c in args.cameras.split(",") if c]
     try:
         if args.benchmark == "libero":
             from mode.envs.libero_collect import collect_libero
-            tasks = None if args.tasks in ("all", "mt10") else [
-                int(t) for t in args.tasks.split(",")]
+            tasks = None if args.tasks in (None, "all") else parse_indices(args.tasks)
             summary = collect_libero(args.suite, args.episodes, args.out, tasks=tasks,
                                      cameras=cameras, size=args.size, workers=args.workers)
         else:
             from mode.envs.collect import collect_metaworld
-            summary = collect_metaworld(args.tasks, args.episodes, args.out, cameras=cameras,
-                                        size=args.size, workers=args.workers)
+            summary = collect_metaworld(args.tasks or "mt10", args.episodes, args.out,
+                                        cameras=cameras, size=args.size, workers=args.workers)
     except (ValueError, ImportError) as err:
         raise SystemExit(f"mode collect: {err}") from None
     for task, r in summary["tasks"].items():
@@ -292,9 +299,9 @@ def main(argv: list[str] | None = None) -> int:
                                                     "denoiser config fields (steps=2000 embed_dim=128)")
     collect = sub.add_parser("collect", help="record scripted-expert demonstrations")
     collect.add_argument("benchmark", choices=["metaworld", "libero"])
-    collect.add_argument("--tasks", default="mt10",
-                         help="Meta-World: mt10 | mt50 | comma-separated names; LIBERO: all "
-                              "(the default) or comma-separated task indices")
+    collect.add_argument("--tasks", default=None,
+                         help="Meta-World: mt10 (the default) | mt50 | comma-separated names; "
+                              "LIBERO: all (the default) or comma-separated task indices")
     collect.add_argument("--suite", default="libero_object",
                          help="LIBERO suite (libero_object, libero_spatial, libero_goal)")
     collect.add_argument("--episodes", type=positive(int), default=50,

@@ -36,6 +36,8 @@ from torch.utils.data import Dataset
 from .hdf5 import DatasetError
 
 CODEBASE_VERSION = "v3.0"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"       # LeRobot's defaults
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 
 
 def is_v3_dataset(path: str | Path) -> bool:
@@ -81,15 +83,34 @@ def read_json(path: Path) -> dict:
         raise DatasetError(f"{path}: not valid JSON ({err})") from None
 
 
+def feature_name(key: str) -> str:
+    """The v3 feature of a mode observation key, as mode writes it: "state" ->
+    "observation.state", "<camera>_image" -> "observation.images.<camera>", k -> "observation.k"."""
+    if key == "state":
+        return "observation.state"
+    if key.endswith("_image"):
+        return f"observation.images.{key[: -len('_image')]}"
+    return f"observation.{key}"
+
+
+def obs_key(feature: str) -> str:
+    """The mode observation key of a v3 feature (the inverse of feature_name; LeRobot's singular
+    "observation.image" is camera "image")."""
+    if feature == "observation.state":
+        return "state"
+    if feature.startswith("observation.images."):
+        return feature[len("observation.images."):] + "_image"
+    if feature == "observation.image":
+        return "image_image"
+    return feature[len("observation."):] if feature.startswith("observation.") else feature
+
+
 def resolve_feature(key: str, features: dict) -> str:
     """The dataset feature an observation key reads (see the module docstring)."""
-    candidates = [key]
-    if key == "state":
-        candidates.append("observation.state")
+    candidates = [key, feature_name(key)]
     if key.endswith("_image"):
-        camera = key[: -len("_image")]
-        candidates += [f"observation.images.{camera}", f"observation.{camera}"]
-    candidates.append(f"observation.{key}")
+        candidates.append(f"observation.{key[: -len('_image')]}")
+    candidates = list(dict.fromkeys(candidates + [f"observation.{key}"]))
     for name in candidates:
         if name in features:
             return name
@@ -163,6 +184,7 @@ class LeRobotV3Dataset(Dataset):
         self.lengths: dict[str, int] = {}
         self.instructions: dict[str, str] = {}
         self.bounds: dict[str, tuple[int, int]] = {}
+        self.episode_of: dict[str, dict] = {}          # the episode's metadata row, by name
         self.index: list[tuple[str, int]] = []
         for ep in self.episodes:
             start, stop = int(ep["dataset_from_index"]), int(ep["dataset_to_index"])
@@ -182,11 +204,11 @@ class LeRobotV3Dataset(Dataset):
                 raise DatasetError(f"{root}: episode {ep['episode_index']} has task_index {task}, "
                                    f"outside meta/tasks.parquet's {len(self.tasks)} tasks")
             self.lengths[name], self.bounds[name] = stop - start, (start, stop)
+            self.episode_of[name] = ep
             self.instructions[name] = self.tasks[task]
             self.index.extend((name, t) for t in range(stop - start))
         if not self.index:
             raise DatasetError(f"{root}: the dataset is empty (no frames)")
-        self.episode_of = {f"episode_{int(ep['episode_index']):06d}": ep for ep in self.episodes}
         self.action_dim = int(self.columns["action"].shape[1])
         self._pid, self._videos = os.getpid(), {}
         first = self.index[0][0]
@@ -201,7 +223,7 @@ class LeRobotV3Dataset(Dataset):
         images = [f for f in self.feature_of.values() if self.features[f]["dtype"] == "image"]
         files = sorted({(int(e["data/chunk_index"]), int(e["data/file_index"]))
                         for e in self.episodes})
-        template = self.info.get("data_path") or "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+        template = self.info.get("data_path") or DATA_PATH
         parts: dict[str, list] = {k: [] for k in numeric}
         self.images: dict[str, list] = {k: [] for k in images}
         sizes = []

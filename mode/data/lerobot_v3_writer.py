@@ -27,32 +27,22 @@ from typing import Any, Iterable
 import numpy as np
 
 from .hdf5 import DatasetError, write_demos
-from .lerobot_v3 import CODEBASE_VERSION, LeRobotV3Dataset, _pyarrow
+from .lerobot_v3 import (CODEBASE_VERSION, DATA_PATH, VIDEO_PATH, LeRobotV3Dataset, _pyarrow,
+                         feature_name, obs_key, read_json)
 
-DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
 CHUNKS_SIZE, DATA_FILES_MB, VIDEO_FILES_MB = 1000, 100, 200
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 
 
-def feature_name(key: str) -> str:
-    if key == "state":
-        return "observation.state"
-    if key.endswith("_image"):
-        return f"observation.images.{key[: -len('_image')]}"
-    return f"observation.{key}"
+# LeRobot's bookkeeping columns of every frame, with their dtypes.
+INDEX_COLUMNS = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64",
+                 "index": "int64", "task_index": "int64"}
 
 
-def obs_key(feature: str) -> str:
-    """The HDF5 observation key of a v3 feature (the inverse of feature_name)."""
-    if feature == "observation.state":
-        return "state"
-    if feature.startswith("observation.images."):
-        return feature[len("observation.images."):] + "_image"
-    if feature == "observation.image":
-        return "image_image"
-    return feature[len("observation."):] if feature.startswith("observation.") else feature
+def plain(value: Any) -> Any:
+    """A numpy scalar (as h5py returns attributes) as the Python value JSON can hold."""
+    return value.item() if isinstance(value, np.generic) else value
 
 
 def is_camera(value: np.ndarray) -> bool:
@@ -237,14 +227,11 @@ def write_v3(root: str | Path, episodes: Iterable[dict[str, Any]], fps: int,
                 row.update({f"videos/{name}/chunk_index": 0, f"videos/{name}/file_index": 0,
                             f"videos/{name}/from_timestamp": start,
                             f"videos/{name}/to_timestamp": start + T / fps})
-        for name, values in (("timestamp", columns["timestamp"]), ("frame_index", columns["frame_index"]),
-                             ("episode_index", columns["episode_index"]), ("index", columns["index"]),
-                             ("task_index", columns["task_index"])):
-            stats[name] = feature_stats(values.to_numpy().reshape(T, 1), False)
+        for name in INDEX_COLUMNS:
+            stats[name] = feature_stats(columns[name].to_numpy().reshape(T, 1), False)
         for name, s in stats.items():
             row.update({f"stats/{name}/{k}": v for k, v in s.items()})
-        attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in ep.items()
-                 if k not in ("actions", "obs", "instruction")}
+        attrs = {k: plain(v) for k, v in ep.items() if k not in ("actions", "obs", "instruction")}
         row["mode/attrs"] = json.dumps(attrs)
         row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = 0, 0
         episode_rows.append(row)
@@ -262,10 +249,8 @@ def write_v3(root: str | Path, episodes: Iterable[dict[str, Any]], fps: int,
             spec["info"] = {"video.height": h, "video.width": w, "video.codec": "av1",
                             "video.pix_fmt": "yuv420p", "video.is_depth_map": False,
                             "video.fps": fps, "video.channels": 3, "has_audio": False}
-    for name, shape, dtype in (("timestamp", [1], "float32"), ("frame_index", [1], "int64"),
-                               ("episode_index", [1], "int64"), ("index", [1], "int64"),
-                               ("task_index", [1], "int64")):
-        features[name] = {"dtype": dtype, "shape": shape, "names": None}
+    for name, dtype in INDEX_COLUMNS.items():
+        features[name] = {"dtype": dtype, "shape": [1], "names": None}
     n = len(episode_rows)
     info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": n,
             "total_frames": total, "total_tasks": len(tasks), "chunks_size": CHUNKS_SIZE,
@@ -298,14 +283,13 @@ def hdf5_to_v3(src: str | Path, out: str | Path, fps: int, video: bool = False) 
     import h5py
     from .hdf5 import demo_names, instruction_of
     with h5py.File(src, "r") as f:
-        attrs = {k: (v.item() if isinstance(v, np.generic) else v)
-                 for k, v in f["data"].attrs.items() if k != "total"}
+        attrs = {k: plain(v) for k, v in f["data"].attrs.items() if k != "total"}
 
         def episodes():
             for name in demo_names(f):
                 g = f["data"][name]
-                ep = {k: (v.item() if isinstance(v, np.generic) else v)
-                      for k, v in g.attrs.items() if k not in ("num_samples", "instruction")}
+                ep = {k: plain(v) for k, v in g.attrs.items()
+                      if k not in ("num_samples", "instruction")}
                 yield {**ep, "actions": g["actions"][()], "instruction": instruction_of(f, name),
                        "obs": {k: g["obs"][k][()] for k in g["obs"]}}
         return write_v3(out, episodes(), fps=fps, video=video,
@@ -314,22 +298,14 @@ def hdf5_to_v3(src: str | Path, out: str | Path, fps: int, video: bool = False) 
 
 def v3_to_hdf5(src: str | Path, out: str | Path) -> int:
     """A v3 folder as an HDF5 demonstration file (every feature; frames decoded)."""
-    probe = LeRobotV3Dataset(src, [])
-    observed = [f for f in probe.features if f.startswith("observation.")]
-    data = LeRobotV3Dataset(src, [obs_key(f) for f in observed])
-    pq = _pyarrow()
-    attrs_by_episode: dict[int, dict] = {}
-    for f in sorted((data.root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
-        table = pq.read_table(f)
-        if "mode/attrs" in table.column_names:
-            for i, a in zip(table.column("episode_index").to_pylist(),
-                            table.column("mode/attrs").to_pylist()):
-                attrs_by_episode[i] = json.loads(a)
+    features = read_json(Path(src) / "meta" / "info.json").get("features") or {}
+    data = LeRobotV3Dataset(src, [obs_key(f) for f in features if f.startswith("observation.")])
 
     def episodes():
         for name, (start, stop) in data.bounds.items():
             rows = data.row_of[start:stop]
-            ep = attrs_by_episode.get(int(data.episode_of[name]["episode_index"]), {})
+            # The HDF5 attributes this writer kept in the episodes parquet (none from LeRobot's).
+            ep = json.loads(data.episode_of[name].get("mode/attrs") or "{}")
             obs = {}
             for key in data.obs_keys:
                 feature = data.feature_of[key]

@@ -72,15 +72,23 @@ class PickPlaceExpert:
 
     def __init__(self, goal: PickPlaceGoal, rng: np.random.Generator):
         self.goal = goal
-        self.grasp = next((v for k, v in RIM.items() if k in goal.obj), None)
+        jitter = rng.normal(0.0, 0.005, 3)                 # waypoint offsets of this episode
+        self.carry_extra = float(rng.uniform(-0.02, 0.02))
+        rim = next((v for k, v in RIM.items() if k in goal.obj), None)
+        # Waypoints from the object's origin: above it, and the grasp point (which keeps a fifth
+        # of the jitter: boxes leave millimetres to spare); a bowl by its rim, unturned.
+        self.turns = rim is None
+        if rim is None:
+            self.above_at = np.array([jitter[0], jitter[1], 0.10])
+            self.grasp_at = np.array([jitter[0] / 5, jitter[1] / 5, 0.005])
+        else:
+            self.above_at, self.grasp_at = rim + [0.0, 0.0, 0.08], rim
         # Where the gripper is relative to the object's origin once it holds it (xy): carrying
         # the gripper there puts the object itself over the target.
-        self.held = np.zeros(3) if self.grasp is None else self.grasp * [1, 1, 0]
-        self.jitter = rng.normal(0.0, 0.005, 3)            # waypoint offsets of this episode
-        self.carry_extra = float(rng.uniform(-0.02, 0.02))
+        self.held = self.grasp_at * [1, 1, 0] if rim is not None else np.zeros(3)
         self.phase, self.count = 0, 0
         self.lift_z: float | None = None       # fixed when the lift starts (the object rises)
-        self.last_z, self.stalled, self.turn = None, 0, 0.0
+        self.last_z, self.stalled = None, 0
 
     @property
     def done(self) -> bool:
@@ -95,17 +103,12 @@ class PickPlaceExpert:
         obj = np.asarray(raw[f"{g.obj}_pos"], dtype=np.float64)
         target = np.asarray(raw[f"{g.target}_pos"], dtype=np.float64)
         name = self.PHASES[self.phase]
-        centring, self.turn = False, 0.0
+        centring, turn = False, 0.0
         gripper = 1.0 if name in ("grasp", "lift", "carry", "lower") else -1.0
         if name == "above":
-            goal = obj + [0.0, 0.0, 0.10] + self.jitter * [1, 1, 0]
-            if self.grasp is not None:
-                goal = obj + self.grasp + [0.0, 0.0, 0.08]
+            goal = obj + self.above_at
         elif name in ("descend", "grasp"):
-            # The grasp point keeps a fifth of the jitter: boxes leave millimetres to spare.
-            goal = obj + [self.jitter[0] / 5, self.jitter[1] / 5, 0.005]
-            if self.grasp is not None:
-                goal = obj + self.grasp
+            goal = obj + self.grasp_at
             centring = bool(np.linalg.norm((goal - eef)[:2]) > XY_TOLERANCE)
             if centring:
                 goal[2] = eef[2]                    # centre first, then go down
@@ -121,14 +124,15 @@ class PickPlaceExpert:
         action = np.zeros(7)
         action[:3] = np.clip(delta / POS_SCALE, -1.0, 1.0)
         action[6] = gripper
-        if name in ("above", "descend") and f"{g.obj}_quat" in raw and self.grasp is None:
+        if name in ("above", "descend") and f"{g.obj}_quat" in raw and self.turns:
             # The fingers are symmetric: a half turn is the same grasp, so turn the short way.
-            self.turn = wrap(yaw(raw[f"{g.obj}_quat"]) - yaw(raw["robot0_eef_quat"]), np.pi)
-            action[5] = np.clip(self.turn / ROT_SCALE, -1.0, 1.0)
-        self._advance(name, float(np.linalg.norm(delta)), float(eef[2]), centring)
+            turn = wrap(yaw(raw[f"{g.obj}_quat"]) - yaw(raw["robot0_eef_quat"]), np.pi)
+            action[5] = np.clip(turn / ROT_SCALE, -1.0, 1.0)
+        self._advance(name, float(np.linalg.norm(delta)), float(eef[2]), centring, turn)
         return action
 
-    def _advance(self, name: str, distance: float, z: float, centring: bool) -> None:
+    def _advance(self, name: str, distance: float, z: float, centring: bool,
+                 turn: float) -> None:
         self.count += 1
         if name == "descend":                      # a stall while going down: contact
             self.stalled = self.stalled + 1 if self.last_z is not None and not centring and \
@@ -141,7 +145,7 @@ class PickPlaceExpert:
         else:
             close = distance < {"descend": 0.01, "above": 0.01}.get(name, 0.02)
             stalled = name == "descend" and self.stalled >= STALL_STEPS
-            aligned = name != "above" or abs(self.turn) < YAW_TOLERANCE   # turned before going down
+            aligned = name != "above" or abs(turn) < YAW_TOLERANCE    # turned before going down
             reached = ((close or stalled) and aligned and not centring) or \
                 self.count > PHASE_TIMEOUT
         if reached:

@@ -23,6 +23,22 @@ FILES = ("config.json", "model.safetensors", "normalization.safetensors")
 LEROBOT_SEP = "__"          # the plugin's "." in statistics names (buffer names hold no dots)
 
 
+def lerobot_stat_names(stats: NormStats) -> dict[str, Tensor]:
+    """Statistics under the names the plugin's buffers (and model.safetensors' "norm." entries)
+    use: "." written as LEROBOT_SEP."""
+    out = {}
+    for name, t in stats.to_tensors().items():
+        if LEROBOT_SEP in name:
+            raise ValueError(f"statistics name {name!r} contains {LEROBOT_SEP!r}")
+        out[name.replace(".", LEROBOT_SEP)] = t
+    return out
+
+
+def stats_from_lerobot_names(tensors: dict[str, Tensor]) -> NormStats:
+    """The inverse of lerobot_stat_names."""
+    return NormStats.from_tensors({k.replace(LEROBOT_SEP, "."): v.cpu() for k, v in tensors.items()})
+
+
 class CheckpointError(ValueError):
     """A policy directory that is missing files, corrupt, or made for another architecture."""
 
@@ -98,8 +114,8 @@ def read_lerobot_checkpoint(directory: Path, raw: dict) -> tuple[PolicyConfig, N
     try:
         config = PolicyConfig.from_dict(json.loads(raw["mode_config_json"]))
         tensors = load_file(str(directory / "model.safetensors"))
-        stats = NormStats.from_tensors({k[len("norm."):].replace(LEROBOT_SEP, "."): v
-                                        for k, v in tensors.items() if k.startswith("norm.")})
+        stats = stats_from_lerobot_names({k[len("norm."):]: v for k, v in tensors.items()
+                                          if k.startswith("norm.")})
     except (SafetensorError, OSError) as err:
         raise CheckpointError(f"{directory}: corrupt or truncated file ({err})") from None
     except ValueError as err:

@@ -17,8 +17,9 @@ import json
 from pathlib import Path
 from typing import Any
 
+from ..data.lerobot_v3 import feature_name
 from ..utils.atomic import atomic_write
-from .checkpoint import LEROBOT_SEP
+from .checkpoint import lerobot_stat_names
 
 
 def lerobot_config(config: Any, device: str = "cpu") -> dict[str, Any]:
@@ -27,8 +28,8 @@ def lerobot_config(config: Any, device: str = "cpu") -> dict[str, Any]:
     if config.state_key:
         inputs["observation.state"] = {"type": "STATE", "shape": [config.state_dim]}
     for cam in config.cameras:
-        inputs[f"observation.images.{cam}"] = {"type": "VISUAL",
-                                               "shape": [3, config.image_size, config.image_size]}
+        inputs[feature_name(f"{cam}_image")] = {"type": "VISUAL",
+                                                "shape": [3, config.image_size, config.image_size]}
     return {"type": "mode", "n_obs_steps": 1, "input_features": inputs,
             "output_features": {"action": {"type": "ACTION", "shape": [config.action_dim]}},
             "device": device, "chunk_size": config.model.action_horizon,
@@ -61,10 +62,8 @@ def save_lerobot_layout(policy: Any, directory: str | Path, device: str = "cpu",
     directory.mkdir(parents=True, exist_ok=True)
     weights = {f"mode.{k}": v.detach().cpu().contiguous()
                for k, v in (state_dict or policy.state_dict()).items()}
-    for name, t in policy.stats.to_tensors().items():
-        if LEROBOT_SEP in name:
-            raise ValueError(f"statistics name {name!r} contains {LEROBOT_SEP!r}")
-        weights[f"norm.{name.replace('.', LEROBOT_SEP)}"] = t.cpu().contiguous()
+    for name, t in lerobot_stat_names(policy.stats).items():
+        weights[f"norm.{name}"] = t.cpu().contiguous()
     atomic_write(directory / "model.safetensors",
                  lambda p: save_file(weights, str(p), metadata={"format": "pt"}))
     pre, post = processors(device)

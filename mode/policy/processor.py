@@ -40,6 +40,10 @@ def fit_image(img: Tensor, size: int) -> Tensor:
     return x.reshape(*lead, *x.shape[-3:])
 
 
+def tensor(x: Any) -> Tensor:
+    return x if isinstance(x, Tensor) else torch.as_tensor(np.asarray(x))
+
+
 def lerobot_inputs(batch: dict[str, Any], config: Any) -> dict[str, Any]:
     """`batch` (a training batch or an observation) with LeRobot's keys renamed to mode's and
     images fitted to config.image_size; a batch without them comes back unchanged."""
@@ -48,15 +52,15 @@ def lerobot_inputs(batch: dict[str, Any], config: Any) -> dict[str, Any]:
         return batch
     out = dict(batch)
     if "action_is_pad" in out:
-        pad = torch.as_tensor(np.asarray(out.pop("action_is_pad")) if not isinstance(
-            out["action_is_pad"], Tensor) else out["action_is_pad"])
+        pad = tensor(out.pop("action_is_pad"))
         if pad.dtype != torch.bool:
             raise ValueError(f"action_is_pad: expected booleans (True = padding), got {pad.dtype}")
         mask = (~pad).float()
-        if "action_mask" in out and not torch.equal(torch.as_tensor(out["action_mask"]).float(),
-                                                    mask.to(torch.as_tensor(out["action_mask"]).device)):
-            raise ValueError("action_is_pad and action_mask disagree (action_mask = not "
-                             "action_is_pad); give one of them")
+        if "action_mask" in out:
+            given = tensor(out["action_mask"]).float()
+            if not torch.equal(given, mask.to(given.device)):
+                raise ValueError("action_is_pad and action_mask disagree (action_mask = not "
+                                 "action_is_pad); give one of them")
         out["action_mask"] = mask
     if "observation.image" in out:
         if len(config.cameras) != 1:
@@ -73,7 +77,7 @@ def lerobot_inputs(batch: dict[str, Any], config: Any) -> dict[str, Any]:
     for cam in config.cameras:
         key = f"observation.images.{cam}"
         if key in out:
-            img = out[key] if isinstance(out[key], Tensor) else torch.as_tensor(np.asarray(out[key]))
+            img = tensor(out[key])
             if img.dim() >= 3 and img.shape[-3] == 3:
                 out[key] = fit_image(img, config.image_size)
     return out
@@ -84,7 +88,7 @@ def tasks_of(index: Any, names: list[str]) -> "str | list[str]":
     if not names:
         raise ValueError("task_index: this policy has no task_names (it was not trained on a "
                          "LeRobot dataset); give the instructions as 'task' strings")
-    ids = torch.as_tensor(np.asarray(index) if not isinstance(index, Tensor) else index)
+    ids = tensor(index)
     if ids.is_floating_point() or ids.dim() > 1:
         raise ValueError(f"task_index: expected an int or [B] ints, got {index!r}")
     flat = ids.reshape(-1).tolist()

@@ -18,10 +18,10 @@ from torch import Tensor, nn
 
 import mode
 from lerobot.policies.pretrained import PreTrainedPolicy
+from mode.data.lerobot_v3 import obs_key
+from mode.policy.checkpoint import lerobot_stat_names, stats_from_lerobot_names
 
 from .configuration_mode import ModeConfig
-
-from mode.policy.checkpoint import LEROBOT_SEP as SEP  # "." in a statistics name (buffer names hold no dots)
 
 
 def stats_from_lerobot(dataset_stats: dict, state_key: str | None) -> mode.NormStats:
@@ -48,8 +48,7 @@ class ModePolicy(PreTrainedPolicy):
                  dataset_meta: Any = None, **kwargs: Any):
         super().__init__(config)
         config.validate_features()
-        cameras = [k.removeprefix("observation.images.") if k != "observation.image" else "image"
-                   for k in config.image_features]
+        cameras = [obs_key(k).removesuffix("_image") for k in config.image_features]
         state = config.robot_state_feature
         action_dim = int(config.action_feature.shape[0])
         if dataset_meta is not None and not config.task_vocab:
@@ -76,16 +75,13 @@ class ModePolicy(PreTrainedPolicy):
                  placeholder_stats(action_dim, policy_config.state_dim, state_key))
         self.mode = mode.MoDEPolicy(policy_config, stats)
         self.norm = nn.Module()
-        for name, t in stats.to_tensors().items():
-            if SEP in name:
-                raise ValueError(f"statistics name {name!r} contains {SEP!r}")
-            self.norm.register_buffer(name.replace(".", SEP), t.clone())
+        for name, t in lerobot_stat_names(stats).items():
+            self.norm.register_buffer(name, t.clone())
         self.register_load_state_dict_post_hook(lambda module, keys: module._stats_from_buffers())
         self._fast = None
 
     def _stats_from_buffers(self) -> None:
-        tensors = {name.replace(SEP, "."): t for name, t in self.norm.named_buffers()}
-        self.mode.stats = mode.NormStats.from_tensors({k: v.cpu() for k, v in tensors.items()})
+        self.mode.stats = stats_from_lerobot_names(dict(self.norm.named_buffers()))
         self._fast = None
 
     # ---- PreTrainedPolicy ---------------------------------------------------------------------
