@@ -45,6 +45,7 @@ add_library(mode_kernels STATIC
   csrc/kernels/isa.cpp
   csrc/kernels/microkernel_generic.cpp
   csrc/kernels/microkernel_avx2.cpp
+  csrc/kernels/microkernel_avx2_dot.cpp
   csrc/kernels/microkernel_avx512.cpp
   csrc/kernels/microkernel_avx512_dot.cpp
   csrc/kernels/microkernel_amx.cpp

@@ -62,8 +62,7 @@ void run_case(int64_t M, int64_t N, int64_t K, std::mt19937& rng) {
       expect[m * N + n] = static_cast<float>(s) * (sx[m] * sw[n]) + 0.0f;
     }
   mode::PackedMatrix quads(w.data(), N, K, mode::WeightType::kI8, {}, mode::Compute::kI8);
-  for (const std::string& isa : mode::available_isas()) {
-    mode::set_kernel_isa(isa);
+  auto check_pairs = [&](const std::string& label) {
     std::vector<float> y(M * N, -1.0f);
     mode::packed_linear(x.data(), M, K, pairs, nullptr, y.data(), N, 2);
     double err = 0, mag = 0;
@@ -72,18 +71,38 @@ void run_case(int64_t M, int64_t N, int64_t K, std::mt19937& rng) {
       mag = std::fmax(mag, std::fabs(ref[i]));
     }
     char what[160];
-    std::snprintf(what, sizeof what, "pairs %-7s M=%lld N=%lld K=%lld max_err=%.3g", isa.c_str(),
-                  (long long)M, (long long)N, (long long)K, err);
+    std::snprintf(what, sizeof what, "pairs %-18s M=%lld N=%lld K=%lld max_err=%.3g",
+                  label.c_str(), (long long)M, (long long)N, (long long)K, err);
     report(err <= 1e-5 * (1 + mag) * std::sqrt(double(K)), what);
-    std::fill(y.begin(), y.end(), -1.0f);
+  };
+  auto check_quads = [&](const std::string& label) {
+    std::vector<float> y(M * N, -1.0f);
     mode::packed_linear(x.data(), M, K, quads, nullptr, y.data(), N, 2);
     int64_t diff = 0;
     for (int64_t i = 0; i < M * N; ++i) diff += std::memcmp(&y[i], &expect[i], 4) != 0;
-    std::snprintf(what, sizeof what, "quads %-7s M=%lld N=%lld K=%lld bit-exact (%lld differ)",
-                  isa.c_str(), (long long)M, (long long)N, (long long)K, (long long)diff);
+    char what[160];
+    std::snprintf(what, sizeof what, "quads %-18s M=%lld N=%lld K=%lld bit-exact (%lld differ)",
+                  label.c_str(), (long long)M, (long long)N, (long long)K, (long long)diff);
     report(diff == 0, what);
+  };
+  // Every level with its own choice of dot kernel, then every dot kernel forced (the kernels a
+  // level does not pick here, e.g. plain AVX2 int8 on a CPU with AVX-VNNI).
+  for (const std::string& isa : mode::available_isas()) {
+    mode::set_kernel_isa(isa);
+    check_pairs("level " + isa);
+    check_quads("level " + isa);
   }
   mode::set_kernel_isa("auto");
+  for (const std::string& k : mode::available_dot_kernels(mode::Layout::kPairs)) {
+    mode::set_dot_kernel(mode::Layout::kPairs, k);
+    check_pairs("kernel " + k);
+  }
+  for (const std::string& k : mode::available_dot_kernels(mode::Layout::kQuads)) {
+    mode::set_dot_kernel(mode::Layout::kQuads, k);
+    check_quads("kernel " + k);
+  }
+  mode::set_dot_kernel(mode::Layout::kPairs, "auto");
+  mode::set_dot_kernel(mode::Layout::kQuads, "auto");
 }
 
 template <typename F>
@@ -102,10 +121,14 @@ void expect_throw(F f, const char* what) {
 int main() {
   std::printf("kernel levels usable here:");
   for (const auto& i : mode::available_isas()) std::printf(" %s", i.c_str());
+  std::printf("\ndot kernels usable here: pairs");
+  for (const auto& k : mode::available_dot_kernels(mode::Layout::kPairs)) std::printf(" %s", k.c_str());
+  std::printf("; quads");
+  for (const auto& k : mode::available_dot_kernels(mode::Layout::kQuads)) std::printf(" %s", k.c_str());
   std::printf("\n");
   std::mt19937 rng(3);
   for (auto mnk : {std::vector<int64_t>{1, 16, 32}, {14, 48, 1024}, {14, 33, 100}, {3, 17, 7},
-                   {40, 40, 130}, {16, 16, 64}, {17, 5, 200}, {32, 64, 96}, {33, 20, 65}})
+                   {40, 40, 130}, {16, 16, 64}, {6, 16, 64}, {11, 24, 192}, {17, 5, 200}, {32, 64, 96}, {33, 20, 65}})
     run_case(mnk[0], mnk[1], mnk[2], rng);
   std::vector<float> w(64, 1.0f);
   expect_throw([&] { mode::PackedMatrix(w.data(), 8, 8, mode::WeightType::kF32, {},
@@ -115,6 +138,10 @@ int main() {
                                         mode::Compute::kI8); },
                "int8 compute on bfloat16 weights is refused");
   expect_throw([] { mode::parse_compute("float16"); }, "an unknown compute precision is refused");
+  expect_throw([] { mode::set_dot_kernel(mode::Layout::kQuads, "avx3"); },
+               "an unknown dot kernel is refused");
+  expect_throw([] { mode::set_dot_kernel(mode::Layout::kPairs, "avx_vnni"); },
+               "AVX-VNNI (int8 only) is refused for bfloat16 compute");
   std::vector<float> bad(16, NAN);
   mode::PackedMatrix q(w.data(), 2, 8, mode::WeightType::kI8, {}, mode::Compute::kI8);
   std::vector<float> y(4);

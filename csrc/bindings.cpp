@@ -352,6 +352,15 @@ py::array_t<float> denoiser_step_forward(const mode::DenoiserStep& self, const p
   return out;
 }
 
+// The layout of a dot-product compute precision ("bfloat16": pairs, "int8": quads).
+mode::Layout dot_layout(const std::string& compute) {
+  const auto c = mode::parse_compute(compute);
+  if (c == mode::Compute::kF32)
+    throw std::invalid_argument("compute='float32' has no dot kernel (it runs at the kernel "
+                                "level, set_kernel_isa); choose 'bfloat16' or 'int8'");
+  return c == mode::Compute::kBF16 ? mode::Layout::kPairs : mode::Layout::kQuads;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(_C, m) {
@@ -372,12 +381,20 @@ PYBIND11_MODULE(_C, m) {
   m.def("compiled_isas", &mode::compiled_isas, "The kernel levels compiled into this build.");
   m.def("dot_kernel", [](const std::string& compute) {
         const auto c = mode::parse_compute(compute);
-        return mode::dot_kernel_name(c == mode::Compute::kF32 ? mode::Layout::kRows
-                                     : c == mode::Compute::kBF16 ? mode::Layout::kPairs
-                                                                 : mode::Layout::kQuads);
+        return c == mode::Compute::kF32 ? mode::dot_kernel_name(mode::Layout::kRows)
+                                        : mode::dot_kernel_name(dot_layout(compute));
       }, py::arg("compute"),
         "The kernel a compute precision runs on at the active level ('generic' when this CPU "
         "has no instruction for it).");
+  m.def("available_dot_kernels", [](const std::string& compute) {
+        return mode::available_dot_kernels(dot_layout(compute));
+      }, py::arg("compute"),
+        "The kernels 'bfloat16' or 'int8' compute can run on here, slowest first.");
+  m.def("set_dot_kernel", [](const std::string& compute, const std::string& name) {
+        mode::set_dot_kernel(dot_layout(compute), name);
+      }, py::arg("compute"), py::arg("name"),
+        "Force the kernel of 'bfloat16' or 'int8' compute ('auto': the active level's choice); "
+        "an unknown name or one this CPU cannot run raises ValueError.");
 
   py::class_<PackedLinear>(m, "PackedLinear")
       .def(py::init<const py::array&, const std::string&, const std::string&>(),

@@ -49,6 +49,15 @@ void panel_avx2(const float* x, int64_t m, int64_t ldx, const int8_t* w, int64_t
                 bool accumulate, const float* scale);
 void swiglu_epilogue_avx2(const float* acc, int64_t m, const float* bias, float weight, float* dst,
                           int64_t ld);
+// AVX2 dot kernels (microkernel_avx2_dot.cpp): pairs with FMA; quads with VPMADDUBSW on s8
+// activations (no offset), or with AVX-VNNI's ymm VPDPBUSD on u8 = q + 128 and the column sums.
+void pairs_avx2(const uint16_t* x, int64_t m, int64_t ldx, const uint16_t* w, int64_t kp,
+                float* acc, bool accumulate);
+void quads_avx2(const int8_t* x, int64_t m, int64_t ldx, const float* xscale, const int8_t* w,
+                int64_t kp, const float* wscale, float* acc, bool accumulate);
+void quads_avxvnni(const uint8_t* x, int64_t m, int64_t ldx, const float* xscale,
+                   const int8_t* w, int64_t kp, const int32_t* col_sums, const float* wscale,
+                   float* acc, bool accumulate);
 // AVX-512 (F, BW, VL, DQ): up to 14 tokens x 16 outputs per pass, one zmm accumulator per token.
 void panel_avx512(const float* x, int64_t m, int64_t ldx, const float* w, int64_t K, float* acc,
                   bool accumulate, const float* scale);

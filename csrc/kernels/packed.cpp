@@ -4,6 +4,7 @@
 #include <omp.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstring>
 
@@ -21,17 +22,69 @@ size_t element_size(WeightType t) {
   return t == WeightType::kF32 ? 4 : t == WeightType::kBF16 ? 2 : 1;
 }
 
-// The one decision of which kernel a pairs / quads panel runs on at the active level: the
-// dispatch, the activation form prepare_rows stores (u8 for VNNI) and dot_kernel_name all ask it.
-enum class DotKernel { kGeneric, kAvx512, kAmx };
+// The one decision of which kernel a pairs / quads panel runs on: the dispatch, the activation
+// form prepare_rows stores (u8 for the VNNI kernels) and dot_kernel_name all ask it. At the active
+// level, the fastest usable kernel of that level or below; set_dot_kernel overrides it (tests, A/B
+// benchmarks).
+enum class DotKernel { kGeneric, kAvx2, kAvxVnni, kAvx512, kAmx };
+constexpr DotKernel kAllDot[] = {DotKernel::kGeneric, DotKernel::kAvx2, DotKernel::kAvxVnni,
+                                 DotKernel::kAvx512, DotKernel::kAmx};
+
+// -1: automatic; otherwise the forced DotKernel, one setting per layout (pairs, quads).
+std::atomic<int> g_forced_dot[2] = {-1, -1};
+
+int layout_slot(Layout layout) {
+  require(layout != Layout::kRows, "dot kernels serve the pairs and quads layouts only");
+  return layout == Layout::kPairs ? 0 : 1;
+}
+
+const char* dot_name(DotKernel k, Layout layout) {
+  switch (k) {
+    case DotKernel::kAmx: return "amx";
+    case DotKernel::kAvx512: return layout == Layout::kPairs ? "avx512_bf16" : "avx512_vnni";
+    case DotKernel::kAvxVnni: return "avx_vnni";
+    case DotKernel::kAvx2: return "avx2";
+    case DotKernel::kGeneric: break;
+  }
+  return "generic";
+}
+
+// Whether this CPU runs kernel k on the layout, and the level it belongs to.
+bool dot_usable(DotKernel k, Layout layout) {
+  const CpuFeatures& f = cpu_features();
+  switch (k) {
+    case DotKernel::kGeneric: return true;
+    case DotKernel::kAvx2: return isa_usable(kAvx2);
+    case DotKernel::kAvxVnni: return layout == Layout::kQuads && isa_usable(kAvx2) && f.avx_vnni;
+    case DotKernel::kAvx512:
+      return isa_usable(kAvx512) && (layout == Layout::kPairs ? f.avx512_bf16 : f.avx512_vnni);
+    case DotKernel::kAmx: return isa_usable(kAmx);
+  }
+  return false;
+}
+
+Isa dot_level(DotKernel k) {
+  switch (k) {
+    case DotKernel::kAmx: return kAmx;
+    case DotKernel::kAvx512: return kAvx512;
+    case DotKernel::kAvxVnni:
+    case DotKernel::kAvx2: return kAvx2;
+    case DotKernel::kGeneric: break;
+  }
+  return kGeneric;
+}
 
 DotKernel dot_kernel(Layout layout) {
+  const int forced = g_forced_dot[layout_slot(layout)].load(std::memory_order_relaxed);
+  if (forced >= 0) return static_cast<DotKernel>(forced);
   const Isa isa = active_isa();
-  if (isa == kAmx) return DotKernel::kAmx;
-  const CpuFeatures& f = cpu_features();
-  if (isa == kAvx512 && (layout == Layout::kPairs ? f.avx512_bf16 : f.avx512_vnni))
-    return DotKernel::kAvx512;
+  for (int i = 4; i > 0; --i)
+    if (dot_level(kAllDot[i]) <= isa && dot_usable(kAllDot[i], layout)) return kAllDot[i];
   return DotKernel::kGeneric;
+}
+
+bool unsigned_activations(DotKernel k) {
+  return k == DotKernel::kAvx512 || k == DotKernel::kAvxVnni;
 }
 
 void swiglu_epilogue(const float* acc, int64_t m, const float* bias, float weight, float* dst,
@@ -105,6 +158,8 @@ void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layo
   out.layout = layout;
   out.m = m;
   out.kp = kp;
+  const DotKernel kernel = dot_kernel(layout);
+  out.kernel = static_cast<int>(kernel);
   // Rows in parallel once there is enough work (batch 8's down-projection: 112 x 8192 values);
   // nothing inside the loops throws: a non-finite row is flagged and refused afterwards.
   const int nt = m * k >= (1 << 16) ? omp_get_max_threads() : 1;
@@ -115,8 +170,8 @@ void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layo
       for (int64_t c = 0; c < k; ++c) out.bf16[r * kp + c] = to_bf16(x[r * ldx + c]);
     return;
   }
-  // The VNNI kernel multiplies u8 by s8: store q + 128 (q XOR 0x80) when it is the one to run.
-  out.unsigned_q = dot_kernel(Layout::kQuads) == DotKernel::kAvx512;
+  // The VNNI kernels multiply u8 by s8: store q + 128 (q XOR 0x80) when one of them is to run.
+  out.unsigned_q = unsigned_activations(kernel);
   out.q.assign(static_cast<size_t>(m * kp), out.unsigned_q ? int8_t(-128) : int8_t(0));
   out.scale.assign(static_cast<size_t>(m), 0.0f);
   std::vector<char> finite(static_cast<size_t>(m), 1);
@@ -202,13 +257,15 @@ const void* PackedMatrix::panel(int64_t p) const {
 void panel_kernel(const PreparedRows& x, int64_t r0, int64_t m, const PackedMatrix& w,
                   int64_t panel, float* acc, bool accumulate) {
   const int64_t kp = w.cols_padded();
-  [[maybe_unused]] const DotKernel kernel = dot_kernel(w.layout());
+  // The kernel prepare_rows chose (one decision per call, and the activations' form follows it).
+  [[maybe_unused]] const DotKernel kernel = static_cast<DotKernel>(x.kernel);
   if (w.layout() == Layout::kPairs) {
     const uint16_t* xr = x.bf16.data() + r0 * kp;
     const uint16_t* p = static_cast<const uint16_t*>(w.panel(panel));
 #ifdef MODE_X86
     if (kernel == DotKernel::kAmx) return pairs_amx(xr, m, kp, p, kp, acc, accumulate);
     if (kernel == DotKernel::kAvx512) return pairs_avx512bf16(xr, m, kp, p, kp, acc, accumulate);
+    if (kernel == DotKernel::kAvx2) return pairs_avx2(xr, m, kp, p, kp, acc, accumulate);
 #endif
     return pairs_generic(xr, m, kp, p, kp, acc, accumulate);
   }
@@ -216,25 +273,50 @@ void panel_kernel(const PreparedRows& x, int64_t r0, int64_t m, const PackedMatr
   const int8_t* p = static_cast<const int8_t*>(w.panel(panel));
   const float* xs = x.scale.data() + r0;
 #ifdef MODE_X86
-  // The activations' form decides between VNNI (u8) and the s8 kernels: they were prepared for
-  // the kernel dot_kernel chose then.
-  if (x.unsigned_q)
-    return quads_avx512vnni(reinterpret_cast<const uint8_t*>(xq), m, kp, xs, p, kp,
-                            w.col_sums(panel), w.scales(panel), acc, accumulate);
+  const uint8_t* xu = reinterpret_cast<const uint8_t*>(xq);   // u8 = q + 128 for the VNNI kernels
+  if (kernel == DotKernel::kAvxVnni)
+    return quads_avxvnni(xu, m, kp, xs, p, kp, w.col_sums(panel), w.scales(panel), acc,
+                         accumulate);
+  if (kernel == DotKernel::kAvx512)
+    return quads_avx512vnni(xu, m, kp, xs, p, kp, w.col_sums(panel), w.scales(panel), acc,
+                            accumulate);
   if (kernel == DotKernel::kAmx)
     return quads_amx(xq, m, kp, xs, p, kp, w.scales(panel), acc, accumulate);
+  if (kernel == DotKernel::kAvx2)
+    return quads_avx2(xq, m, kp, xs, p, kp, w.scales(panel), acc, accumulate);
 #endif
   quads_generic(xq, m, kp, xs, p, kp, w.scales(panel), acc, accumulate);
 }
 
 std::string dot_kernel_name(Layout layout) {
   if (layout == Layout::kRows) return isa_name(active_isa());
-  switch (dot_kernel(layout)) {
-    case DotKernel::kAmx: return "amx";
-    case DotKernel::kAvx512: return layout == Layout::kPairs ? "avx512_bf16" : "avx512_vnni";
-    case DotKernel::kGeneric: break;
+  return dot_name(dot_kernel(layout), layout);
+}
+
+std::vector<std::string> available_dot_kernels(Layout layout) {
+  std::vector<std::string> out;
+  for (DotKernel k : kAllDot)
+    if (dot_usable(k, layout)) out.push_back(dot_name(k, layout));
+  return out;
+}
+
+void set_dot_kernel(Layout layout, const std::string& name) {
+  const int slot = layout_slot(layout);
+  if (name == "auto") {
+    g_forced_dot[slot].store(-1);
+    return;
   }
-  return "generic";
+  for (DotKernel k : kAllDot)
+    if (name == dot_name(k, layout) && (k != DotKernel::kAvxVnni || layout == Layout::kQuads)) {
+      require(dot_usable(k, layout), "this CPU cannot run the " + name + " dot kernel");
+      g_forced_dot[slot].store(static_cast<int>(k));
+      return;
+    }
+  std::string known = "'auto'";
+  for (DotKernel k : kAllDot)
+    if (k != DotKernel::kAvxVnni || layout == Layout::kQuads)
+      known += std::string(", '") + dot_name(k, layout) + "'";
+  require(false, "unknown dot kernel '" + name + "'; choose from " + known);
 }
 
 void release_tiles() {

@@ -46,6 +46,7 @@ struct PreparedRows {
   Layout layout = Layout::kRows;
   int64_t m = 0, kp = 0;
   bool unsigned_q = false;
+  int kernel = 0;                       // the dot kernel these rows were prepared for (packed.cpp)
   std::vector<uint16_t> bf16;           // pairs: [m][kp]
   std::vector<int8_t> q;                // quads: [m][kp] (u8 bits when unsigned_q)
   std::vector<float> scale;             // quads: [m]
@@ -92,10 +93,15 @@ void panel_kernel(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w,
 // The same for a pairs / quads panel, on rows [r0, r0 + m) of prepared activations.
 void panel_kernel(const PreparedRows& x, int64_t r0, int64_t m, const PackedMatrix& w,
                   int64_t panel, float* acc, bool accumulate);
-// The kernel panel_kernel runs for a layout at the active level: "amx", "avx512_bf16",
-// "avx512_vnni" or "generic" for pairs / quads (the level's name for rows); the same decision
-// as the dispatch.
+// The kernel panel_kernel runs for a layout at the active level (the same decision as the
+// dispatch): for pairs "amx", "avx512_bf16", "avx2" or "generic"; for quads "amx",
+// "avx512_vnni", "avx_vnni", "avx2" or "generic"; the level's name for rows.
 std::string dot_kernel_name(Layout layout);
+// The dot kernels of a pairs / quads layout this CPU runs, slowest first.
+std::vector<std::string> available_dot_kernels(Layout layout);
+// Force one of them for every later call ("auto": back to the active level's choice); a kernel
+// this CPU cannot run, or an unknown name, throws std::invalid_argument.
+void set_dot_kernel(Layout layout, const std::string& name);
 // Release this thread's AMX tile state if a kernel configured it (no-op otherwise); the drivers
 // call it at the end of every parallel region, so a thread never keeps tiles between calls.
 void release_tiles();

@@ -94,8 +94,8 @@ class CachedMoDE:
         if backend == "native" and self.compute != "float32" and \
                 native.dot_kernel(self.compute) == "generic":
             warnings.warn(f"compute={self.compute!r} runs on the scalar reference kernel on this "
-                          f"CPU (kernel level {native.kernel_isa()!r}: no AMX, AVX512-BF16 or "
-                          "AVX512-VNNI for it), which is slower than compute='float32'",
+                          f"CPU (kernel level {native.kernel_isa()!r}: no AVX2 or later for it), "
+                          "which is slower than compute='float32'",
                           RuntimeWarning, stacklevel=3)
         if weights == "int8" and backend != "native":
             raise ValueError("weights='int8' (int8 weights, fp32 activations) runs on the native "

@@ -217,9 +217,22 @@ def available_isas() -> list[str]:
 
 def dot_kernel(compute: str) -> str:
     """The kernel `compute` ("float32", "bfloat16", "int8") runs on at the active level: the
-    level's name for float32; "amx", "avx512_bf16", "avx512_vnni" or "generic" (the scalar
-    reference, when this CPU has no instruction for it) for the dot-product precisions."""
+    level's name for float32; for bfloat16 "amx", "avx512_bf16", "avx2" or "generic", for int8
+    "amx", "avx512_vnni", "avx_vnni", "avx2" or "generic" ("generic": the scalar reference,
+    at the generic level)."""
     return _C.dot_kernel(compute)
+
+
+def available_dot_kernels(compute: str) -> list[str]:
+    """The kernels "bfloat16" or "int8" compute can run on with this CPU, slowest first."""
+    return list(_C.available_dot_kernels(compute))
+
+
+def set_dot_kernel(compute: str, name: str) -> None:
+    """Run `compute` ("bfloat16" or "int8") on kernel `name` (one of available_dot_kernels), or
+    "auto": the fastest of the active level. For tests and A/B benchmarks; an unknown name or one
+    this CPU cannot run raises ValueError."""
+    _C.set_dot_kernel(compute, name)
 
 
 def compiled_isas() -> list[str]:

@@ -1,6 +1,9 @@
 """The dot-product compute precisions of the native kernels (compute="bfloat16": bf16 activations
-into VDPBF16PS / AMX; compute="int8": W8A8 into VNNI / AMX) on every ISA level this CPU runs,
-against plain references: int8 bit for bit, bf16 to fp32 summation accuracy."""
+into AVX2 FMA / VDPBF16PS / AMX; compute="int8": W8A8 into AVX2 VPMADDUBSW / AVX-VNNI /
+AVX512-VNNI / AMX) on every ISA level this CPU runs and on every dot kernel forced, against plain
+references: int8 bit for bit, bf16 to fp32 summation accuracy."""
+
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -14,6 +17,31 @@ from mode.inference import native
 from test_compile import trained_like
 
 ISAS = native.available_isas()
+# Every dot kernel of each precision, whether or not this CPU runs it (those it lacks are skipped
+# with the reason, so a run says what it did not test).
+DOT_KERNELS = {"bfloat16": ["generic", "avx2", "avx512_bf16", "amx"],
+               "int8": ["generic", "avx2", "avx_vnni", "avx512_vnni", "amx"]}
+
+
+def paths(compute: str) -> list[tuple[str, str]]:
+    """Every way this CPU runs `compute`: each level with its own choice of kernel, then each
+    dot kernel forced (e.g. plain AVX2 int8 on a CPU that would pick AVX-VNNI)."""
+    return [("level", i) for i in ISAS] + \
+        [("kernel", k) for k in native.available_dot_kernels(compute)]
+
+
+@contextmanager
+def running_on(compute: str, path: tuple[str, str]):
+    kind, name = path
+    if kind == "level":
+        native.set_kernel_isa(name)
+    else:
+        native.set_dot_kernel(compute, name)
+    try:
+        yield
+    finally:
+        native.set_kernel_isa("auto")
+        native.set_dot_kernel(compute, "auto")
 
 
 def quantize_rows(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -37,13 +65,37 @@ def test_int8_compute_is_bit_exact_on_every_level(M, N, K, threads):
     s = (qx.long() @ qw.long().T).numpy().astype(np.float32)      # exact int32 sums
     expected = torch.from_numpy(s * (sx.numpy() * sw.numpy().T))
     lin = native.PackedLinear(w, "int8", "int8")
-    for isa in ISAS:
-        native.set_kernel_isa(isa)
-        try:
+    for path in paths("int8"):
+        with running_on("int8", path):
             got = lin(x, threads=threads)
-        finally:
-            native.set_kernel_isa("auto")
-        assert torch.equal(got, expected), isa
+        assert torch.equal(got, expected), path
+
+
+@pytest.mark.parametrize("compute,kernel", [(c, k) for c, ks in DOT_KERNELS.items() for k in ks])
+def test_each_dot_kernel_matches_the_reference_at_batch_1_to_14(compute, kernel):
+    """Each kernel by name, over the row counts of one to fourteen tokens (every row tile and
+    remainder of the 4-, 6-, 14- and 16-row kernels) and a K that is not a multiple of the
+    padding."""
+    if kernel not in native.available_dot_kernels(compute):
+        pytest.skip(f"this CPU cannot run the {kernel} kernel (available: "
+                    f"{native.available_dot_kernels(compute)})")
+    g = torch.Generator().manual_seed(7)
+    N, K = 40, 200
+    w = torch.randn(N, K, generator=g)
+    lin = native.PackedLinear(w, compute, compute)
+    for M in range(1, 15):
+        x = torch.randn(M, K, generator=g)
+        with running_on(compute, ("kernel", kernel)):
+            assert native.dot_kernel(compute) == kernel
+            got = lin(x)
+        if compute == "int8":
+            qx, sx = quantize_rows(x)
+            qw, sw = quantize_rows(w)
+            s = (qx.long() @ qw.long().T).numpy().astype(np.float32)
+            assert torch.equal(got, torch.from_numpy(s * (sx.numpy() * sw.numpy().T))), M
+        else:
+            ref = x.bfloat16().double() @ w.bfloat16().double().T
+            torch.testing.assert_close(got.double(), ref, atol=1e-5 * (1 + K ** 0.5), rtol=1e-5)
 
 
 @settings(max_examples=30, deadline=None)
@@ -55,12 +107,9 @@ def test_bf16_compute_rounds_activations_and_weights_only(M, N, K):
     ref = x.bfloat16().double() @ w.bfloat16().double().T + b.double()
     lin = native.PackedLinear(w, "bfloat16", "bfloat16")
     assert lin._impl.layout == "pairs"
-    for isa in ISAS:
-        native.set_kernel_isa(isa)
-        try:
+    for path in paths("bfloat16"):
+        with running_on("bfloat16", path):
             got = lin(x, b)
-        finally:
-            native.set_kernel_isa("auto")
         torch.testing.assert_close(got.double(), ref, atol=1e-5 * (1 + K ** 0.5), rtol=1e-5)
 
 
@@ -74,17 +123,15 @@ def test_experts_agree_across_levels_and_stay_near_fp32(compute):
     fp32 = native.PackedExperts(w_in, b_in, w_out)(x, ids, rw)
     packed = native.PackedExperts(w_in, b_in, w_out, compute, compute)
     outs = {}
-    for isa in ISAS:
-        native.set_kernel_isa(isa)
-        try:
-            outs[isa] = packed(x, ids, rw)
-        finally:
-            native.set_kernel_isa("auto")
-    for isa, out in outs.items():
-        # Levels differ only in summation order and in the SiLU's expf (generic vs vector).
-        torch.testing.assert_close(out, outs["generic"], atol=2e-3, rtol=2e-3, msg=isa)
+    for path in paths(compute):
+        with running_on(compute, path):
+            outs[path] = packed(x, ids, rw)
+    for path, out in outs.items():
+        # Paths differ only in summation order and in the SiLU's expf (generic vs vector).
+        torch.testing.assert_close(out, outs[("level", "generic")], atol=2e-3, rtol=2e-3,
+                                   msg=str(path))
         rel = ((out - fp32).norm() / fp32.norm()).item()
-        assert rel < (1e-2 if compute == "bfloat16" else 3e-2), (isa, rel)
+        assert rel < (1e-2 if compute == "bfloat16" else 3e-2), (path, rel)
 
 
 def test_compute_precision_needs_its_weight_format():
@@ -116,12 +163,9 @@ def test_sampling_at_each_compute_precision_stays_near_the_reference(compute):
     noise = torch.randn(2, cfg.action_horizon, cfg.action_dim)
     ref = mode.sample(model, cond, noise)
     outs = []
-    for isa in ISAS:
-        native.set_kernel_isa(isa)
-        try:
+    for path in paths(compute):
+        with running_on(compute, path):
             outs.append(mode.compile_cached(model, compute=compute).sample(cond, noise))
-        finally:
-            native.set_kernel_isa("auto")
     for out in outs:
         rel = ((out - ref).norm() / ref.norm()).item()
         assert rel < (2e-2 if compute == "bfloat16" else 5e-2), rel
@@ -139,9 +183,31 @@ def test_a_dot_precision_without_its_instructions_warns():
     finally:
         native.set_kernel_isa("auto")
     assert native.dot_kernel("float32") == native.kernel_isa()
+    if "avx2" in ISAS:                 # every CPU with AVX2 has a vector kernel for both
+        native.set_kernel_isa("avx2")
+        try:
+            assert native.dot_kernel("bfloat16") == "avx2"
+            assert native.dot_kernel("int8") == ("avx_vnni" if "avx_vnni" in
+                                                 native.available_dot_kernels("int8") else "avx2")
+        finally:
+            native.set_kernel_isa("auto")
     if "amx" in ISAS:
         assert native.dot_kernel("bfloat16") == "amx"
         import warnings
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             mode.compile_cached(model, compute="bfloat16")
+
+
+def test_forcing_a_dot_kernel_is_checked():
+    with pytest.raises(ValueError, match="unknown dot kernel 'avx3'"):
+        native.set_dot_kernel("int8", "avx3")
+    with pytest.raises(ValueError, match="unknown dot kernel 'avx_vnni'"):
+        native.set_dot_kernel("bfloat16", "avx_vnni")          # AVX-VNNI has no bf16 product
+    with pytest.raises(ValueError, match="compute='float32' has no dot kernel"):
+        native.set_dot_kernel("float32", "avx2")
+    missing = [k for k in DOT_KERNELS["int8"] if k not in native.available_dot_kernels("int8")]
+    if missing:
+        with pytest.raises(ValueError, match="this CPU cannot run"):
+            native.set_dot_kernel("int8", missing[0])
+    assert native.available_dot_kernels("int8")[0] == "generic"

@@ -1,0 +1,199 @@
+// AVX2 dot-product micro-kernels for CPUs without AVX-512: the pairs layout (bf16 compute) with
+// FMA, and the quads layout (int8 W8A8) with VPMADDUBSW or, where the CPU has it, AVX-VNNI.
+//
+// pairs_avx2: a pair's two bf16 weights are the low and high halves of one 32-bit lane, so a
+// shift and a mask widen them to fp32; the products of two bf16 values are exact in fp32, so the
+// FMAs (odd term first, then even: VDPBF16PS's order) give the scalar reference's bits.
+// quads_avx2: VPMADDUBSW multiplies u8 by s8 and adds pairs into s16 with saturation. With
+// |x| as the u8 operand and the weight given x's sign (VPSIGNB) every pair sum is at most
+// 2 * 127 * 127 = 32258 < 32767: exact, no offset and no column sums (the trick of llama.cpp's
+// AVX2 path). VPMADDWD by ones then sums the pairs into the int32 lane of each column.
+// quads_avxvnni: VPDPBUSD on ymm, the u8 = q + 128 form and the column sums that undo the
+// offset, as the AVX512-VNNI kernel. Both give exact int32 sums, so every ISA gives the same bits.
+// Own target attributes (no global -m flags); dispatched only when the CPU has AVX2 + FMA
+// (and AVX-VNNI for the last), kernels/packed.cpp.
+#include "kernels/microkernels.h"
+
+#ifdef MODE_X86
+#include <immintrin.h>
+
+#include <cstring>
+#include <type_traits>
+
+#include "kernels/packed.h"
+
+#define MODE_AVX2 __attribute__((target("avx2,fma")))
+#define MODE_AVXVNNI __attribute__((target("avx2,fma,avxvnni")))
+
+namespace mode {
+namespace {
+
+// Weight bytes prefetched ahead by the first row tile over a panel (the later tiles read the
+// panel from L1): 4 KB, the AVX-512 dot kernels' distance.
+constexpr int64_t kPrefetchBytes = 4096;
+
+inline int32_t load32(const void* p) {
+  int32_t v;
+  std::memcpy(&v, p, 4);
+  return v;
+}
+
+// acc[r][0:16] (+)= s[r][0:16] * (xscale[r] * wscale[0:16]): quads_scale's rule, vectorised.
+MODE_AVX2 inline void scale_store(__m256i s0, __m256i s1, float xscale, const float* wscale,
+                                  float* acc, bool accumulate) {
+  const __m256 xs = _mm256_set1_ps(xscale);
+  __m256 v0 = _mm256_mul_ps(_mm256_cvtepi32_ps(s0), _mm256_mul_ps(xs, _mm256_loadu_ps(wscale)));
+  __m256 v1 =
+      _mm256_mul_ps(_mm256_cvtepi32_ps(s1), _mm256_mul_ps(xs, _mm256_loadu_ps(wscale + 8)));
+  if (accumulate) {
+    v0 = _mm256_add_ps(_mm256_loadu_ps(acc), v0);
+    v1 = _mm256_add_ps(_mm256_loadu_ps(acc + 8), v1);
+  }
+  _mm256_storeu_ps(acc, v0);
+  _mm256_storeu_ps(acc + 8, v1);
+}
+
+template <int MR>
+MODE_AVX2 void pairs_tile(bool prefetch, const uint16_t* x, int64_t ldx, const uint16_t* w,
+                          int64_t kp, float* acc, bool accumulate) {
+  __m256 c0[MR], c1[MR];
+#pragma GCC unroll 4
+  for (int r = 0; r < MR; ++r) c0[r] = c1[r] = _mm256_setzero_ps();
+  const __m256i hi_mask = _mm256_set1_epi32(static_cast<int32_t>(0xFFFF0000u));
+  for (int64_t kk = 0; kk < kp / 2; ++kk) {
+    const uint16_t* wk = w + kk * 2 * kPanel;            // [16][2] bf16: 64 bytes
+    if (prefetch)
+      _mm_prefetch(reinterpret_cast<const char*>(wk) + kPrefetchBytes, _MM_HINT_T0);
+    const __m256i v0 = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(wk));
+    const __m256i v1 = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(wk + kPanel));
+    const __m256 e0 = _mm256_castsi256_ps(_mm256_slli_epi32(v0, 16));     // columns 0-7, even k
+    const __m256 o0 = _mm256_castsi256_ps(_mm256_and_si256(v0, hi_mask)); // columns 0-7, odd k
+    const __m256 e1 = _mm256_castsi256_ps(_mm256_slli_epi32(v1, 16));
+    const __m256 o1 = _mm256_castsi256_ps(_mm256_and_si256(v1, hi_mask));
+#pragma GCC unroll 4
+    for (int r = 0; r < MR; ++r) {
+      const __m256i a = _mm256_set1_epi32(load32(x + r * ldx + 2 * kk));
+      const __m256 a0 = _mm256_castsi256_ps(_mm256_slli_epi32(a, 16));
+      const __m256 a1 = _mm256_castsi256_ps(_mm256_and_si256(a, hi_mask));
+      c0[r] = _mm256_fmadd_ps(a0, e0, _mm256_fmadd_ps(a1, o0, c0[r]));
+      c1[r] = _mm256_fmadd_ps(a0, e1, _mm256_fmadd_ps(a1, o1, c1[r]));
+    }
+  }
+#pragma GCC unroll 4
+  for (int r = 0; r < MR; ++r) {
+    if (accumulate) {
+      c0[r] = _mm256_add_ps(_mm256_loadu_ps(acc + r * kPanel), c0[r]);
+      c1[r] = _mm256_add_ps(_mm256_loadu_ps(acc + r * kPanel + 8), c1[r]);
+    }
+    _mm256_storeu_ps(acc + r * kPanel, c0[r]);
+    _mm256_storeu_ps(acc + r * kPanel + 8, c1[r]);
+  }
+}
+
+template <int MR>
+MODE_AVX2 void quads_tile(bool prefetch, const int8_t* x, int64_t ldx, const float* xscale,
+                          const int8_t* w, int64_t kp, const float* wscale, float* acc,
+                          bool accumulate) {
+  __m256i c0[MR], c1[MR];
+#pragma GCC unroll 4
+  for (int r = 0; r < MR; ++r) c0[r] = c1[r] = _mm256_setzero_si256();
+  const __m256i ones = _mm256_set1_epi16(1);
+  for (int64_t kq = 0; kq < kp / 4; ++kq) {
+    const int8_t* wk = w + kq * 4 * kPanel;              // [16][4] int8: 64 bytes
+    if (prefetch)
+      _mm_prefetch(reinterpret_cast<const char*>(wk) + kPrefetchBytes, _MM_HINT_T0);
+    const __m256i w0 = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(wk));
+    const __m256i w1 = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(wk + 32));
+#pragma GCC unroll 4
+    for (int r = 0; r < MR; ++r) {
+      const __m256i a = _mm256_set1_epi32(load32(x + r * ldx + 4 * kq));
+      const __m256i u = _mm256_abs_epi8(a);              // |q| <= 127 as u8
+      const __m256i p0 = _mm256_maddubs_epi16(u, _mm256_sign_epi8(w0, a));
+      const __m256i p1 = _mm256_maddubs_epi16(u, _mm256_sign_epi8(w1, a));
+      c0[r] = _mm256_add_epi32(c0[r], _mm256_madd_epi16(p0, ones));
+      c1[r] = _mm256_add_epi32(c1[r], _mm256_madd_epi16(p1, ones));
+    }
+  }
+#pragma GCC unroll 4
+  for (int r = 0; r < MR; ++r)
+    scale_store(c0[r], c1[r], xscale[r], wscale, acc + r * kPanel, accumulate);
+}
+
+template <int MR>
+MODE_AVXVNNI void quads_vnni_tile(bool prefetch, const uint8_t* x, int64_t ldx,
+                                  const float* xscale, const int8_t* w, int64_t kp,
+                                  const int32_t* col_sums, const float* wscale, float* acc,
+                                  bool accumulate) {
+  __m256i c0[MR], c1[MR];
+#pragma GCC unroll 6
+  for (int r = 0; r < MR; ++r) c0[r] = c1[r] = _mm256_setzero_si256();
+  for (int64_t kq = 0; kq < kp / 4; ++kq) {
+    const int8_t* wk = w + kq * 4 * kPanel;
+    if (prefetch)
+      _mm_prefetch(reinterpret_cast<const char*>(wk) + kPrefetchBytes, _MM_HINT_T0);
+    const __m256i w0 = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(wk));
+    const __m256i w1 = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(wk + 32));
+#pragma GCC unroll 6
+    for (int r = 0; r < MR; ++r) {
+      const __m256i a = _mm256_set1_epi32(load32(x + r * ldx + 4 * kq));
+      c0[r] = _mm256_dpbusd_avx_epi32(c0[r], a, w0);
+      c1[r] = _mm256_dpbusd_avx_epi32(c1[r], a, w1);
+    }
+  }
+  // sum (q + 128) w - 128 sum w = sum q w, exactly.
+  const __m256i off0 = _mm256_slli_epi32(
+      _mm256_loadu_si256(reinterpret_cast<const __m256i*>(col_sums)), 7);
+  const __m256i off1 = _mm256_slli_epi32(
+      _mm256_loadu_si256(reinterpret_cast<const __m256i*>(col_sums + 8)), 7);
+#pragma GCC unroll 6
+  for (int r = 0; r < MR; ++r)
+    scale_store(_mm256_sub_epi32(c0[r], off0), _mm256_sub_epi32(c1[r], off1), xscale[r], wscale,
+                acc + r * kPanel, accumulate);
+}
+
+// Rows in tiles of MaxRows (the accumulators that fit in 16 ymm registers beside the weights),
+// then one tile of the rest; only the first tile prefetches.
+template <int MaxRows, typename F>
+void by_rows(int64_t m, F&& f) {
+  int64_t r = 0;
+  for (; r + MaxRows <= m; r += MaxRows) f(std::integral_constant<int, MaxRows>{}, r);
+  switch (m - r) {
+    case 5: if constexpr (MaxRows > 5) f(std::integral_constant<int, 5>{}, r); break;
+    case 4: if constexpr (MaxRows > 4) f(std::integral_constant<int, 4>{}, r); break;
+    case 3: f(std::integral_constant<int, 3>{}, r); break;
+    case 2: f(std::integral_constant<int, 2>{}, r); break;
+    case 1: f(std::integral_constant<int, 1>{}, r); break;
+    default: break;
+  }
+}
+
+}  // namespace
+
+MODE_AVX2 void pairs_avx2(const uint16_t* x, int64_t m, int64_t ldx, const uint16_t* w,
+                          int64_t kp, float* acc, bool accumulate) {
+  by_rows<4>(m, [&](auto mr, int64_t r) {
+    pairs_tile<decltype(mr)::value>(r == 0, x + r * ldx, ldx, w, kp, acc + r * kPanel,
+                                    accumulate);
+  });
+}
+
+MODE_AVX2 void quads_avx2(const int8_t* x, int64_t m, int64_t ldx, const float* xscale,
+                          const int8_t* w, int64_t kp, const float* wscale, float* acc,
+                          bool accumulate) {
+  by_rows<4>(m, [&](auto mr, int64_t r) {
+    quads_tile<decltype(mr)::value>(r == 0, x + r * ldx, ldx, xscale + r, w, kp, wscale,
+                                    acc + r * kPanel, accumulate);
+  });
+}
+
+MODE_AVXVNNI void quads_avxvnni(const uint8_t* x, int64_t m, int64_t ldx, const float* xscale,
+                                const int8_t* w, int64_t kp, const int32_t* col_sums,
+                                const float* wscale, float* acc, bool accumulate) {
+  by_rows<6>(m, [&](auto mr, int64_t r) {
+    quads_vnni_tile<decltype(mr)::value>(r == 0, x + r * ldx, ldx, xscale + r, w, kp, col_sums,
+                                         wscale, acc + r * kPanel, accumulate);
+  });
+}
+
+}  // namespace mode
+#endif  // MODE_X86
