@@ -190,7 +190,35 @@ NATIVE_METHODS = ("native_fp32", "native_bf16", "native_int8", "native_bf16_comp
                   "native_int8_compute")
 
 
-def isa_targets(paper: dict, small: dict) -> str:
+def levels_table(result: dict) -> str:
+    """bench_levels.py's rows, each with its chunk speed-up over fp32 at the same level."""
+    fp32 = {r["isa"]: r["chunk_ms"] for r in result["rows"]
+            if r["weights"] == r["compute"] == "float32"}
+    out = [f"{cpu_line(result['cpu'])}, {result['cpu']['torch_threads']} threads; "
+           f"{result['preset']} preset, batch {result['batch']}, medians.", "",
+           "| weights | compute | level | kernel | ms / step | ms / chunk | chunk vs fp32 at the level |",
+           "| --- | --- | --- | --- | ---: | ---: | ---: |"]
+    for r in result["rows"]:
+        base = fp32.get(r["isa"])
+        speed = f"{base / r['chunk_ms']:.2f}x" if base else ""
+        out.append(f"| {r['weights']} | {r['compute']} | {r['isa']} | {r.get('kernel', '')} | "
+                   f"{r['step_ms']:.1f} | {r['chunk_ms']:.1f} | {speed} |")
+    return "\n".join(out)
+
+
+def avx2_proxy(result: dict) -> str:
+    """W8A8 against fp32 at the avx2 level of a CPU that has more (the level forced): a proxy
+    for an AVX2-only CPU, whose memory system and clocks differ."""
+    rows = {(r["weights"], r["compute"], r.get("kernel")): r["chunk_ms"] for r in result["rows"]
+            if r["isa"] == "avx2"}
+    fp32 = rows[("float32", "float32", "avx2")]
+    parts = [f"{fp32 / rows[('int8', 'int8', k)]:.2f}x ({name})"
+             for k, name in (("avx2", "VPMADDUBSW"), ("avx_vnni", "AVX-VNNI"))
+             if ("int8", "int8", k) in rows]
+    return ", ".join(parts)
+
+
+def isa_targets(paper: dict, small: dict, avx2_forced: dict | None = None) -> str:
     """The kernel issue's targets against the committed AVX-512/AMX run, and against any
     committed run on an AVX2-only CPU (kernel_isa avx2) that timed W8A8."""
     def verdict(value: float | None, ok: bool) -> str:
@@ -236,15 +264,20 @@ def isa_targets(paper: dict, small: dict) -> str:
         out.append(f"| AVX2-only CPU: int8 W8A8 >= 1.5x native fp32 (paper B=1 chunk) | {v:.2f}x "
                    f"| {verdict(v, v >= 1.5)} |")
     else:
+        proxy = (f"; on {avx2_forced['cpu']['model']} forced to the avx2 level, paper B=1 chunk: "
+                 f"{avx2_proxy(avx2_forced)}" if avx2_forced else "")
         out.append("| AVX2-only CPU: int8 W8A8 >= 1.5x native fp32 | not measured: needs an "
-                   "AVX2-only CPU (no committed run with kernel_isa avx2 timed W8A8) | not measured |")
+                   f"AVX2-only CPU (no committed run with kernel_isa avx2 timed W8A8){proxy} | "
+                   "not measured |")
     return "\n".join(out)
 
 
 # The README's blocks: key -> how to make it from the committed result files.
 BLOCKS = {
     "isa_targets": lambda: isa_targets(read("isa_2026-12-16/inference_paper.json"),
-                                       read("isa_2026-12-16/inference_small.json")),
+                                       read("isa_2026-12-16/inference_small.json"),
+                                       read("avx2_2026-12-16/levels_paper_b1.json")),
+    "avx2_levels": lambda: levels_table(read("avx2_2026-12-16/levels_paper_b1.json")),
     "isa_paper": lambda: inference_tables(read("isa_2026-12-16/inference_paper.json")),
     "isa_small": lambda: inference_tables(read("isa_2026-12-16/inference_small.json")),
     "caching_claim": lambda: inference_tables(
