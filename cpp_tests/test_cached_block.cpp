@@ -5,8 +5,10 @@
 // python_tests/inference/test_cached_block.py.)
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <memory>
+#include <new>
 #include <random>
 #include <string>
 #include <thread>
@@ -16,6 +18,10 @@
 #include "kernels/scratch.h"
 #include "kernels/isa.h"
 #include "kernels/packed.h"
+
+// Heap allocations made by the calling thread, counted by the replaced global operator new
+// below: a warm call must make none (scratch_bytes() sees only the scratch pool).
+thread_local long t_allocations = 0;
 
 namespace {
 
@@ -127,7 +133,8 @@ void naive_block(std::vector<double>& h, int64_t B, int64_t T, const Weights& w,
   }
 }
 
-void run_block_case(mode::WeightType type, bool shared, bool prenorm, std::mt19937& rng) {
+void run_block_case(mode::WeightType type, bool shared, bool prenorm, std::mt19937& rng,
+                    mode::Compute compute = mode::Compute::kF32) {
   const int64_t D = 24, heads = 3, H = 40, E = 4, k = 2, S = 3, B = 2, T = 7;
   Weights w{D, heads, H, E, k, randn(3 * D * D, 0.2f, rng), randn(D * D, 0.2f, rng),
             randn(E * 2 * H * D, 0.2f, rng), randn(E * 2 * H, 0.1f, rng),
@@ -149,13 +156,19 @@ void run_block_case(mode::WeightType type, bool shared, bool prenorm, std::mt199
   c.mlp_shift = randn(S * D, 0.1f, rng);
   c.ids = {0, 3, 2, 1, 1, 0};
   c.weights = {0.7f, 0.3f, 0.5f, 0.5f, 0.9f, 0.1f};
-  mode::CachedBlock block(c, mode::PackedMatrix(w.qkv.data(), 3 * D, D, type),
-                          mode::PackedMatrix(w.proj.data(), D, D, type),
+  mode::CachedBlock block(c, mode::PackedMatrix(w.qkv.data(), 3 * D, D, type, {}, compute),
+                          mode::PackedMatrix(w.proj.data(), D, D, type, {}, compute),
                           std::make_unique<mode::PackedExperts>(w.w_in.data(), w.b_in.data(),
-                                                                w.w_out.data(), E, D, H, type),
+                                                                w.w_out.data(), E, D, H, type,
+                                                                compute),
                           shared ? std::make_unique<mode::PackedExperts>(
-                                       w.s_in.data(), w.s_b.data(), w.s_out.data(), 1, D, H, type)
+                                       w.s_in.data(), w.s_b.data(), w.s_out.data(), 1, D, H, type,
+                                       compute)
                                  : nullptr);
+  // bf16 / int8 compute also round or quantise the activations: checked against the fp32
+  // reference at those precisions' accuracy.
+  const double tol = compute == mode::Compute::kF32 ? 1e-4 : compute == mode::Compute::kBF16
+                                                                 ? 2e-2 : 5e-2;
   Weights r = w;                    // the reference reads the weights as stored
   r.qkv = stored(w.qkv, 3 * D, D, type);
   r.proj = stored(w.proj, D, D, type);
@@ -178,10 +191,11 @@ void run_block_case(mode::WeightType type, bool shared, bool prenorm, std::mt199
         err = std::fmax(err, std::fabs(got[i] - ref[i]));
         mag = std::fmax(mag, std::fabs(ref[i]));
       }
-      const bool ok = err <= 1e-4 * (1 + mag);
-      std::printf("%s block %s %s shared=%d prenorm=%d step=%lld max_err=%.3g\n",
+      const bool ok = err <= tol * (1 + mag);
+      std::printf("%s block %s/%s %s shared=%d prenorm=%d step=%lld max_err=%.3g\n",
                   ok ? "ok  " : "FAIL", mode::weight_type_name(type).c_str(),
-                  mode::kernel_isa().c_str(), shared, prenorm, (long long)s, err);
+                  mode::compute_name(compute).c_str(), mode::kernel_isa().c_str(), shared,
+                  prenorm, (long long)s, err);
       if (!ok) ++failures;
     }
     // The per-thread scratch: a warm call allocates nothing, and what a larger call left in the
@@ -189,17 +203,18 @@ void run_block_case(mode::WeightType type, bool shared, bool prenorm, std::mt199
     Vec first = h0, again = h0, other = h0, big(5 * T * D, 0.5f);
     block.forward(first.data(), B, T, 1, 2);
     const size_t held = mode::scratch_bytes();
+    const long allocs = t_allocations;
     block.forward(again.data(), B, T, 1, 2);
-    const bool warm = mode::scratch_bytes() == held;
+    const bool warm = mode::scratch_bytes() == held && t_allocations == allocs;
     block.forward(big.data(), 5, T, 1, 2);
     again = h0;
     block.forward(again.data(), B, T, 1, 2);
     std::thread([&] { block.forward(other.data(), B, T, 1, 2); }).join();
     const bool same = std::memcmp(first.data(), again.data(), first.size() * 4) == 0 &&
                       std::memcmp(first.data(), other.data(), first.size() * 4) == 0;
-    std::printf("%s scratch %s %s: warm call allocates nothing=%d, reuse and threads bitwise "
+    std::printf("%s scratch %s/%s %s: warm call allocates nothing=%d, reuse and threads bitwise "
                 "equal=%d\n", warm && same ? "ok  " : "FAIL", mode::weight_type_name(type).c_str(),
-                mode::kernel_isa().c_str(), warm, same);
+                mode::compute_name(compute).c_str(), mode::kernel_isa().c_str(), warm, same);
     if (!(warm && same)) ++failures;
   }
   mode::set_kernel_isa("auto");
@@ -212,6 +227,22 @@ int main() {
   for (auto type : {mode::WeightType::kF32, mode::WeightType::kBF16, mode::WeightType::kI8})
     for (bool shared : {false, true})
       for (bool prenorm : {true, false}) run_block_case(type, shared, prenorm, rng);
+  for (bool shared : {false, true}) {
+    run_block_case(mode::WeightType::kBF16, shared, true, rng, mode::Compute::kBF16);
+    run_block_case(mode::WeightType::kI8, shared, true, rng, mode::Compute::kI8);
+  }
   std::printf(failures ? "%d FAILURES\n" : "all passed\n", failures);
   return failures ? 1 : 0;
 }
+
+// The counting allocator (replaceable global allocation functions, [new.delete]).
+void* operator new(std::size_t n) {
+  ++t_allocations;
+  if (void* p = std::malloc(n ? n : 1)) return p;
+  throw std::bad_alloc();
+}
+void* operator new[](std::size_t n) { return operator new(n); }
+void operator delete(void* p) noexcept { std::free(p); }
+void operator delete[](void* p) noexcept { std::free(p); }
+void operator delete(void* p, std::size_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::size_t) noexcept { std::free(p); }

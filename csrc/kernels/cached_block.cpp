@@ -105,8 +105,10 @@ size_t CachedBlock::nbytes() const {
 
 void CachedBlock::forward(float* h, int64_t batch, int64_t tokens, int64_t step,
                           int num_threads) const {
-  require(step >= 0 && step < c_.steps, "CachedBlock: step " + std::to_string(step) +
-                                            " outside [0, " + std::to_string(c_.steps) + ")");
+  require(step >= 0 && step < c_.steps, [&] {
+    return "CachedBlock: step " + std::to_string(step) + " outside [0, " +
+           std::to_string(c_.steps) + ")";
+  });
   require(batch >= 0 && tokens > 0, "CachedBlock: bad batch or token count");
   const int64_t M = batch * tokens, D = c_.dim;
   if (M == 0) return;

@@ -44,8 +44,10 @@ size_t DenoiserStep::nbytes() const {
 
 void DenoiserStep::forward(const float* x, const float* cond, int64_t batch, int64_t step,
                              float* out, int num_threads) const {
-  require(step >= 0 && step < c_.steps, "DenoiserStep: step " + std::to_string(step) +
-                                            " outside [0, " + std::to_string(c_.steps) + ")");
+  require(step >= 0 && step < c_.steps, [&] {
+    return "DenoiserStep: step " + std::to_string(step) + " outside [0, " +
+           std::to_string(c_.steps) + ")";
+  });
   require(batch >= 0, "DenoiserStep: negative batch");
   if (batch == 0) return;
   const int64_t D = c_.dim, A = c_.action_dim, H = c_.horizon, T = tokens();

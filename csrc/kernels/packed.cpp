@@ -106,6 +106,15 @@ int64_t block_rows(int64_t m) {
   return (m + blocks - 1) / blocks;
 }
 
+// The calling thread's prepared activations, at least n of them, kept between calls so that a warm
+// call reuses their vectors' capacity (slot 0: packed_linear; 1: the experts' input; 2 + j: the
+// hidden activations of chosen expert j).
+std::vector<PreparedRows>& prepared_slots(size_t n) {
+  thread_local std::vector<PreparedRows> slots;
+  if (slots.size() < n) slots.resize(n);
+  return slots;
+}
+
 int resolve_threads(int num_threads, int64_t work) {
   const int nt = num_threads > 0 ? num_threads : omp_get_max_threads();
   return static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(nt, work)));
@@ -174,7 +183,8 @@ void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layo
   out.unsigned_q = unsigned_activations(kernel);
   out.q.assign(static_cast<size_t>(m * kp), out.unsigned_q ? int8_t(-128) : int8_t(0));
   out.scale.assign(static_cast<size_t>(m), 0.0f);
-  std::vector<char> finite(static_cast<size_t>(m), 1);
+  std::vector<char>& finite = out.finite;
+  finite.assign(static_cast<size_t>(m), 1);
 #pragma omp parallel for num_threads(nt) schedule(static)
   for (int64_t r = 0; r < m; ++r) {
     const float* xr = x + r * ldx;
@@ -193,7 +203,9 @@ void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layo
     }
   }
   for (int64_t r = 0; r < m; ++r)
-    require(finite[r], "int8 compute: activations must be finite (row " + std::to_string(r) + ")");
+    require(finite[r], [&] {
+      return "int8 compute: activations must be finite (row " + std::to_string(r) + ")";
+    });
 }
 
 PackedMatrix::PackedMatrix(const float* src, int64_t n, int64_t k, WeightType type,
@@ -366,7 +378,7 @@ void packed_linear(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w
   // parallel region.
   float* accs = scratch(Slot::kLinearAcc, static_cast<size_t>(nt) * mb * kPanel);
   const bool dot = w.layout() != Layout::kRows;
-  PreparedRows prepared;
+  PreparedRows& prepared = prepared_slots(1)[0];
   if (dot) prepare_rows(x, m, ldx, w.cols(), w.layout(), prepared);
 #pragma omp parallel num_threads(nt)
   {
@@ -426,12 +438,17 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
                             int64_t k, float* out, int num_threads) const {
   const int64_t E = n_experts();
   require(m >= 0, "PackedExperts: negative token count");
-  require(k >= 1 && k <= E, "PackedExperts: k must be in [1, n_experts=" + std::to_string(E) +
-                                "], got " + std::to_string(k));
+  require(k >= 1 && k <= E, [&] {
+    return "PackedExperts: k must be in [1, n_experts=" + std::to_string(E) + "], got " +
+           std::to_string(k);
+  });
   for (int64_t j = 0; j < k; ++j) {
-    require(ids[j] >= 0 && ids[j] < E, "expert id " + std::to_string(ids[j]) +
-                                           " out of range [0, " + std::to_string(E) + ")");
-    require(std::isfinite(weights[j]), "router weight " + std::to_string(j) + " is not finite");
+    require(ids[j] >= 0 && ids[j] < E, [&] {
+      return "expert id " + std::to_string(ids[j]) + " out of range [0, " + std::to_string(E) +
+             ")";
+    });
+    require(std::isfinite(weights[j]),
+            [&] { return "router weight " + std::to_string(j) + " is not finite"; });
   }
   if (m == 0) return;
   const int64_t Hp = hidden_padded_, KH = k * Hp, up_panels = Hp / 8;
@@ -443,8 +460,9 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   float* accs = scratch(Slot::kExpertAcc, static_cast<size_t>(nt) * mb * kPanel);
   const Layout layout = up_[0].layout();
   const bool dot = layout != Layout::kRows;
-  PreparedRows px;
-  std::vector<PreparedRows> ph(dot ? k : 0);
+  std::vector<PreparedRows>& slots = prepared_slots(static_cast<size_t>(2 + k));
+  PreparedRows& px = slots[1];
+  PreparedRows* ph = slots.data() + 2;
   if (dot) prepare_rows(x, m, dim_, dim_, layout, px);
 
   auto up = [&](float* acc, int64_t job) {

@@ -50,6 +50,7 @@ struct PreparedRows {
   std::vector<uint16_t> bf16;           // pairs: [m][kp]
   std::vector<int8_t> q;                // quads: [m][kp] (u8 bits when unsigned_q)
   std::vector<float> scale;             // quads: [m]
+  std::vector<char> finite;             // quads: whether row r was finite (prepare_rows' check)
 };
 // Fill `out` from x [m, k] (leading dimension ldx) for a matrix of this layout. Rows are split
 // over the calling OpenMP team when called inside a parallel region (every thread must call).
