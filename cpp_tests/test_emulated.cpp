@@ -81,6 +81,18 @@ int main() {
       mode::pairs_amx(xb.data(), m, kp, wp.data(), kp, got.data(), false);
       e = max_diff(got, ref, &mag);
       report(e <= 1e-5 * (1 + mag) * std::sqrt(double(kp)), "amx pairs", m, kp, e);
+      {  // two panels per pass (the second one the first reversed), accumulating
+        std::vector<uint16_t> wp2(wp.rbegin(), wp.rend());
+        std::vector<float> ref2(m * P), got0(m * P, 0.5f), got1(m * P, -0.5f);
+        std::vector<float> ref0(m * P, 0.5f);
+        ref2.assign(m * P, -0.5f);
+        mode::pairs_generic(xb.data(), m, kp, wp.data(), kp, ref0.data(), true);
+        mode::pairs_generic(xb.data(), m, kp, wp2.data(), kp, ref2.data(), true);
+        mode::pairs_amx2(xb.data(), m, kp, wp.data(), wp2.data(), kp, got0.data(), got1.data(),
+                         true);
+        e = std::fmax(max_diff(got0, ref0, &mag), max_diff(got1, ref2, &mag));
+        report(e <= 1e-5 * (1 + mag) * std::sqrt(double(kp)), "amx pairs, 2 panels", m, kp, e);
+      }
 
       // quads: [kp/4][16][4] int8 with int8 activations (u8 = q + 128 for VNNI): exact.
       std::vector<int8_t> xq(m * kp), xu(m * kp), wk(kp * P);
@@ -105,6 +117,18 @@ int main() {
                       false);
       report(std::memcmp(got.data(), ref.data(), got.size() * 4) == 0, "amx quads", m, kp,
              max_diff(got, ref, &mag));
+      {  // two panels per pass, the second with its own weights and scales
+        std::vector<int8_t> wk2(wk.rbegin(), wk.rend());
+        std::vector<float> scale2(scale.rbegin(), scale.rend());
+        std::vector<float> ref2(m * P), got0(m * P), got1(m * P);
+        mode::quads_generic(xq.data(), m, kp, xs.data(), wk2.data(), kp, scale2.data(),
+                            ref2.data(), false);
+        mode::quads_amx2(xq.data(), m, kp, xs.data(), wk.data(), wk2.data(), kp, scale.data(),
+                         scale2.data(), got0.data(), got1.data(), false);
+        report(std::memcmp(got0.data(), ref.data(), got0.size() * 4) == 0 &&
+                   std::memcmp(got1.data(), ref2.data(), got1.size() * 4) == 0,
+               "amx quads, 2 panels", m, kp, max_diff(got1, ref2, &mag));
+      }
       mode::amx_release();
     }
   }

@@ -72,11 +72,17 @@ void pairs_avx512bf16(const uint16_t* x, int64_t m, int64_t ldx, const uint16_t*
 void quads_avx512vnni(const uint8_t* x, int64_t m, int64_t ldx, const float* xscale,
                       const int8_t* w, int64_t kp, const int32_t* col_sums, const float* wscale,
                       float* acc, bool accumulate);
-// AMX (TDPBF16PS on pairs, TDPBSSD on quads): 16-row tiles, two at a time.
+// AMX (TDPBF16PS on pairs, TDPBSSD on quads): 16-row tiles, two at a time, over one panel or
+// over two (the *2 forms: panels w0 and w1 into acc0 and acc1; w1 null means one).
 void pairs_amx(const uint16_t* x, int64_t m, int64_t ldx, const uint16_t* w, int64_t kp,
                float* acc, bool accumulate);
 void quads_amx(const int8_t* x, int64_t m, int64_t ldx, const float* xscale, const int8_t* w,
                int64_t kp, const float* wscale, float* acc, bool accumulate);
+void pairs_amx2(const uint16_t* x, int64_t m, int64_t ldx, const uint16_t* w0,
+                const uint16_t* w1, int64_t kp, float* acc0, float* acc1, bool accumulate);
+void quads_amx2(const int8_t* x, int64_t m, int64_t ldx, const float* xscale, const int8_t* w0,
+                const int8_t* w1, int64_t kp, const float* wscale0, const float* wscale1,
+                float* acc0, float* acc1, bool accumulate);
 void amx_release();
 #endif
 

@@ -367,35 +367,73 @@ void panel_kernel(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w,
   panel_generic(x, m, ldx, static_cast<const int8_t*>(p), K, acc, accumulate, sc);
 }
 
+namespace {
+
+// Panels per job: the AMX kernels take two panels per tile pass (each A tile then serves two B
+// tiles); every other kernel runs one panel per job, as it always has.
+int64_t group_size(bool dot, const PreparedRows& x) {
+  return dot && static_cast<DotKernel>(x.kernel) == DotKernel::kAmx ? 2 : 1;
+}
+
+// Panels p .. p + np - 1 (np <= group_size) into acc + i * stride: rows [r0, r0 + m) of the
+// prepared activations (dot layouts) or of x (rows layout, x already offset to row r0).
+void panel_group(bool dot, const PreparedRows& px, const float* x, int64_t ldx, int64_t r0,
+                 int64_t m, const PackedMatrix& w, int64_t p, int64_t np, float* acc,
+                 int64_t stride, bool accumulate) {
+#ifdef MODE_X86
+  if (np == 2) {                      // group_size said AMX
+    const int64_t kp = w.cols_padded();
+    if (w.layout() == Layout::kPairs)
+      return pairs_amx2(px.bf16.data() + r0 * kp, m, kp,
+                        static_cast<const uint16_t*>(w.panel(p)),
+                        static_cast<const uint16_t*>(w.panel(p + 1)), kp, acc, acc + stride,
+                        accumulate);
+    return quads_amx2(px.q.data() + r0 * kp, m, kp, px.scale.data() + r0,
+                      static_cast<const int8_t*>(w.panel(p)),
+                      static_cast<const int8_t*>(w.panel(p + 1)), kp, w.scales(p),
+                      w.scales(p + 1), acc, acc + stride, accumulate);
+  }
+#endif
+  for (int64_t i = 0; i < np; ++i) {
+    if (dot)
+      panel_kernel(px, r0, m, w, p + i, acc + i * stride, accumulate);
+    else
+      panel_kernel(x, m, ldx, w, p + i, acc + i * stride, accumulate);
+  }
+}
+
+}  // namespace
+
 void packed_linear(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w,
                    const float* bias, float* y, int64_t ldy, int num_threads) {
   require(m >= 0, "packed_linear: negative row count");
   if (m == 0) return;
   const int64_t N = w.rows(), panels = w.panels();
   const int64_t mb = block_rows(m), blocks = (m + mb - 1) / mb;
-  const int nt = resolve_threads(num_threads, blocks * panels);
-  // Per-thread accumulators and prepared activations made here: nothing may throw inside the
-  // parallel region.
-  float* accs = scratch(Slot::kLinearAcc, static_cast<size_t>(nt) * mb * kPanel);
   const bool dot = w.layout() != Layout::kRows;
   PreparedRows& prepared = prepared_slots(1)[0];
   if (dot) prepare_rows(x, m, ldx, w.cols(), w.layout(), prepared);
+  const int64_t G = group_size(dot, prepared), groups = (panels + G - 1) / G;
+  const int nt = resolve_threads(num_threads, blocks * groups);
+  // Per-thread accumulators and prepared activations made here: nothing may throw inside the
+  // parallel region.
+  float* accs = scratch(Slot::kLinearAcc, static_cast<size_t>(nt) * G * mb * kPanel);
 #pragma omp parallel num_threads(nt)
   {
-    float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
+    float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * G * mb * kPanel;
     // Jobs run row-block-major, so each thread keeps its rows of x in cache across panels.
 #pragma omp for schedule(static)
-    for (int64_t job = 0; job < blocks * panels; ++job) {
-      const int64_t p = job % panels, m0 = (job / panels) * mb;
-      const int64_t mc = std::min(mb, m - m0);
-      if (dot)
-        panel_kernel(prepared, m0, mc, w, p, acc, false);
-      else
-        panel_kernel(x + m0 * ldx, mc, ldx, w, p, acc, false);
-      const int64_t n0 = p * kPanel, nv = std::min<int64_t>(kPanel, N - n0);
-      for (int64_t r = 0; r < mc; ++r)
-        for (int64_t j = 0; j < nv; ++j)
-          y[(m0 + r) * ldy + n0 + j] = acc[r * kPanel + j] + (bias ? bias[n0 + j] : 0.0f);
+    for (int64_t job = 0; job < blocks * groups; ++job) {
+      const int64_t p0 = (job % groups) * G, m0 = (job / groups) * mb;
+      const int64_t mc = std::min(mb, m - m0), np = std::min(G, panels - p0);
+      panel_group(dot, prepared, x + m0 * ldx, ldx, m0, mc, w, p0, np, acc, mb * kPanel, false);
+      for (int64_t i = 0; i < np; ++i) {
+        const float* a = acc + i * mb * kPanel;
+        const int64_t n0 = (p0 + i) * kPanel, nv = std::min<int64_t>(kPanel, N - n0);
+        for (int64_t r = 0; r < mc; ++r)
+          for (int64_t j = 0; j < nv; ++j)
+            y[(m0 + r) * ldy + n0 + j] = a[r * kPanel + j] + (bias ? bias[n0 + j] : 0.0f);
+      }
     }
     release_tiles();
   }
@@ -454,45 +492,46 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   const int64_t Hp = hidden_padded_, KH = k * Hp, up_panels = Hp / 8;
   const int64_t down_panels = down_[0].panels();
   const int64_t mb = block_rows(m), blocks = (m + mb - 1) / mb;
-  const int64_t up_jobs = blocks * k * up_panels, down_jobs = blocks * down_panels;
-  float* hidden = scratch(Slot::kExpertHidden, static_cast<size_t>(m) * KH);
-  const int nt = resolve_threads(num_threads, std::max(up_jobs, down_jobs));
-  float* accs = scratch(Slot::kExpertAcc, static_cast<size_t>(nt) * mb * kPanel);
   const Layout layout = up_[0].layout();
   const bool dot = layout != Layout::kRows;
   std::vector<PreparedRows>& slots = prepared_slots(static_cast<size_t>(2 + k));
   PreparedRows& px = slots[1];
   PreparedRows* ph = slots.data() + 2;
   if (dot) prepare_rows(x, m, dim_, dim_, layout, px);
+  const int64_t G = group_size(dot, px);
+  const int64_t up_groups = (up_panels + G - 1) / G, down_groups = (down_panels + G - 1) / G;
+  const int64_t up_jobs = blocks * k * up_groups, down_jobs = blocks * down_groups;
+  float* hidden = scratch(Slot::kExpertHidden, static_cast<size_t>(m) * KH);
+  const int nt = resolve_threads(num_threads, std::max(up_jobs, down_jobs));
+  float* accs = scratch(Slot::kExpertAcc, static_cast<size_t>(nt) * G * mb * kPanel);
 
   auto up = [&](float* acc, int64_t job) {
-    const int64_t m0 = (job / (k * up_panels)) * mb, mc = std::min(mb, m - m0);
-    const int64_t j = (job / up_panels) % k, p = job % up_panels, e = ids[j];
-    if (dot)
-      panel_kernel(px, m0, mc, up_[e], p, acc, false);
-    else
-      panel_kernel(x + m0 * dim_, mc, dim_, up_[e], p, acc, false);
-    swiglu_epilogue(acc, mc, up_bias_[e].data() + p * kPanel, weights[j],
-                    hidden + m0 * KH + j * Hp + p * 8, KH);
+    const int64_t m0 = (job / (k * up_groups)) * mb, mc = std::min(mb, m - m0);
+    const int64_t j = (job / up_groups) % k, p0 = (job % up_groups) * G, e = ids[j];
+    const int64_t np = std::min(G, up_panels - p0);
+    panel_group(dot, px, x + m0 * dim_, dim_, m0, mc, up_[e], p0, np, acc, mb * kPanel, false);
+    for (int64_t i = 0; i < np; ++i)
+      swiglu_epilogue(acc + i * mb * kPanel, mc, up_bias_[e].data() + (p0 + i) * kPanel,
+                      weights[j], hidden + m0 * KH + j * Hp + (p0 + i) * 8, KH);
   };
   auto down = [&](float* acc, int64_t job) {
-    const int64_t m0 = (job / down_panels) * mb, mc = std::min(mb, m - m0);
-    const int64_t q = job % down_panels;
-    for (int64_t j = 0; j < k; ++j) {
-      if (dot)
-        panel_kernel(ph[j], m0, mc, down_[ids[j]], q, acc, j > 0);
-      else
-        panel_kernel(hidden + m0 * KH + j * Hp, mc, KH, down_[ids[j]], q, acc, j > 0);
+    const int64_t m0 = (job / down_groups) * mb, mc = std::min(mb, m - m0);
+    const int64_t q0 = (job % down_groups) * G, np = std::min(G, down_panels - q0);
+    for (int64_t j = 0; j < k; ++j)
+      panel_group(dot, ph[j], hidden + m0 * KH + j * Hp, KH, m0, mc, down_[ids[j]], q0, np, acc,
+                  mb * kPanel, j > 0);
+    for (int64_t i = 0; i < np; ++i) {
+      const float* a = acc + i * mb * kPanel;
+      const int64_t n0 = (q0 + i) * kPanel, nv = std::min<int64_t>(kPanel, dim_ - n0);
+      for (int64_t r = 0; r < mc; ++r)
+        for (int64_t c = 0; c < nv; ++c) out[(m0 + r) * dim_ + n0 + c] = a[r * kPanel + c];
     }
-    const int64_t n0 = q * kPanel, nv = std::min<int64_t>(kPanel, dim_ - n0);
-    for (int64_t r = 0; r < mc; ++r)
-      for (int64_t c = 0; c < nv; ++c) out[(m0 + r) * dim_ + n0 + c] = acc[r * kPanel + c];
   };
 
   if (!dot) {
 #pragma omp parallel num_threads(nt)
     {
-      float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
+      float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * G * mb * kPanel;
 #pragma omp for schedule(static)
       for (int64_t job = 0; job < up_jobs; ++job) up(acc, job);
       // (implicit barrier: every hidden unit is ready before the down-projection)
@@ -505,7 +544,7 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   // the two projections (outside the parallel regions: preparing may throw).
 #pragma omp parallel num_threads(nt)
   {
-    float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
+    float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * G * mb * kPanel;
 #pragma omp for schedule(static)
     for (int64_t job = 0; job < up_jobs; ++job) up(acc, job);
     release_tiles();
@@ -513,7 +552,7 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   for (int64_t j = 0; j < k; ++j) prepare_rows(hidden + j * Hp, m, KH, Hp, layout, ph[j]);
 #pragma omp parallel num_threads(nt)
   {
-    float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * mb * kPanel;
+    float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * G * mb * kPanel;
 #pragma omp for schedule(static)
     for (int64_t job = 0; job < down_jobs; ++job) down(acc, job);
     release_tiles();
