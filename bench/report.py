@@ -206,6 +206,26 @@ def levels_table(result: dict) -> str:
     return "\n".join(out)
 
 
+def levels_ab(pairs: list[tuple[str, str]]) -> str:
+    """bench_levels.py A/B runs (the previous build's JSON, then the new one's): each
+    (weights, compute, level) on both sides."""
+    out = ["| preset, batch | weights / compute / level | before: ms/step | ms/chunk | "
+           "after: ms/step | ms/chunk | speed-up (chunk) |",
+           "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    for base_name, dev_name in pairs:
+        base, dev = read(base_name), read(dev_name)
+        before = {(r["weights"], r["compute"], r["isa"]): r for r in base["rows"]}
+        for r in dev["rows"]:
+            key = (r["weights"], r["compute"], r["isa"])
+            if key not in before:
+                continue
+            b = before[key]
+            out.append(f"| {dev['preset']}, {dev['batch']} | {' / '.join(key)} | "
+                       f"{b['step_ms']:.1f} | {b['chunk_ms']:.1f} | {r['step_ms']:.1f} | "
+                       f"{r['chunk_ms']:.1f} | {b['chunk_ms'] / r['chunk_ms']:.2f}x |")
+    return "\n".join(out)
+
+
 def avx2_proxy(result: dict) -> str:
     """W8A8 against fp32 at the avx2 level of a CPU that has more (the level forced): a proxy
     for an AVX2-only CPU, whose memory system and clocks differ."""
@@ -274,9 +294,17 @@ def isa_targets(paper: dict, small: dict, avx2_forced: dict | None = None) -> st
 
 # The README's blocks: key -> how to make it from the committed result files.
 BLOCKS = {
-    "isa_targets": lambda: isa_targets(read("isa_2026-12-16/inference_paper.json"),
-                                       read("isa_2026-12-16/inference_small.json"),
+    "isa_targets": lambda: isa_targets(read("isa_2026-12-16b/inference_paper.json"),
+                                       read("isa_2026-12-16b/inference_small.json"),
                                        read("avx2_2026-12-16/levels_paper_b1.json")),
+    "isa_targets_first": lambda: isa_targets(read("isa_2026-12-16/inference_paper.json"),
+                                             read("isa_2026-12-16/inference_small.json")),
+    "amx2_ab": lambda: levels_ab([("ab_2026-12-16_amx2/before_b1.json",
+                                   "ab_2026-12-16_amx2/after_b1.json"),
+                                  ("ab_2026-12-16_amx2/before_b8.json",
+                                   "ab_2026-12-16_amx2/after_b8.json")]),
+    "isa_paper_b": lambda: inference_tables(read("isa_2026-12-16b/inference_paper.json"), "####"),
+    "isa_small_b": lambda: inference_tables(read("isa_2026-12-16b/inference_small.json"), "####"),
     "avx2_levels": lambda: levels_table(read("avx2_2026-12-16/levels_paper_b1.json")),
     "isa_paper": lambda: inference_tables(read("isa_2026-12-16/inference_paper.json")),
     "isa_small": lambda: inference_tables(read("isa_2026-12-16/inference_small.json")),
