@@ -7,11 +7,14 @@ from __future__ import annotations
 
 import subprocess
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 
 import mode
+from mode.envs.collect import collect_metaworld
 from mode.envs.metaworld import MT10
+from mode.eval import evaluate
 from mode.train import prepare_run
 
 MODEL = {"embed_dim": 128, "n_layers": 4, "n_heads": 4, "attn_dropout": 0.0,
@@ -37,15 +40,60 @@ RUNS: dict[str, tuple[str, dict]] = {
 }
 
 
-# setup: (tasks, cameras, state observations)
-SETUPS: dict[str, tuple[str | list[str], list[str], bool]] = {
-    "mt10": ("mt10", [], True),
-    "mt50": ("mt50", [], True),
+class Setup(NamedTuple):
+    """Where a comparison runs: its tasks, the policy's observations and its simulator."""
+    tasks: str | list[str]          # Meta-World: "mt10" | "mt50" | names; LIBERO: "all"
+    cameras: list[str]
+    state_key: str | None           # the state observation the policy reads (None: images only)
+    benchmark: str = "metaworld"    # "metaworld" or a LIBERO suite (mode.envs.libero)
+
+
+SETUPS: dict[str, Setup] = {
+    "mt10": Setup("mt10", [], "state"),
+    "mt50": Setup("mt50", [], "state"),
     # Tasks whose goal is visible in the scene (a drawer, a door, a button); reach and push
     # place an invisible goal that only the state reveals.
-    "images": ([t for t in MT10 if t.startswith(("drawer-open", "door-open", "button-press"))],
-               ["corner", "gripperPOV"], False),
+    "images": Setup([t for t in MT10 if t.startswith(("drawer-open", "door-open", "button-press"))],
+                    ["corner", "gripperPOV"], None),
+    # LIBERO-Object from the scripted experts' demonstrations (fresh layouts), evaluated on the
+    # official initial states. The target object is named only by the instruction, so the
+    # policy sees every object's pose (object_states) beside the end effector and gripper.
+    "libero_object": Setup("all", [], "ee_states+gripper_states+object_states", "libero_object"),
 }
+
+
+def collect_setup(setup: str, demos: int, data: Path, workers: int) -> None:
+    """The setup's scripted-expert demonstrations, `demos` per task, into `data`."""
+    s = SETUPS[setup]
+    if s.benchmark == "metaworld":
+        collect_metaworld(s.tasks, demos, data, cameras=s.cameras, workers=workers)
+    else:
+        from mode.envs.libero_collect import collect_libero
+        collect_libero(s.benchmark, demos, data, cameras=s.cameras, workers=workers)
+
+
+def evaluate_setup(setup: str, policy: Path, tasks: str | list[str], episodes: int, seed: int,
+                   out: Path, workers: int, compiled: bool) -> dict:
+    """eval_info of a saved policy on the setup's simulator: `episodes` per task on evaluation
+    seed `seed` (Meta-World: held-out layouts; LIBERO: the first `episodes` official initial
+    states, which every seed shares)."""
+    s = SETUPS[setup]
+    if s.benchmark == "metaworld":
+        return evaluate(policy, tasks, episodes, seeds=[seed], out=out, workers=workers,
+                        compiled=compiled, progress=False)
+    from mode.envs.libero import suite_tasks
+    from mode.eval.libero import evaluate_libero
+    names = suite_tasks(s.benchmark)
+    indices = None if tasks == "all" else [names.index(t) for t in tasks]
+    return evaluate_libero(policy, s.benchmark, episodes, seeds=[seed], out=out, workers=workers,
+                           compiled=compiled, task_indices=indices, progress=False)
+
+
+def setup_dir(setup: str, out: str | None) -> Path:
+    """Where a setup's runs live: experiments/runs for mt10 (the first setup, kept where its runs
+    were written), experiments/runs/<setup> for the others."""
+    runs = Path(__file__).parent / "runs"
+    return Path(out) if out else runs if setup == "mt10" else runs / setup
 
 
 DEFAULT_STEPS = 1500
@@ -95,9 +143,9 @@ def prepare(name: str, setup: str, data: Path, run_dir: Path, train: dict):
     """The policy, dataset and training config of run `name` in `setup` (mode.train.prepare_run
     with the run's architecture and overrides, the setup's observations and the MiniLM goal)."""
     arch, overrides = RUNS[name]
-    _, cameras, state = SETUPS[setup]
-    return prepare_run(data, run_dir, preset="small", architecture=arch, cameras=cameras,
-                       state_key="state" if state else None,
+    s = SETUPS[setup]
+    return prepare_run(data, run_dir, preset="small", architecture=arch, cameras=s.cameras,
+                       state_key=s.state_key,
                        overrides={**overrides, **train, "goal_encoder": "minilm"})
 
 

@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tasks, cameras, _ = SETUPS["images"]
+    tasks, cameras = SETUPS["images"].tasks, SETUPS["images"].cameras
     data = out / f"images_{args.demos}.hdf5"
     t0 = time.perf_counter()
     report = collect_metaworld(tasks, args.demos, data, cameras=cameras, workers=2,

@@ -19,17 +19,17 @@ import sys
 import time
 from pathlib import Path
 
-from common import DEFAULT_STEPS, RUNS, SETUPS, cacheable, check_episodes, git_commit, run_label
-from mode.eval import evaluate
+from common import (DEFAULT_STEPS, RUNS, SETUPS, cacheable, check_episodes, evaluate_setup,
+                    git_commit, run_label, setup_dir)
 
 
 def long_eval(run_dir: Path, episodes: int, workers: int) -> dict:
     result = json.loads((run_dir / "result.json").read_text())
     compiled = cacheable(result["architecture"], result["overrides"])
     t0 = time.perf_counter()
-    info = evaluate(run_dir / "policy", sorted(result["per_task"]), episodes,
-                    seeds=[result["seed"]], out=run_dir / f"eval_{episodes}", workers=workers,
-                    compiled=compiled, progress=False)
+    info = evaluate_setup(result.get("setup", "mt10"), run_dir / "policy",
+                          sorted(result["per_task"]), episodes, result["seed"],
+                          run_dir / f"eval_{episodes}", workers, compiled)
     check_episodes(info, str(run_dir))
     agg = info["aggregate"]
     return {"run": result["run"], "label": result.get("label", result["run"]),
@@ -54,8 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default=None, help="default: experiments/runs[/<setup>]")
     args = p.parse_args(argv)
-    runs = Path(__file__).parent / "runs"
-    out = Path(args.out) if args.out else runs if args.setup == "mt10" else runs / args.setup
+    out = setup_dir(args.setup, args.out)
     for seed in args.seeds:
         for name in args.runs.split(","):
             run_dir = out / f"{run_label(name, args.steps)}_seed{seed}"

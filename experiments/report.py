@@ -100,9 +100,27 @@ def grouped(records: list[dict]) -> dict[str, list[dict]]:
     return {n: by[n] for n in sorted(by, key=lambda n: n != by[n][0]["run"])}
 
 
+def short_names(tasks: list[str]) -> dict[str, str]:
+    """Column names for a table's tasks: Meta-World's without "-v3"; where every name shares
+    leading and trailing words (LIBERO-Object's "pick_up_the_<object>_and_place_it_in_the_basket")
+    only the words that differ."""
+    names = {t: t.removesuffix("-v3") for t in tasks}
+    words = [n.split("_") for n in names.values()]
+    if len(words) < 2 or min(map(len, words)) < 3:
+        return names
+    head = 0
+    while all(len(w) > head and w[head] == words[0][head] for w in words):
+        head += 1
+    tail = 0
+    while all(len(w) > head + tail and w[-1 - tail] == words[0][-1 - tail] for w in words):
+        tail += 1
+    return {t: " ".join(n.split("_")[head:len(n.split("_")) - tail]) for t, n in names.items()}
+
+
 def table(results: list[dict]) -> str:
     by = grouped(results)
     tasks = sorted({t for r in results for t in r["per_task"]})
+    short = short_names(tasks)
     rows = ["| run | seeds | success | spread | params total / active | GFLOP / forward | "
             "success per GFLOP | train min | replan ms |",
             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
@@ -128,12 +146,12 @@ def table(results: list[dict]) -> str:
     def rate(name: str, task: str) -> str:
         return f"{statistics.mean(r['per_task'][task] for r in by[name]):.2f}"
     if len(tasks) <= 10:
-        rows += ["| run | " + " | ".join(t.removesuffix("-v3") for t in tasks) + " |",
+        rows += ["| run | " + " | ".join(short[t] for t in tasks) + " |",
                  "| --- |" + " ---: |" * len(tasks)]
         rows += [f"| {n} | " + " | ".join(rate(n, t) for t in tasks) + " |" for n in by]
     else:                                   # MT50: one row per task
         rows += ["| task | " + " | ".join(by) + " |", "| --- |" + " ---: |" * len(by)]
-        rows += [f"| {t.removesuffix('-v3')} | " + " | ".join(rate(n, t) for n in by) + " |"
+        rows += [f"| {short[t]} | " + " | ".join(rate(n, t) for n in by) + " |"
                  for t in tasks]
     return "\n".join(rows) + notes_text(results)
 
