@@ -341,6 +341,23 @@ def cost_table(cost: dict) -> str:
     return "\n".join(rows)
 
 
+def seed_table(records: list[dict], runs: tuple[str, str] = ("mode", "dense_active")) -> str:
+    """Two runs seed by seed (same seed: same data order, initial weights of the same generator
+    and the same evaluation episodes), with the paired difference."""
+    by = {(r["run"], r["seed"]): r["success_mean"] for r in records if label(r) in runs}
+    seeds = sorted({s for (_, s) in by if all((n, s) in by for n in runs)})
+    a, b = runs
+    rows = [f"| seed | {a} | {b} | {a} - {b} |", "| ---: | ---: | ---: | ---: |"]
+    rows += [f"| {s} | {by[a, s]:.3f} | {by[b, s]:.3f} | {by[a, s] - by[b, s]:+.3f} |"
+             for s in seeds]
+    if seeds:
+        diff = [by[a, s] - by[b, s] for s in seeds]
+        rows.append(f"| mean | {statistics.mean(by[a, s] for s in seeds):.3f} | "
+                    f"{statistics.mean(by[b, s] for s in seeds):.3f} | "
+                    f"{statistics.mean(diff):+.3f} |")
+    return "\n".join(rows)
+
+
 def blocks(results: Path = RESULTS) -> dict[str, str]:
     """Every block of RESULTS.md made from the run summaries and the evaluations beside them."""
     records = summaries(results)
@@ -351,6 +368,9 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
         for r in rs:
             r["final_mse"] = final_mse(r, results, legacy)
     out = {setup: table([r for r in records if setup_of(r) == setup]) for setup in setups}
+    libero = [r for r in records if setup_of(r) == "libero_object"]
+    if libero:
+        out["libero_object_seeds"] = seed_table(libero)
     mt10 = [r for r in records if setup_of(r) == "mt10"]
     if any(r["run"] in ABLATIONS and r["run"] != "mode" for r in mt10):
         out["mt10_ablations"] = ablation_table(mt10)

@@ -211,3 +211,21 @@ def test_forcing_a_dot_kernel_is_checked():
         with pytest.raises(ValueError, match="this CPU cannot run"):
             native.set_dot_kernel("int8", missing[0])
     assert native.available_dot_kernels("int8")[0] == "generic"
+
+
+@pytest.mark.filterwarnings("ignore:compute=.*scalar reference kernel:RuntimeWarning")
+def test_the_int8_dot_kernel_never_changes_a_sampled_chunk():
+    """At one kernel level, every int8 dot kernel gives the same bits (exact int32 sums, one
+    scaling rule), so a whole W8A8 chunk is bitwise the same whichever of them runs: what the
+    accuracy runs measured for one int8 kernel holds for all of them."""
+    cfg = tiny_config(n_layers=3, embed_dim=64)
+    model = trained_like(mode.MoDE(cfg))
+    cond = random_cond(cfg, 2)
+    noise = torch.randn(2, cfg.action_horizon, cfg.action_dim)
+    chunks = {}
+    for kernel in native.available_dot_kernels("int8"):
+        with running_on("int8", ("kernel", kernel)):
+            chunks[kernel] = mode.compile_cached(model, compute="int8").sample(cond, noise)
+    first = next(iter(chunks.values()))
+    for kernel, chunk in chunks.items():
+        assert torch.equal(chunk, first), kernel
