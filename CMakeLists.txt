@@ -46,6 +46,7 @@ add_library(mode_kernels STATIC
   csrc/kernels/microkernel_generic.cpp
   csrc/kernels/microkernel_avx2.cpp
   csrc/kernels/microkernel_avx2_dot.cpp
+  csrc/kernels/microkernel_prepare.cpp
   csrc/kernels/microkernel_avx512.cpp
   csrc/kernels/microkernel_avx512_dot.cpp
   csrc/kernels/microkernel_amx.cpp
@@ -64,7 +65,8 @@ target_compile_options(mode_kernels PRIVATE -Wall -Wextra -ffp-contract=off)
 # GCC 12's avx512fintrin.h initialises its undefined vectors from themselves (__Y = __Y), which
 # -Wmaybe-uninitialized reports at every widening load; the warning is about the header.
 set_source_files_properties(csrc/kernels/microkernel_avx512.cpp
-  csrc/kernels/microkernel_avx512_dot.cpp csrc/kernels/microkernel_amx.cpp PROPERTIES
+  csrc/kernels/microkernel_avx512_dot.cpp csrc/kernels/microkernel_amx.cpp
+  csrc/kernels/microkernel_prepare.cpp PROPERTIES
   COMPILE_OPTIONS "-Wno-maybe-uninitialized;-Wno-uninitialized")
 
 if(MODE_BUILD_PYTHON)

@@ -20,7 +20,7 @@ for o in "${objs[@]}"; do
         echo "avx2 ok      $(basename "$o")"
       fi
       continue ;;
-    microkernel_avx512.cpp.o|microkernel_avx512_dot.cpp.o|microkernel_amx.cpp.o)
+    microkernel_avx512.cpp.o|microkernel_avx512_dot.cpp.o|microkernel_amx.cpp.o|microkernel_prepare.cpp.o)
       echo "isa object   $(basename "$o")"; continue ;;
   esac
   hits=$(objdump -d --no-show-raw-insn "$o" |

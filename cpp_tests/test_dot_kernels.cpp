@@ -11,6 +11,7 @@
 
 #include "kernels/bf16.h"
 #include "kernels/isa.h"
+#include "kernels/microkernels.h"
 #include "kernels/packed.h"
 
 namespace {
@@ -105,6 +106,69 @@ void run_case(int64_t M, int64_t N, int64_t K, std::mt19937& rng) {
   mode::set_dot_kernel(mode::Layout::kQuads, "auto");
 }
 
+// prepare_rows' row kernels against the scalar rule, bit for bit: random rows of every tail
+// length, and the rows that test the rule's edges (zeros, ties of the rounding, the clamp,
+// -0.0, denormals, NaN and inf, which must also clear `finite`).
+void check_row_kernels(std::mt19937& rng) {
+  using Quantize = float (*)(const float*, int64_t, bool, int8_t*, bool*);
+  using Bf16 = void (*)(const float*, int64_t, uint16_t*);
+  std::vector<std::pair<std::string, std::pair<Quantize, Bf16>>> kernels;
+#ifdef MODE_X86
+  if (mode::isa_usable(mode::kAvx2))
+    kernels.push_back({"avx2", {mode::quantize_row_avx2, mode::bf16_row_avx2}});
+  if (mode::isa_usable(mode::kAvx512))
+    kernels.push_back({"avx512", {mode::quantize_row_avx512, mode::bf16_row_avx512}});
+#endif
+  std::vector<std::vector<float>> rows;
+  for (int64_t k : {1, 7, 8, 9, 15, 16, 17, 31, 100, 1024, 4099}) rows.push_back(randn(k, rng));
+  rows.push_back(std::vector<float>(37, 0.0f));
+  std::vector<float> ties;                     // amax 127: x * inv = x, so .5 is a tie
+  for (int i = -20; i <= 20; ++i) ties.push_back(i + 0.5f);
+  ties.push_back(127.0f);
+  rows.push_back(ties);
+  rows.push_back({-0.0f, 1e-40f, -1e-42f, 3.0f, -3.0f, 1e-45f, 0.0f, 2.0f, 5e-39f});
+  std::vector<float> nan_row = randn(40, rng), inf_row = randn(23, rng);
+  nan_row[33] = NAN;
+  inf_row[5] = -INFINITY;
+  rows.push_back(nan_row);
+  rows.push_back(inf_row);
+  std::vector<float> bits_row;                 // bf16 ties and NaN payloads, as raw bits
+  for (uint32_t b : {0x3f808000u, 0x3f818000u, 0xbf808000u, 0x7f7fffffu, 0x7f800000u,
+                     0xff800000u, 0x7fc00001u, 0x7f800001u, 0xffbfffffu, 0x00008000u,
+                     0x80018000u, 0x3f807fffu, 0x3f808001u, 0x4b000000u, 0x00000000u,
+                     0x80000000u, 0x12345678u}) {
+    float f;
+    std::memcpy(&f, &b, 4);
+    bits_row.push_back(f);
+  }
+  rows.push_back(bits_row);
+  for (const auto& [name, fns] : kernels) {
+    int64_t diffs = 0;
+    for (const auto& row : rows) {
+      const int64_t k = static_cast<int64_t>(row.size());
+      for (bool u : {false, true}) {
+        std::vector<int8_t> qr(k + 16, 7), qv(k + 16, 7);
+        bool fr = false, fv = false;
+        const float ar = mode::quantize_row_generic(row.data(), k, u, qr.data(), &fr);
+        const float av = fns.first(row.data(), k, u, qv.data(), &fv);
+        const bool finite_row = fr;
+        // A row refused as non-finite only needs the flag; its amax and values are never used.
+        diffs += fr != fv;
+        if (finite_row)
+          diffs += std::memcmp(&ar, &av, 4) != 0 || std::memcmp(qr.data(), qv.data(), k + 16) != 0;
+      }
+      std::vector<uint16_t> br(k + 8, 7), bv(k + 8, 7);
+      mode::bf16_row_generic(row.data(), k, br.data());
+      fns.second(row.data(), k, bv.data());
+      diffs += std::memcmp(br.data(), bv.data(), 2 * (k + 8)) != 0;
+    }
+    report(diffs == 0, "row kernels " + name + " (int8 quantisation, bf16 rounding) bit-exact on " +
+                           std::to_string(rows.size()) + " rows (" + std::to_string(diffs) +
+                           " differ)");
+  }
+  if (kernels.empty()) std::printf("skip row kernels: no AVX2 or AVX-512 on this CPU\n");
+}
+
 template <typename F>
 void expect_throw(F f, const char* what) {
   try {
@@ -130,6 +194,7 @@ int main() {
   for (auto mnk : {std::vector<int64_t>{1, 16, 32}, {14, 48, 1024}, {14, 33, 100}, {3, 17, 7},
                    {40, 40, 130}, {16, 16, 64}, {6, 16, 64}, {11, 24, 192}, {17, 5, 200}, {32, 64, 96}, {33, 20, 65}})
     run_case(mnk[0], mnk[1], mnk[2], rng);
+  check_row_kernels(rng);
   std::vector<float> w(64, 1.0f);
   expect_throw([&] { mode::PackedMatrix(w.data(), 8, 8, mode::WeightType::kF32, {},
                                         mode::Compute::kBF16); },

@@ -4,6 +4,7 @@
 #include <cstdint>
 
 #include "kernels/bf16.h"
+#include "kernels/int8.h"
 #include "kernels/microkernels.h"
 #include "kernels/packed.h"
 
@@ -111,6 +112,26 @@ void quads_generic(const int8_t* x, int64_t m, int64_t ldx, const float* xscale,
     quads_int32_generic(x + r0 * ldx, mc, ldx, w, kp, s);
     quads_scale(s, mc, xscale + r0, wscale, acc + r0 * kPanel, accumulate);
   }
+}
+
+float quantize_row_generic(const float* x, int64_t k, bool unsigned_q, int8_t* q, bool* finite) {
+  float amax = 0.0f;
+  bool ok = true;
+  for (int64_t c = 0; c < k; ++c) {
+    ok = ok && std::isfinite(x[c]);
+    amax = std::max(amax, std::fabs(x[c]));
+  }
+  *finite = ok;
+  const float inv = int8_inverse_scale(amax);
+  for (int64_t c = 0; c < k; ++c) {
+    const int8_t v = quantize_int8(x[c], inv);
+    q[c] = unsigned_q ? static_cast<int8_t>(v ^ 0x80) : v;
+  }
+  return amax;
+}
+
+void bf16_row_generic(const float* x, int64_t k, uint16_t* out) {
+  for (int64_t c = 0; c < k; ++c) out[c] = to_bf16(x[c]);
 }
 
 }  // namespace mode

@@ -37,6 +37,13 @@ void quads_int32_generic(const int8_t* x, int64_t m, int64_t ldx, const int8_t* 
 void quads_scale(const int32_t* s, int64_t m, const float* xscale, const float* wscale,
                  float* acc, bool accumulate);
 
+// One activation row in a dot layout's form, prepare_rows' rule (every ISA gives the same bits):
+// quads: amax = max |x[0:k]|, q[c] = clamp(nearbyint(x[c] * (127 / amax)), -127, 127) (kernels/
+// int8.h; XOR 0x80 when unsigned_q), returns amax and sets *finite to whether every x is finite;
+// pairs: out[c] = to_bf16(x[c]) (kernels/bf16.h). Only the k values are written.
+float quantize_row_generic(const float* x, int64_t k, bool unsigned_q, int8_t* q, bool* finite);
+void bf16_row_generic(const float* x, int64_t k, uint16_t* out);
+
 // MODE_EMULATED (tests only): the AVX-512 and AMX sources compiled against SIMDe and a tile
 // model (kernels/emulated.h), on any CPU.
 #if (defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))) || defined(MODE_EMULATED)
@@ -49,6 +56,8 @@ void panel_avx2(const float* x, int64_t m, int64_t ldx, const int8_t* w, int64_t
                 bool accumulate, const float* scale);
 void swiglu_epilogue_avx2(const float* acc, int64_t m, const float* bias, float weight, float* dst,
                           int64_t ld);
+float quantize_row_avx2(const float* x, int64_t k, bool unsigned_q, int8_t* q, bool* finite);
+void bf16_row_avx2(const float* x, int64_t k, uint16_t* out);
 // AVX2 dot kernels (microkernel_avx2_dot.cpp): pairs with FMA; quads with VPMADDUBSW on s8
 // activations (no offset), or with AVX-VNNI's ymm VPDPBUSD on u8 = q + 128 and the column sums.
 void pairs_avx2(const uint16_t* x, int64_t m, int64_t ldx, const uint16_t* w, int64_t kp,
@@ -65,6 +74,8 @@ void panel_avx512(const float* x, int64_t m, int64_t ldx, const uint16_t* w, int
                   float* acc, bool accumulate, const float* scale);
 void panel_avx512(const float* x, int64_t m, int64_t ldx, const int8_t* w, int64_t K, float* acc,
                   bool accumulate, const float* scale);
+float quantize_row_avx512(const float* x, int64_t k, bool unsigned_q, int8_t* q, bool* finite);
+void bf16_row_avx512(const float* x, int64_t k, uint16_t* out);
 // AVX512-BF16 (VDPBF16PS) on pairs; AVX512-VNNI (VPDPBUSD) on quads with u8 activations
 // (q + 128) and the column sums that undo the offset.
 void pairs_avx512bf16(const uint16_t* x, int64_t m, int64_t ldx, const uint16_t* w, int64_t kp,

@@ -172,11 +172,24 @@ void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layo
   // Rows in parallel once there is enough work (batch 8's down-projection: 112 x 8192 values);
   // nothing inside the loops throws: a non-finite row is flagged and refused afterwards.
   const int nt = m * k >= (1 << 16) ? omp_get_max_threads() : 1;
+  // The row kernels of the active level (the same bits as the scalar rule, kernels/
+  // microkernels.h); the scalar loops cost ~0.5 ms per layer at batch 1 on the paper preset.
+  float (*quantize)(const float*, int64_t, bool, int8_t*, bool*) = quantize_row_generic;
+  void (*to_bf16_row)(const float*, int64_t, uint16_t*) = bf16_row_generic;
+#ifdef MODE_X86
+  const Isa isa = active_isa();
+  if (isa >= kAvx512) {
+    quantize = quantize_row_avx512;
+    to_bf16_row = bf16_row_avx512;
+  } else if (isa == kAvx2) {
+    quantize = quantize_row_avx2;
+    to_bf16_row = bf16_row_avx2;
+  }
+#endif
   if (layout == Layout::kPairs) {
     out.bf16.assign(static_cast<size_t>(m * kp), 0);
 #pragma omp parallel for num_threads(nt) schedule(static)
-    for (int64_t r = 0; r < m; ++r)
-      for (int64_t c = 0; c < k; ++c) out.bf16[r * kp + c] = to_bf16(x[r * ldx + c]);
+    for (int64_t r = 0; r < m; ++r) to_bf16_row(x + r * ldx, k, out.bf16.data() + r * kp);
     return;
   }
   // The VNNI kernels multiply u8 by s8: store q + 128 (q XOR 0x80) when one of them is to run.
@@ -187,20 +200,10 @@ void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layo
   finite.assign(static_cast<size_t>(m), 1);
 #pragma omp parallel for num_threads(nt) schedule(static)
   for (int64_t r = 0; r < m; ++r) {
-    const float* xr = x + r * ldx;
-    float amax = 0.0f;
     bool ok = true;
-    for (int64_t c = 0; c < k; ++c) {
-      ok = ok && std::isfinite(xr[c]);
-      amax = std::max(amax, std::fabs(xr[c]));
-    }
+    const float amax = quantize(x + r * ldx, k, out.unsigned_q, out.q.data() + r * kp, &ok);
     finite[r] = ok;
     out.scale[r] = amax / 127.0f;
-    const float inv = int8_inverse_scale(amax);
-    for (int64_t c = 0; c < k; ++c) {
-      const int8_t q = quantize_int8(xr[c], inv);
-      out.q[r * kp + c] = out.unsigned_q ? static_cast<int8_t>(q ^ 0x80) : q;
-    }
   }
   for (int64_t r = 0; r < m; ++r)
     require(finite[r], [&] {
