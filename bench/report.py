@@ -294,9 +294,13 @@ def isa_targets(paper: dict, small: dict, avx2_forced: dict | None = None) -> st
 
 # The README's blocks: key -> how to make it from the committed result files.
 BLOCKS = {
-    "isa_targets": lambda: isa_targets(read("isa_2026-12-16b/inference_paper.json"),
-                                       read("isa_2026-12-16b/inference_small.json"),
-                                       read("avx2_2026-12-16/levels_paper_b1.json")),
+    "isa_targets": lambda: isa_targets(read("isa_2026-12-16c/inference_paper.json"),
+                                       read("isa_2026-12-16c/inference_small.json"),
+                                       read("avx2_2026-12-16b/levels_paper_b1.json")),
+    "isa_targets_amx2": lambda: isa_targets(read("isa_2026-12-16b/inference_paper.json"),
+                                            read("isa_2026-12-16b/inference_small.json")),
+    "isa_paper_c": lambda: inference_tables(read("isa_2026-12-16c/inference_paper.json"), "####"),
+    "isa_small_c": lambda: inference_tables(read("isa_2026-12-16c/inference_small.json"), "####"),
     "isa_targets_first": lambda: isa_targets(read("isa_2026-12-16/inference_paper.json"),
                                              read("isa_2026-12-16/inference_small.json")),
     "amx2_ab": lambda: levels_ab([("ab_2026-12-16_amx2/before_b1.json",
@@ -306,6 +310,7 @@ BLOCKS = {
     "isa_paper_b": lambda: inference_tables(read("isa_2026-12-16b/inference_paper.json"), "####"),
     "isa_small_b": lambda: inference_tables(read("isa_2026-12-16b/inference_small.json"), "####"),
     "avx2_levels": lambda: levels_table(read("avx2_2026-12-16/levels_paper_b1.json")),
+    "avx2_levels_b": lambda: levels_table(read("avx2_2026-12-16b/levels_paper_b1.json")),
     "isa_paper": lambda: inference_tables(read("isa_2026-12-16/inference_paper.json")),
     "isa_small": lambda: inference_tables(read("isa_2026-12-16/inference_small.json")),
     "caching_claim": lambda: inference_tables(
