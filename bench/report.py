@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 from pathlib import Path
 
@@ -226,6 +227,27 @@ def levels_ab(pairs: list[tuple[str, str]]) -> str:
     return "\n".join(out)
 
 
+def batch_runs(names: list[str], preset: str = "paper", batch: int = 8) -> str:
+    """One preset and batch over several runs (each method in its own process, as always): the
+    step of torch.compile bf16 and of the two dot precisions, the ratios, and their medians."""
+    methods = ("native_int8_compute", "native_bf16_compute")
+    out = ["| run | torch.compile bf16 ms/step | W8A8 ms/step | ratio | bf16 compute ms/step | "
+           "ratio |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
+    ratios: dict[str, list[float]] = {m: [] for m in methods}
+    for name in names:
+        result = read(name)
+        base = row(result, preset, batch, "compiled_bf16")["step"]["median_s"]
+        cells = []
+        for m in methods:
+            t = row(result, preset, batch, m)["step"]["median_s"]
+            ratios[m].append(base / t)
+            cells.append(f"{t * 1e3:.1f} | {base / t:.2f}x")
+        out.append(f"| {name.split('/')[0]} | {base * 1e3:.1f} | " + " | ".join(cells) + " |")
+    out.append("| median | | | " + " | | ".join(f"{statistics.median(ratios[m]):.2f}x"
+                                               for m in methods) + " |")
+    return "\n".join(out)
+
+
 def avx2_proxy(result: dict) -> str:
     """W8A8 against fp32 at the avx2 level of a CPU that has more (the level forced): a proxy
     for an AVX2-only CPU, whose memory system and clocks differ."""
@@ -299,6 +321,8 @@ BLOCKS = {
                                        read("avx2_2026-12-16b/levels_paper_b1.json")),
     "isa_targets_amx2": lambda: isa_targets(read("isa_2026-12-16b/inference_paper.json"),
                                             read("isa_2026-12-16b/inference_small.json")),
+    "batch8_runs": lambda: batch_runs([f"isa_2026-12-16{r}/inference_paper.json"
+                                       for r in "bcde"]),
     "isa_paper_c": lambda: inference_tables(read("isa_2026-12-16c/inference_paper.json"), "####"),
     "isa_small_c": lambda: inference_tables(read("isa_2026-12-16c/inference_small.json"), "####"),
     "isa_targets_first": lambda: isa_targets(read("isa_2026-12-16/inference_paper.json"),
