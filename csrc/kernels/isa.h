@@ -2,9 +2,9 @@
 //
 // A level is usable when the CPU reports its instructions (CPUID) and the OS saves the registers
 // they use (XGETBV: YMM for AVX2, opmask + ZMM for AVX-512, tile state for AMX). Levels, lowest
-// first: "generic" (scalar, any CPU), "avx2" (AVX2 + FMA), "avx512" (AVX-512 F/BW/VL/DQ; its
-// dot-product kernels use AVX512_BF16 / AVX512_VNNI where the CPU has them, the generic ones
-// otherwise), "amx" (AMX-TILE/BF16/INT8 on top of avx512, after the kernel granted this process
+// first: "generic" (scalar, any CPU), "avx2" (AVX2 + FMA; its int8 dot kernel uses AVX-VNNI
+// where the CPU has it), "avx512" (AVX-512 F/BW/VL/DQ; its dot-product kernels use AVX512_BF16 /
+// AVX512_VNNI where the CPU has them, the AVX2 ones otherwise), "amx" (AMX-TILE/BF16/INT8 on top of avx512, after the kernel granted this process
 // the tile data state through arch_prctl(ARCH_REQ_XCOMP_PERM)). The
 // active level is the highest usable one unless MODE_KERNEL_ISA or set_kernel_isa() names a
 // lower one; naming a level the CPU cannot run is an error, never a silent fallback.

@@ -52,8 +52,9 @@ struct PreparedRows {
   std::vector<float> scale;             // quads: [m]
   std::vector<char> finite;             // quads: whether row r was finite (prepare_rows' check)
 };
-// Fill `out` from x [m, k] (leading dimension ldx) for a matrix of this layout. Rows are split
-// over the calling OpenMP team when called inside a parallel region (every thread must call).
+// Fill `out` from x [m, k] (leading dimension ldx) for a matrix of this layout, with the row
+// kernels of the active level, for the dot kernel active now (recorded in out.kernel). Call it
+// outside a parallel region: it starts its own over the rows once there is enough work.
 void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layout,
                   PreparedRows& out);
 
