@@ -151,10 +151,9 @@ void check_row_kernels(std::mt19937& rng) {
         bool fr = false, fv = false;
         const float ar = mode::quantize_row_generic(row.data(), k, u, qr.data(), &fr);
         const float av = fns.first(row.data(), k, u, qv.data(), &fv);
-        const bool finite_row = fr;
         // A row refused as non-finite only needs the flag; its amax and values are never used.
         diffs += fr != fv;
-        if (finite_row)
+        if (fr)
           diffs += std::memcmp(&ar, &av, 4) != 0 || std::memcmp(qr.data(), qv.data(), k + 16) != 0;
       }
       std::vector<uint16_t> br(k + 8, 7), bv(k + 8, 7);

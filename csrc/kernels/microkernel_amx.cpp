@@ -133,8 +133,7 @@ MODE_AMX void tile_pass(const uint8_t* x, int64_t ld_bytes, int64_t rows, const 
   barrier();
 }
 
-template <typename T>
-MODE_AMX inline void add_or_store(const T* c, int64_t n, float* acc, bool accumulate) {
+MODE_AMX inline void add_or_store(const float* c, int64_t n, float* acc, bool accumulate) {
   for (int64_t i = 0; i < n; ++i) acc[i] = accumulate ? acc[i] + c[i] : c[i];
 }
 

@@ -49,13 +49,19 @@ const char* dot_name(DotKernel k, Layout layout) {
   return "generic";
 }
 
+// Whether kernel k exists for the layout at all: AVX-VNNI has an int8 product only.
+bool dot_exists(DotKernel k, Layout layout) {
+  return k != DotKernel::kAvxVnni || layout == Layout::kQuads;
+}
+
 // Whether this CPU runs kernel k on the layout, and the level it belongs to.
 bool dot_usable(DotKernel k, Layout layout) {
+  if (!dot_exists(k, layout)) return false;
   const CpuFeatures& f = cpu_features();
   switch (k) {
     case DotKernel::kGeneric: return true;
     case DotKernel::kAvx2: return isa_usable(kAvx2);
-    case DotKernel::kAvxVnni: return layout == Layout::kQuads && isa_usable(kAvx2) && f.avx_vnni;
+    case DotKernel::kAvxVnni: return isa_usable(kAvx2) && f.avx_vnni;
     case DotKernel::kAvx512:
       return isa_usable(kAvx512) && (layout == Layout::kPairs ? f.avx512_bf16 : f.avx512_vnni);
     case DotKernel::kAmx: return isa_usable(kAmx);
@@ -322,15 +328,14 @@ void set_dot_kernel(Layout layout, const std::string& name) {
     return;
   }
   for (DotKernel k : kAllDot)
-    if (name == dot_name(k, layout) && (k != DotKernel::kAvxVnni || layout == Layout::kQuads)) {
+    if (dot_exists(k, layout) && name == dot_name(k, layout)) {
       require(dot_usable(k, layout), "this CPU cannot run the " + name + " dot kernel");
       g_forced_dot[slot].store(static_cast<int>(k));
       return;
     }
   std::string known = "'auto'";
   for (DotKernel k : kAllDot)
-    if (k != DotKernel::kAvxVnni || layout == Layout::kQuads)
-      known += std::string(", '") + dot_name(k, layout) + "'";
+    if (dot_exists(k, layout)) known += std::string(", '") + dot_name(k, layout) + "'";
   require(false, "unknown dot kernel '" + name + "'; choose from " + known);
 }
 
@@ -418,12 +423,13 @@ void packed_linear(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w
   if (dot) prepare_rows(x, m, ldx, w.cols(), w.layout(), prepared);
   const int64_t G = group_size(dot, prepared), groups = (panels + G - 1) / G;
   const int nt = resolve_threads(num_threads, blocks * groups);
-  // Per-thread accumulators and prepared activations made here: nothing may throw inside the
-  // parallel region.
-  float* accs = scratch(Slot::kLinearAcc, static_cast<size_t>(nt) * G * mb * kPanel);
+  // Per-thread accumulators ([G][mb][16] each) and prepared activations made here: nothing may
+  // throw inside the parallel region.
+  const size_t per_thread = static_cast<size_t>(G * mb * kPanel);
+  float* accs = scratch(Slot::kLinearAcc, nt * per_thread);
 #pragma omp parallel num_threads(nt)
   {
-    float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * G * mb * kPanel;
+    float* acc = accs + omp_get_thread_num() * per_thread;
     // Jobs run row-block-major, so each thread keeps its rows of x in cache across panels.
 #pragma omp for schedule(static)
     for (int64_t job = 0; job < blocks * groups; ++job) {
@@ -506,7 +512,8 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   const int64_t up_jobs = blocks * k * up_groups, down_jobs = blocks * down_groups;
   float* hidden = scratch(Slot::kExpertHidden, static_cast<size_t>(m) * KH);
   const int nt = resolve_threads(num_threads, std::max(up_jobs, down_jobs));
-  float* accs = scratch(Slot::kExpertAcc, static_cast<size_t>(nt) * G * mb * kPanel);
+  const size_t per_thread = static_cast<size_t>(G * mb * kPanel);   // [G][mb][16] accumulators
+  float* accs = scratch(Slot::kExpertAcc, nt * per_thread);
 
   auto up = [&](float* acc, int64_t job) {
     const int64_t m0 = (job / (k * up_groups)) * mb, mc = std::min(mb, m - m0);
@@ -534,7 +541,7 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   if (!dot) {
 #pragma omp parallel num_threads(nt)
     {
-      float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * G * mb * kPanel;
+      float* acc = accs + omp_get_thread_num() * per_thread;
 #pragma omp for schedule(static)
       for (int64_t job = 0; job < up_jobs; ++job) up(acc, job);
       // (implicit barrier: every hidden unit is ready before the down-projection)
@@ -547,7 +554,7 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   // the two projections (outside the parallel regions: preparing may throw).
 #pragma omp parallel num_threads(nt)
   {
-    float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * G * mb * kPanel;
+    float* acc = accs + omp_get_thread_num() * per_thread;
 #pragma omp for schedule(static)
     for (int64_t job = 0; job < up_jobs; ++job) up(acc, job);
     release_tiles();
@@ -555,7 +562,7 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   for (int64_t j = 0; j < k; ++j) prepare_rows(hidden + j * Hp, m, KH, Hp, layout, ph[j]);
 #pragma omp parallel num_threads(nt)
   {
-    float* acc = accs + static_cast<size_t>(omp_get_thread_num()) * G * mb * kPanel;
+    float* acc = accs + omp_get_thread_num() * per_thread;
 #pragma omp for schedule(static)
     for (int64_t job = 0; job < down_jobs; ++job) down(acc, job);
     release_tiles();
