@@ -141,12 +141,13 @@ def forward_flops(policy: mode.MoDEPolicy) -> int:
 
 def prepare(name: str, setup: str, data: Path, run_dir: Path, train: dict):
     """The policy, dataset and training config of run `name` in `setup` (mode.train.prepare_run
-    with the run's architecture and overrides, the setup's observations and the MiniLM goal)."""
+    with the run's architecture and overrides, the setup's observations and the MiniLM goal
+    unless `train` names another goal_encoder)."""
     arch, overrides = RUNS[name]
     s = SETUPS[setup]
     return prepare_run(data, run_dir, preset="small", architecture=arch, cameras=s.cameras,
                        state_key=s.state_key,
-                       overrides={**overrides, **train, "goal_encoder": "minilm"})
+                       overrides={"goal_encoder": "minilm", **overrides, **train})
 
 
 def label(record: dict) -> str:

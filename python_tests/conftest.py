@@ -10,7 +10,10 @@ import torch
 import mode
 
 SOURCE_PACKAGE = Path(__file__).resolve().parent.parent / "mode"
-if Path(mode.__file__).resolve().parent == SOURCE_PACKAGE:
+# An editable install (pip install -e, scikit-build-core) imports the sources with the extension
+# from its build folder; a plain source folder has no extension, or a stale one built in place.
+if Path(mode.__file__).resolve().parent == SOURCE_PACKAGE and \
+        Path(mode._C.__file__).resolve().parent == SOURCE_PACKAGE:
     raise RuntimeError(
         f"python_tests imported mode from the source folder {SOURCE_PACKAGE}; install it with "
         "`pip install .` and run `pytest python_tests` (not `python -m pytest`) from the repo root")

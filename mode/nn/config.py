@@ -21,7 +21,7 @@ from ..utils.validation import check_finite_numbers, check_ints
 from .denoiser import TokenLayout
 
 ROUTINGS = ("noise", "token")
-ROUTER_SAMPLING = ("sample", "token")
+ROUTER_SAMPLING = ("sample", "token", "topk")
 NOISE_CONDITIONING = ("token+attention", "token", "attention", "film")
 NOISE_EMBEDDINGS = ("affine", "fourier")
 BLOCK_STYLES = ("prenorm", "authors")
@@ -64,7 +64,10 @@ class MoDEConfig(TokenLayout):
     router_sampling: str = "sample"
     """Training-time expert draws under noise routing: "sample" draws once per sample (all tokens of
     a sample share the experts, exactly as at inference; default), "token" draws per token (the
-    authors' code). Both have the same expectation. Token routing always draws per token."""
+    authors' code). Both have the same expectation. "topk": no draw, the deterministic top-k of
+    evaluation in training too, so the expert combination inference runs is the one trained (the
+    routers still learn through the renormalised weights and the balance loss). Token routing
+    draws per token unless "topk"."""
     shared_expert: bool = False
     """One always-on expert (weight 1) plus top-(k-1) of the remaining E-1 routed experts."""
     noise_conditioning: str = "token+attention"

@@ -39,7 +39,7 @@ class MoELayer(nn.Module):
             return None
         cfg = self.cfg
         B, T, _ = x.shape
-        sample = self.training and self.sample_routing
+        sample = self.training and self.sample_routing and cfg.router_sampling != "topk"
         if cfg.routing == "token":
             probs = self.router(x)                                  # [B, T, E]
             ids, weights = select_experts(probs, cfg.routed_top_k, sample, generator)

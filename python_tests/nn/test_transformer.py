@@ -17,6 +17,7 @@ VARIANTS = [
     dict(noise_embedding="fourier"),
     dict(block_style="authors"),
     dict(router_sampling="token"),
+    dict(router_sampling="topk"),
     dict(lb_probs="topk"),
     dict(router="linear"),                            # the paper's softmax(e W_R)
     dict(n_obs_tokens=0),
@@ -167,6 +168,25 @@ def test_eval_routing_is_deterministic_and_training_routing_samples():
     pairs = {tuple(sorted(row)) for row in r[0].ids[:, 0].tolist()}
     assert len(pairs) >= 4
     assert all((layer.ids[..., 0] != layer.ids[..., 1]).all() for layer in r)
+
+
+@pytest.mark.parametrize("routing", ["noise", "token"])
+def test_topk_router_sampling_trains_on_the_routes_evaluation_uses(routing):
+    cfg = tiny_config(router_sampling="topk", routing=routing, attn_dropout=0.0,
+                      resid_dropout=0.0, mlp_dropout=0.0)
+    model = mode.MoDE(cfg)
+    x = torch.randn(64, cfg.action_horizon, cfg.action_dim)
+    c = torch.linspace(-2.0, 1.0, 64)
+    cond = random_cond(cfg, 64)
+    trained = model.train()(x, c, cond, generator=torch.Generator().manual_seed(3))
+    evaluated = model.eval()(x, c, cond)
+    for a, b in zip(trained.routing, evaluated.routing):
+        assert torch.equal(a.ids, b.ids) and torch.equal(a.weights, b.weights)
+    torch.testing.assert_close(trained.out, evaluated.out)
+    # The sampled default draws other pairs from the same near-uniform router.
+    model.cfg.router_sampling = "sample"
+    sampled = model.train()(x, c, cond, generator=torch.Generator().manual_seed(3))
+    assert any(not torch.equal(a.ids, b.ids) for a, b in zip(sampled.routing, evaluated.routing))
 
 
 def test_gradients_reach_the_router_without_the_balance_loss():

@@ -1,0 +1,255 @@
+"""Diagnosis runs of issue 29: one variant of MoDE or its dense twin trained long, checkpoints kept
+every --ckpt-every steps, each evaluated on one fixed episode set (success against training step),
+with the routers' sharpness at every evaluated checkpoint. Resumable at every stage.
+
+  python experiments/diagnose.py --setup libero_object --variants mode,dense_active --seed 0 \
+      --steps 15000 --eval-steps 1000 2000 4000 8000 15000 --eval-episodes 10 --final-episodes 50
+
+A variant is a comparison run of common.RUNS plus overrides (VARIANTS below: the goal encoder,
+training-time routing, gamma_LB, width, learning rate, demonstrations per task). Each variant
+lives in <out>/diag_<variant>_<steps>steps_seed<k>/: training checkpoints (kept, not pruned),
+evals/step_<n>.json (the EMA policy of that checkpoint on the first --eval-episodes episodes
+per task: Meta-World held-out layouts of evaluation seed <k>, LIBERO official initial states),
+and, when all are done, result.json (collect_results.py copies it; report.py's diagnosis block
+renders it). With --raw the last checkpoint's raw (non-EMA) weights are evaluated too.
+--threads sets the torch threads per process, so that two variants can train side by side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import torch
+
+import mode
+from common import (RUNS, SETUPS, cacheable, check_episodes, collect_setup, evaluate_setup,
+                    git_commit, prepare, setup_dir)
+from mode.data.hdf5 import demo_names, instruction_of
+from mode.diffusion import get_sigmas
+from mode.train import Trainer
+
+# name: (comparison run of common.RUNS, overrides on top of it, demonstrations per task)
+VARIANTS: dict[str, tuple[str, dict, int]] = {
+    "mode": ("mode", {}, 50),
+    "dense_active": ("dense_active", {}, 50),
+    "mode_25demos": ("mode", {}, 25),
+    "dense_active_25demos": ("dense_active", {}, 25),
+    "mode_task_table": ("mode", {"goal_encoder": "task-table"}, 50),
+    "dense_active_task_table": ("dense_active", {"goal_encoder": "task-table"}, 50),
+    "mode_topk_routing": ("mode", {"router_sampling": "topk"}, 50),
+    "mode_token_sampling": ("mode", {"router_sampling": "token"}, 50),
+    "mode_lb0": ("mode", {"lb_weight": 0.0}, 50),
+    "mode_lb1e-3": ("mode", {"lb_weight": 1e-3}, 50),
+    "mode_d256": ("mode", {"embed_dim": 256}, 50),
+    "dense_active_d256": ("dense_active", {"embed_dim": 256}, 50),
+    "mode_lr1e-4": ("mode", {"lr": 1e-4}, 50),
+    "mode_warmup0.02": ("mode", {"warmup_frac": 0.02, "hold_frac": 0.08}, 50),
+}
+TRAIN = {"batch_size": 128, "lr": 3e-4, "warmup_frac": 0.05, "hold_frac": 0.15, "ema_max": 0.999,
+         "log_every": 50, "keep_last": 0}
+
+
+def demos_file(setup: str, demos: int, out: Path, workers: int) -> Path:
+    """<out>/<setup>_<demos>.hdf5: collected once; a smaller count is the first `demos`
+    demonstrations of each task of a larger file when one exists (the same expert's episodes)."""
+    path = out / f"{setup}_{demos}.hdf5"
+    if path.is_file():
+        return path
+    larger = sorted((int(p.stem.rsplit("_", 1)[1]), p) for p in out.glob(f"{setup}_*.hdf5")
+                    if p.stem.rsplit("_", 1)[1].isdigit() and int(p.stem.rsplit("_", 1)[1]) > demos)
+    if not larger:
+        collect_setup(setup, demos, path, workers)
+        return path
+    subset(larger[0][1], path, demos)
+    return path
+
+
+def subset(src: Path, dst: Path, per_task: int) -> None:
+    """Copy the first `per_task` demonstrations of each instruction of `src` into `dst`."""
+    tmp = dst.with_suffix(".tmp.hdf5")
+    with h5py.File(src, "r") as f, h5py.File(tmp, "w") as g:
+        for key, value in f.attrs.items():
+            g.attrs[key] = value
+        data = g.create_group("data")
+        for key, value in f["data"].attrs.items():
+            data.attrs[key] = value
+        taken: dict[str, int] = {}
+        for name in demo_names(f):
+            demo = f["data"][name]
+            task = instruction_of(f, name)
+            if taken.get(task, 0) >= per_task:
+                continue
+            taken[task] = taken.get(task, 0) + 1
+            f.copy(demo, data, name=f"demo_{sum(taken.values()) - 1}")
+        data.attrs["total"] = sum(int(data[n]["actions"].shape[0]) for n in data)
+    if min(taken.values()) < per_task:
+        tmp.unlink()
+        raise ValueError(f"{src} has fewer than {per_task} demonstrations for some task: {taken}")
+    tmp.replace(dst)
+
+
+@torch.no_grad()
+def router_sharpness(policy: mode.MoDEPolicy) -> dict | None:
+    """Per layer, at the sampling schedule's sigmas: the mean largest router probability and
+    the mean entropy (nats; ln E is uniform). None for a model without routers."""
+    model, cfg = policy.model, policy.config
+    if not isinstance(model, mode.MoDE) or model.cfg.routing != "noise":
+        return None
+    routers = [b.moe.router for b in model.blocks]
+    if any(r is None for r in routers):
+        return None
+    sigmas = get_sigmas(cfg.schedule, cfg.steps, cfg.sigma_min, cfg.sigma_max)[:-1].float()
+    e = model.noise_emb(mode.EDM.for_model(model).scalings(sigmas)[3])
+    out = {"max_prob": [], "entropy": [], "top_k": []}
+    for router in routers:
+        p = router(e)                                                  # [S, E]
+        out["max_prob"].append(float(p.max(-1).values.mean()))
+        out["entropy"].append(float(-(p * p.clamp_min(1e-30).log()).sum(-1).mean()))
+        out["top_k"].append(p.topk(model.cfg.routed_top_k, -1).indices.tolist())
+    return out
+
+
+def checkpoint_policy(ckpt: Path, raw: bool) -> Path:
+    """A policy folder of a training checkpoint: its EMA weights (or raw, with raw=True)."""
+    folder = ckpt / ("policy_raw" if raw else "policy_ema")
+    if (folder / "config.json").is_file():
+        return folder
+    from safetensors.torch import load_file
+    policy = mode.MoDEPolicy.from_pretrained(ckpt)
+    weights = None if raw else load_file(str(ckpt / "ema.safetensors"))
+    tmp = folder.with_name(folder.name + ".tmp")
+    policy.save_pretrained(tmp, state_dict=weights)
+    tmp.replace(folder)
+    return folder
+
+
+def evaluate_checkpoint(setup: str, run_dir: Path, step: int, episodes: int, seed: int,
+                        workers: int, compiled: bool, raw: bool = False,
+                        name: str | None = None) -> dict:
+    """evals/<name or step_<n>>.json: success of one checkpoint on the fixed episode set."""
+    name = name or f"step_{step:08d}" + ("_raw" if raw else "")
+    target = run_dir / "evals" / f"{name}.json"
+    if target.is_file():
+        return json.loads(target.read_text())
+    ckpt = run_dir / "checkpoints" / f"step_{step:08d}"
+    folder = checkpoint_policy(ckpt, raw)
+    t0 = time.perf_counter()
+    info = evaluate_setup(setup, folder, SETUPS[setup].tasks, episodes, seed,
+                          run_dir / "eval_out" / name, workers, compiled)
+    check_episodes(info, f"{run_dir} {name}")
+    record = {"step": step, "weights": "raw" if raw else "ema", "episodes_per_task": episodes,
+              "success_mean": info["aggregate"]["success_mean"],
+              "per_task": {t: v["success_mean"] for t, v in info["per_task"].items()},
+              "episodes": info["aggregate"]["episodes"], "eval_wall_s": time.perf_counter() - t0,
+              "router": router_sharpness(mode.MoDEPolicy.from_pretrained(folder)),
+              "outcomes": [[e["task"], e["episode"], bool(e["success"])] for e in info["episodes"]],
+              "machine": info["machine"], "git": git_commit()}
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=1) + "\n")
+    tmp.replace(target)
+    return record
+
+
+def train(variant: str, setup: str, data: Path, run_dir: Path, steps: int, ckpt_every: int,
+          seed: int) -> dict:
+    """Train (or resume) one variant; returns its timing record."""
+    run, extra, _ = VARIANTS[variant]
+    train_keys = {"lr", "warmup_frac", "hold_frac", "batch_size"}
+    overrides = {**TRAIN, **{k: v for k, v in extra.items() if k in train_keys},
+                 "steps": steps, "ckpt_every": ckpt_every, "seed": seed}
+    model = {k: v for k, v in extra.items() if k not in train_keys}
+    prepared = prepare(run, setup, data, run_dir, {**overrides, **model})
+    trainer = Trainer(prepared.policy, prepared.dataset, prepared.train_config, run_dir)
+    latest = trainer.latest_checkpoint()
+    if latest is not None:
+        trainer.load_checkpoint(latest)
+    first = trainer.step
+    t0 = time.perf_counter()
+    history = trainer.fit()
+    timed = len(history) - first
+    record = {"steps_done": len(history), "steps_timed": timed,
+              "train_s_per_step": (time.perf_counter() - t0) / timed if timed else None,
+              "threads": torch.get_num_threads(), "train": overrides, "overrides": extra}
+    timing = run_dir / "train_timing.json"
+    if timed or not timing.is_file():          # keep the timing of the process that trained
+        timing.write_text(json.dumps(record, indent=1) + "\n")
+    return json.loads(timing.read_text())
+
+
+def run_variant(variant: str, args: argparse.Namespace, out: Path) -> dict:
+    run, extra, demos = VARIANTS[variant]
+    run_dir = out / f"diag_{variant}_{args.steps}steps_seed{args.seed}"
+    if (run_dir / "result.json").is_file():
+        return json.loads((run_dir / "result.json").read_text())
+    data = demos_file(args.setup, demos, out, args.workers)
+    timing = train(variant, args.setup, data, run_dir, args.steps, args.ckpt_every, args.seed)
+    arch, model_overrides = RUNS[run]
+    compiled = cacheable(arch, {**model_overrides, **extra})
+    steps = sorted({s for s in args.eval_steps if s <= args.steps} | {args.steps})
+    curve = [evaluate_checkpoint(args.setup, run_dir, s, args.eval_episodes, args.seed,
+                                 args.workers, compiled) for s in steps]
+    final = None
+    if args.final_episodes and args.final_episodes != args.eval_episodes:
+        final = evaluate_checkpoint(args.setup, run_dir, args.steps, args.final_episodes,
+                                    args.seed, args.workers, compiled,
+                                    name=f"final_{args.final_episodes}")
+    raw = (evaluate_checkpoint(args.setup, run_dir, args.steps, args.eval_episodes, args.seed,
+                               args.workers, compiled, raw=True) if args.raw else None)
+    history = json.loads((run_dir / "history.json").read_text())
+    result = {"format": "mode-diagnosis/1", "variant": variant, "run": run, "setup": args.setup,
+              "seed": args.seed, "demos_per_task": demos, "steps": args.steps,
+              "ckpt_every": args.ckpt_every, **timing, "compiled_eval": compiled,
+              "final_mse": sum(h["mse"] for h in history[-50:]) / min(50, len(history)),
+              "curve": [{k: v for k, v in c.items() if k != "outcomes"} for c in curve],
+              "outcomes": {str(c["step"]): c["outcomes"] for c in curve},
+              "final": final, "raw": raw,
+              "success_mean": (final or curve[-1])["success_mean"],
+              "parameters": mode.count_parameters(
+                  mode.MoDEPolicy.from_pretrained(run_dir / "policy").model),
+              "git": git_commit(), "machine": curve[-1]["machine"]}
+    if not all(math.isfinite(c["success_mean"]) for c in curve):
+        raise RuntimeError(f"{run_dir}: a non-finite success")
+    (run_dir / "result.json").write_text(json.dumps(result, indent=1) + "\n")
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--setup", default="libero_object", choices=sorted(SETUPS))
+    p.add_argument("--variants", default="mode,dense_active",
+                   help=f"comma-separated, from {sorted(VARIANTS)}")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=15000)
+    p.add_argument("--ckpt-every", type=int, default=1000)
+    p.add_argument("--eval-steps", type=int, nargs="+", default=[1000, 2000, 4000, 8000])
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--final-episodes", type=int, default=50)
+    p.add_argument("--raw", action="store_true", help="also evaluate the last raw weights")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", default=None, help="default: experiments/runs[/<setup>]")
+    args = p.parse_args(argv)
+    names = args.variants.split(",")
+    unknown = sorted(set(names) - set(VARIANTS))
+    if unknown:
+        p.error(f"unknown variants {unknown}; choose from {sorted(VARIANTS)}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = setup_dir(args.setup, args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        r = run_variant(name, args, out)
+        print(f"{name:24s} seed {args.seed}: success {r['success_mean']:.3f} "
+              f"(curve {[round(c['success_mean'], 3) for c in r['curve']]})", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
