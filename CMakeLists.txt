@@ -89,6 +89,9 @@ if(MODE_BUILD_TESTS)
   add_executable(test_dot_kernels cpp_tests/test_dot_kernels.cpp)
   target_link_libraries(test_dot_kernels PRIVATE mode_kernels)
   add_test(NAME dot_kernels COMMAND test_dot_kernels)
+  add_executable(test_safety cpp_tests/test_safety.cpp)
+  target_link_libraries(test_safety PRIVATE mode_kernels)
+  add_test(NAME safety COMMAND test_safety)
   # The AVX-512 and AMX sources once more, against SIMDe and a tile model, so their logic is
   # tested on CPUs without those instructions (Debian: apt-get install libsimde-dev).
   find_path(MODE_SIMDE_INCLUDE simde/x86/avx512.h)

@@ -54,6 +54,25 @@ void check_array(const py::array& a, const char* name, const std::vector<py::ssi
                           std::to_string(alignof(T)) + " bytes");
 }
 
+// An array from an argument that may be any object (None is handled by the caller): a ragged or
+// non-numeric sequence cannot become one, and numpy's error is replaced by one naming `name`
+// (array::ensure returns a null handle then; using it would dereference null).
+py::array as_array(const py::object& o, const char* name) {
+  py::array a = py::array::ensure(o);
+  if (!a)
+    throw py::type_error(std::string(name) + ": expected a numeric array, got a " +
+                         std::string(py::str(py::type::handle_of(o).attr("__name__"))) +
+                         " that numpy cannot turn into one (ragged or not numeric?)");
+  return a;
+}
+
+// A bank of expert weights given as a tuple (w_in, b_in, w_out) of arrays.
+py::tuple as_bank(const py::object& o, const char* name) {
+  if (!py::isinstance<py::tuple>(o) || py::len(o) != 3)
+    throw py::type_error(std::string(name) + ": expected a tuple (w_in, b_in, w_out)");
+  return o.cast<py::tuple>();
+}
+
 void check_threads(int num_threads) {
   if (num_threads < 0 || num_threads > kMaxThreads)
     throw py::value_error("num_threads must be in [0, " + std::to_string(kMaxThreads) +
@@ -87,6 +106,10 @@ py::array_t<float> swiglu_experts_ref(const py::array& x, const py::array& w_in,
 
   const py::ssize_t T = x.shape(0);
   py::array_t<float> out({T, D});
+  const auto* idp0 = static_cast<const int64_t*>(ids.data());
+  const auto* wp0 = static_cast<const float*>(weights.data());
+  const std::vector<int64_t> id_copy(idp0, idp0 + k);    // private: see packed_experts_forward
+  const std::vector<float> w_copy(wp0, wp0 + k);
   mode::ExpertBank bank;
   bank.w_in = static_cast<const float*>(w_in.data());
   bank.b_in = static_cast<const float*>(b_in.data());
@@ -95,12 +118,10 @@ py::array_t<float> swiglu_experts_ref(const py::array& x, const py::array& w_in,
   bank.dim = D;
   bank.hidden = H;
   const auto* xp = static_cast<const float*>(x.data());
-  const auto* idp = static_cast<const int64_t*>(ids.data());
-  const auto* wp = static_cast<const float*>(weights.data());
   float* op = out.mutable_data();
   {
     py::gil_scoped_release release;
-    mode::swiglu_experts_ref(xp, T, bank, idp, wp, k, op, num_threads);
+    mode::swiglu_experts_ref(xp, T, bank, id_copy.data(), w_copy.data(), k, op, num_threads);
   }
   return out;
 }
@@ -116,8 +137,7 @@ class PackedLinear {
     const float* bp = nullptr;
     py::array b;
     if (!bias.is_none()) {
-      b = py::array::ensure(bias);
-      if (!b) throw py::type_error("bias: expected a numpy array or None");
+      b = as_array(bias, "bias");
       check_array<float>(b, "bias", {w_.rows()});
       bp = static_cast<const float*>(b.data());
     }
@@ -185,12 +205,16 @@ py::array_t<float> packed_experts_forward(const mode::PackedExperts& self, const
   const py::ssize_t M = x.shape(0);
   py::array_t<float> out({M, static_cast<py::ssize_t>(self.dim())});
   const auto* xp = static_cast<const float*>(x.data());
+  // Private copies: with the GIL released another thread may change the caller's arrays, and the
+  // kernel checks the ids once, then indexes the weights with them.
   const auto* idp = static_cast<const int64_t*>(ids.data());
   const auto* wp = static_cast<const float*>(weights.data());
+  const std::vector<int64_t> id_copy(idp, idp + k);
+  const std::vector<float> w_copy(wp, wp + k);
   float* op = out.mutable_data();
   {
     py::gil_scoped_release release;
-    self.forward(xp, M, idp, wp, k, op, num_threads);
+    self.forward(xp, M, id_copy.data(), w_copy.data(), k, op, num_threads);
   }
   return out;
 }
@@ -211,6 +235,8 @@ std::shared_ptr<mode::CachedBlock> make_cached_block(
   const auto type = mode::parse_weight_type(dtype);
   const auto prec = mode::parse_compute(compute);
   mode::layout_of(type, prec);
+  if (!(eps > 0.0f) || !std::isfinite(eps))
+    throw py::value_error("eps must be positive and finite, got " + std::to_string(eps));
   check_array<float>(attn_gain, "attn_gain", {-1, -1});
   const py::ssize_t S = attn_gain.shape(0), D = attn_gain.shape(1);
   if (S == 0 || D == 0) throw py::value_error("attn_gain: expected [steps, dim] with positive sizes");
@@ -230,23 +256,24 @@ std::shared_ptr<mode::CachedBlock> make_cached_block(
   c.attn_gain = to_vector<float>(attn_gain, "attn_gain", {S, D});
   c.mlp_gain = to_vector<float>(mlp_gain, "mlp_gain", {S, D});
   c.qkv_bias = to_vector<float>(qkv_bias, "qkv_bias", {S, 3 * D});
-  if (!mlp_shift.is_none()) c.mlp_shift = to_vector<float>(py::array::ensure(mlp_shift), "mlp_shift", {S, D});
+  if (!mlp_shift.is_none())
+    c.mlp_shift = to_vector<float>(as_array(mlp_shift, "mlp_shift"), "mlp_shift", {S, D});
   c.ids = to_vector<int64_t>(ids, "ids", {S, k});
   c.weights = to_vector<float>(weights, "weights", {S, k});
   for (float w : c.weights)
     if (!std::isfinite(w)) throw py::value_error("weights: router weights must be finite");
   check_array<float>(qkv_w, "qkv_w", {3 * D, D});
   check_array<float>(proj_w, "proj_w", {D, D});
-  auto bank = [&](const py::tuple& t, const char* name) {
-    if (t.size() != 3) throw py::value_error(std::string(name) + ": expected (w_in, b_in, w_out)");
-    auto pe = make_packed_experts(t[0].cast<py::array>(), t[1].cast<py::array>(),
-                                  t[2].cast<py::array>(), dtype, compute);
+  auto bank = [&](const py::object& o, const char* name) {
+    const py::tuple t = as_bank(o, name);
+    auto pe = make_packed_experts(as_array(t[0], "w_in"), as_array(t[1], "b_in"),
+                                  as_array(t[2], "w_out"), dtype, compute);
     if (pe->dim() != D) throw py::value_error(std::string(name) + ": expert dim must be " + std::to_string(D));
     return pe;
   };
   auto routed = bank(experts, "experts");
   std::unique_ptr<mode::PackedExperts> shared_bank;
-  if (!shared.is_none()) shared_bank = bank(shared.cast<py::tuple>(), "shared");
+  if (!shared.is_none()) shared_bank = bank(shared, "shared");
   for (int64_t id : c.ids)
     if (id < 0 || id >= routed->n_experts())
       throw py::value_error("ids: expert id " + std::to_string(id) + " out of range [0, " +
@@ -265,10 +292,12 @@ void cached_block_forward(const mode::CachedBlock& self, py::array& h, int64_t b
   check_threads(num_threads);
   check_array<float>(h, "h", {-1, self.dim()});
   if (!h.writeable()) throw py::value_error("h: must be writeable (it is updated in place)");
+  // (the product is formed only once tokens <= rows / batch rules out its overflow)
   if (batch < 0 || tokens <= 0 || (batch > 0 && tokens > h.shape(0) / batch) ||
       batch * tokens != h.shape(0))
-    throw py::value_error("h: expected batch * tokens = " + std::to_string(batch * tokens) +
-                          " rows, got " + std::to_string(h.shape(0)));
+    throw py::value_error("h: expected batch * tokens rows (batch=" + std::to_string(batch) +
+                          ", tokens=" + std::to_string(tokens) + "), got " +
+                          std::to_string(h.shape(0)));
   if (step < 0 || step >= self.steps())
     throw py::value_error("step " + std::to_string(step) + " outside [0, " +
                           std::to_string(self.steps()) + ")");
@@ -317,7 +346,7 @@ std::unique_ptr<mode::DenoiserStep> make_denoiser_step(
   c.c_out = finite_vector(c_out, "c_out", {S});
   c.c_in = finite_vector(c_in, "c_in", {S});
   if (!noise_token.is_none())
-    c.noise_token = finite_vector(py::array::ensure(noise_token), "noise_token", {S, D});
+    c.noise_token = finite_vector(as_array(noise_token, "noise_token"), "noise_token", {S, D});
   c.action_pos = finite_vector(action_pos, "action_pos", {c.horizon, D});
   c.norm_gain = finite_vector(norm_gain, "norm_gain", {D});
   c.head_bias = finite_vector(head_b, "head_b", {A});
@@ -365,6 +394,8 @@ mode::Layout dot_layout(const std::string& compute) {
 
 PYBIND11_MODULE(_C, m) {
   m.doc() = "mode's native kernels (CPU, no libtorch). Use them through mode.inference.native.";
+  // A bad MODE_KERNEL_ISA fails the import with the valid names, before any kernel runs.
+  mode::init_kernel_isa();
   m.def("build_info", &mode::build_info,
         "Compiler, compiled ISA flags, detected CPU features and OpenMP threads.");
   m.def("swiglu_experts_ref", &swiglu_experts_ref, py::arg("x"), py::arg("w_in"),

@@ -77,12 +77,13 @@ bool compiled(Isa isa) {
 #endif
 }
 
-Isa parse(const std::string& name) {
+Isa parse(const std::string& name, const char* source) {
   if (name == "generic") return kGeneric;
   if (name == "avx2") return kAvx2;
   if (name == "avx512") return kAvx512;
   if (name == "amx") return kAmx;
-  throw std::invalid_argument("isa must be 'auto', 'amx', 'avx512', 'avx2' or 'generic', got '" +
+  throw std::invalid_argument(std::string(source) +
+                              " must be 'auto', 'amx', 'avx512', 'avx2' or 'generic', got '" +
                               name + "'");
 }
 
@@ -92,9 +93,9 @@ Isa highest_usable() {
   return kGeneric;
 }
 
-Isa resolve(const std::string& name) {
+Isa resolve(const std::string& name, const char* source = "isa") {
   if (name != "auto") {
-    const Isa isa = parse(name);
+    const Isa isa = parse(name, source);
     require(isa_usable(isa), std::string("this CPU (or this build) cannot run the ") + name +
                                  " kernels; available: " +
                                  [] {
@@ -105,7 +106,7 @@ Isa resolve(const std::string& name) {
     return isa;
   }
   const char* env = std::getenv("MODE_KERNEL_ISA");
-  if (env && *env && std::string(env) != "auto") return resolve(env);
+  if (env && *env && std::string(env) != "auto") return resolve(env, "MODE_KERNEL_ISA");
   return highest_usable();
 }
 
@@ -122,7 +123,9 @@ bool isa_usable(Isa isa) {
   switch (isa) {
     case kGeneric: return true;
     case kAvx2: return f.avx2 && f.fma;
-    case kAvx512: return f.avx512f && f.avx512bw && f.avx512vl && f.avx512dq;
+    // The avx512 level runs the AVX2 epilogue and row kernels beside its own (FMA included).
+    case kAvx512:
+      return isa_usable(kAvx2) && f.avx512f && f.avx512bw && f.avx512vl && f.avx512dq;
     case kAmx:
       return isa_usable(kAvx512) && f.amx_tile && f.amx_bf16 && f.amx_int8 && f.amx_permission;
   }
@@ -140,15 +143,21 @@ Isa active_isa() {
     try {
       isa = resolve("auto");
     } catch (const std::invalid_argument& err) {
-      // Kernels may ask first from inside a parallel region, where nothing may throw: say so
-      // and run the highest usable level (set_kernel_isa("auto") raises the same error).
-      std::fprintf(stderr, "mode: MODE_KERNEL_ISA ignored: %s\n", err.what());
-      isa = highest_usable();
+      // Kernels may ask first from inside a parallel region, where nothing may throw. The Python
+      // module resolves the level when it loads (init_kernel_isa), so a bad MODE_KERNEL_ISA is an
+      // ImportError there; only a C++ program that never called init_kernel_isa gets here.
+      std::fprintf(stderr, "mode: MODE_KERNEL_ISA refused (%s); running the generic kernels\n",
+                   err.what());
+      isa = kGeneric;
     }
     v = isa;
     g_isa.store(v, std::memory_order_relaxed);
   }
   return static_cast<Isa>(v);
+}
+
+void init_kernel_isa() {
+  if (g_isa.load() < 0) g_isa.store(resolve("auto"));
 }
 
 std::vector<std::string> compiled_isas() {

@@ -82,6 +82,8 @@ MODE_AMX void amx_release() {
   t_rows0 = t_rows1 = -1;
 }
 
+bool amx_tiles_held() { return t_rows0 >= 0; }
+
 namespace {
 
 // One pass of up to 32 rows over one or two pairs / quads panels (w1 null: one): both layouts

@@ -95,6 +95,7 @@ void quads_amx2(const int8_t* x, int64_t m, int64_t ldx, const float* xscale, co
                 const int8_t* w1, int64_t kp, const float* wscale0, const float* wscale1,
                 float* acc0, float* acc1, bool accumulate);
 void amx_release();
+bool amx_tiles_held();   // whether this thread holds a tile configuration (tests)
 #endif
 
 }  // namespace mode

@@ -167,7 +167,7 @@ int64_t padded_cols(Layout layout, int64_t k) {
 }
 
 void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layout,
-                  PreparedRows& out) {
+                  PreparedRows& out, int num_threads) {
   require(layout != Layout::kRows, "prepare_rows: the rows layout reads fp32 activations");
   const int64_t kp = padded_cols(layout, k);
   out.layout = layout;
@@ -177,7 +177,7 @@ void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layo
   out.kernel = static_cast<int>(kernel);
   // Rows in parallel once there is enough work (batch 8's down-projection: 112 x 8192 values);
   // nothing inside the loops throws: a non-finite row is flagged and refused afterwards.
-  const int nt = m * k >= (1 << 16) ? omp_get_max_threads() : 1;
+  const int nt = m * k >= (1 << 16) ? resolve_threads(num_threads, m) : 1;
   // The row kernels of the active level (the same bits as the scalar rule, kernels/
   // microkernels.h); the scalar loops cost ~0.5 ms per layer at batch 1 on the paper preset.
   float (*quantize)(const float*, int64_t, bool, int8_t*, bool*) = quantize_row_generic;
@@ -209,7 +209,7 @@ void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layo
     bool ok = true;
     const float amax = quantize(x + r * ldx, k, out.unsigned_q, out.q.data() + r * kp, &ok);
     finite[r] = ok;
-    out.scale[r] = amax / 127.0f;
+    out.scale[r] = int8_scale(amax);
   }
   for (int64_t r = 0; r < m; ++r)
     require(finite[r], [&] {
@@ -223,6 +223,10 @@ PackedMatrix::PackedMatrix(const float* src, int64_t n, int64_t k, WeightType ty
       layout_(layout_of(type, compute)) {
   require(n > 0 && k > 0 && rows_ > 0, "PackedMatrix: sizes must be positive");
   kp_ = padded_cols(layout_, k);
+  require(layout_ != Layout::kQuads || kp_ <= kMaxInt8Cols, [&] {
+    return "int8 compute: " + std::to_string(k) + " input columns exceed " +
+           std::to_string(kMaxInt8Cols) + ", the most for which the int32 sums are exact";
+  });
   panels_ = (rows_ + kPanel - 1) / kPanel;
   const size_t elem = element_size(type);
   bytes_ = static_cast<size_t>(panels_) * kp_ * kPanel * elem;
@@ -248,9 +252,15 @@ PackedMatrix::PackedMatrix(const float* src, int64_t n, int64_t k, WeightType ty
       float inv = 0.0f;
       if (type == WeightType::kI8 && s >= 0) {
         float amax = 0.0f;
-        for (int64_t c = 0; c < k; ++c) amax = std::max(amax, std::fabs(src[s * k + c]));
-        require(std::isfinite(amax), "PackedMatrix: weights must be finite for int8");
-        scales_[r] = amax / 127.0f;
+        for (int64_t c = 0; c < k; ++c) {
+          // std::max drops a NaN, so every value is checked, not the maximum.
+          require(std::isfinite(src[s * k + c]), [&] {
+            return "PackedMatrix: int8 weights must be finite (row " + std::to_string(s) +
+                   ", column " + std::to_string(c) + ")";
+          });
+          amax = std::max(amax, std::fabs(src[s * k + c]));
+        }
+        scales_[r] = int8_scale(amax);
         inv = int8_inverse_scale(amax);
       }
       for (int64_t c = 0; c < k; ++c) {
@@ -341,7 +351,10 @@ void set_dot_kernel(Layout layout, const std::string& name) {
 
 void release_tiles() {
 #ifdef MODE_X86
-  if (active_isa() == kAmx) amx_release();
+  // The AMX kernels may run below the amx level (set_dot_kernel), so the CPU decides, not the
+  // level; amx_release is a no-op on a thread that holds no tile configuration.
+  static const bool amx = isa_usable(kAmx);
+  if (amx) amx_release();
 #endif
 }
 
@@ -420,7 +433,7 @@ void packed_linear(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w
   const int64_t mb = block_rows(m), blocks = (m + mb - 1) / mb;
   const bool dot = w.layout() != Layout::kRows;
   PreparedRows& prepared = prepared_slots(1)[0];
-  if (dot) prepare_rows(x, m, ldx, w.cols(), w.layout(), prepared);
+  if (dot) prepare_rows(x, m, ldx, w.cols(), w.layout(), prepared, num_threads);
   const int64_t G = group_size(dot, prepared), groups = (panels + G - 1) / G;
   const int nt = resolve_threads(num_threads, blocks * groups);
   // Per-thread accumulators ([G][mb][16] each) and prepared activations made here: nothing may
@@ -506,7 +519,7 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
   std::vector<PreparedRows>& slots = prepared_slots(static_cast<size_t>(2 + k));
   PreparedRows& px = slots[1];
   PreparedRows* ph = slots.data() + 2;
-  if (dot) prepare_rows(x, m, dim_, dim_, layout, px);
+  if (dot) prepare_rows(x, m, dim_, dim_, layout, px, num_threads);
   const int64_t G = group_size(dot, px);
   const int64_t up_groups = (up_panels + G - 1) / G, down_groups = (down_panels + G - 1) / G;
   const int64_t up_jobs = blocks * k * up_groups, down_jobs = blocks * down_groups;
@@ -559,7 +572,8 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
     for (int64_t job = 0; job < up_jobs; ++job) up(acc, job);
     release_tiles();
   }
-  for (int64_t j = 0; j < k; ++j) prepare_rows(hidden + j * Hp, m, KH, Hp, layout, ph[j]);
+  for (int64_t j = 0; j < k; ++j)
+    prepare_rows(hidden + j * Hp, m, KH, Hp, layout, ph[j], num_threads);
 #pragma omp parallel num_threads(nt)
   {
     float* acc = accs + omp_get_thread_num() * per_thread;

@@ -54,9 +54,10 @@ struct PreparedRows {
 };
 // Fill `out` from x [m, k] (leading dimension ldx) for a matrix of this layout, with the row
 // kernels of the active level, for the dot kernel active now (recorded in out.kernel). Call it
-// outside a parallel region: it starts its own over the rows once there is enough work.
+// outside a parallel region: it starts its own over the rows once there is enough work, with
+// num_threads threads (<= 0: OpenMP's default), never more than the call asked for.
 void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, Layout layout,
-                  PreparedRows& out);
+                  PreparedRows& out, int num_threads);
 
 class PackedMatrix {
  public:

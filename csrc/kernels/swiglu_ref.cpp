@@ -4,6 +4,7 @@
 
 #include <Eigen/Core>
 #include <cmath>
+#include <exception>
 #include <string>
 #include <vector>
 
@@ -41,14 +42,25 @@ void swiglu_experts_ref(const float* x, int64_t tokens, const ExpertBank& bank, 
   // Each thread owns a slice of the hidden dimension, so it streams a disjoint part of every
   // chosen expert's weights and accumulates a private partial output; partials are summed last.
   const int nt = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(nt_max, H)));
+  // Every buffer is allocated here, before the parallel region: an exception (std::bad_alloc)
+  // that leaves a parallel region ends the process. Eigen's products may still allocate their
+  // blocking workspace inside, so the region also catches and rethrows after it.
   std::vector<RowMat> partial(nt, RowMat::Zero(tokens, D));
+  std::vector<RowMat> values(nt), gates(nt);
+  for (int t = 0; t < nt; ++t) {
+    const int64_t n = H * (t + 1) / nt - H * t / nt;
+    values[t].resize(tokens, n);
+    gates[t].resize(tokens, n);
+  }
   ConstMap X(x, tokens, D);
+  std::exception_ptr error;
 
 #pragma omp parallel num_threads(nt)
-  {
+  try {
     const int t = omp_get_thread_num();
     const int64_t h0 = H * t / nt, h1 = H * (t + 1) / nt, n = h1 - h0;
-    RowMat value(tokens, n), gate(tokens, n);
+    RowMat& value = values[t];
+    RowMat& gate = gates[t];
     for (int64_t j = 0; j < k && n > 0; ++j) {
       const int64_t e = ids[j];
       const float* w_in = bank.w_in + e * 2 * H * D;
@@ -64,7 +76,11 @@ void swiglu_experts_ref(const float* x, int64_t tokens, const ExpertBank& bank, 
       ConstStridedMap Wo(bank.w_out + e * D * H + h0, D, n, Eigen::OuterStride<>(H));
       partial[t].noalias() += value * Wo.transpose();
     }
+  } catch (...) {
+#pragma omp critical(mode_swiglu_ref_error)
+    if (!error) error = std::current_exception();
   }
+  if (error) std::rethrow_exception(error);
 
   Eigen::Map<RowMat> Out(out, tokens, D);
   Out = partial[0];

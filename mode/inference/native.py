@@ -31,7 +31,7 @@ from torch import Tensor
 
 try:
     import mode._C as _C
-except ImportError as err:  # a source checkout on sys.path shadows the installed package
+except ModuleNotFoundError as err:  # a source checkout on sys.path shadows the installed package
     raise ImportError(
         f"mode._C is not built next to {__file__}: install the package with `pip install .` and "
         "run from outside the source folder (a source checkout does not contain the extension)"

@@ -1,6 +1,9 @@
 """The native fp32 kernel against plain PyTorch references, and its argument checks."""
 
+import os
+
 import numpy as np
+
 import pytest
 import torch
 from hypothesis import given, settings
@@ -248,7 +251,38 @@ def test_packed_kernels_reject_bad_input():
         experts(torch.randn(2, 8), torch.tensor([0, 1], dtype=torch.int32), torch.tensor([0.5, 0.5]))
     with pytest.raises(ValueError, match="isa must be"):
         kernels.set_kernel_isa("sse9")
-    assert kernels.kernel_isa() == kernels.available_isas()[-1]      # the highest usable
+
+
+def test_auto_level_follows_mode_kernel_isa(monkeypatch):
+    """auto is the highest usable level, or MODE_KERNEL_ISA's when set (whatever the
+    environment the tests run in)."""
+    try:
+        monkeypatch.delenv("MODE_KERNEL_ISA", raising=False)
+        kernels.set_kernel_isa("auto")
+        assert kernels.kernel_isa() == kernels.available_isas()[-1]      # the highest usable
+        monkeypatch.setenv("MODE_KERNEL_ISA", "generic")
+        kernels.set_kernel_isa("auto")
+        assert kernels.kernel_isa() == "generic"
+        monkeypatch.setenv("MODE_KERNEL_ISA", "sse9")
+        with pytest.raises(ValueError, match="MODE_KERNEL_ISA must be 'auto', 'amx', 'avx512'"):
+            kernels.set_kernel_isa("auto")
+    finally:
+        monkeypatch.delenv("MODE_KERNEL_ISA", raising=False)
+        kernels.set_kernel_isa("auto")
+
+
+def test_unknown_mode_kernel_isa_fails_the_import():
+    """An unknown level in the environment is an ImportError listing the valid names, not a
+    silent run on another level."""
+    import os
+    import subprocess
+    import sys
+    env = {**os.environ, "MODE_KERNEL_ISA": "sse9"}
+    run = subprocess.run([sys.executable, "-c", "import mode"], env=env, capture_output=True,
+                         text=True, cwd="/")
+    assert run.returncode != 0
+    assert "MODE_KERNEL_ISA must be 'auto', 'amx', 'avx512', 'avx2' or 'generic', got 'sse9'" \
+        in run.stderr, run.stderr[-2000:]
 
 
 def test_isa_levels_and_dispatch():
@@ -266,8 +300,7 @@ def test_isa_levels_and_dispatch():
             with pytest.raises(ValueError, match=f"cannot run the {isa} kernels"):
                 kernels.set_kernel_isa(isa)
     finally:
-        kernels.set_kernel_isa("auto")
-    assert kernels.kernel_isa() == usable[-1]
+        kernels.set_kernel_isa(os.environ.get("MODE_KERNEL_ISA") or "auto")
     info = kernels.build_info()
     assert info["kernel_isas_available"].split() == usable
     assert info["compiled_isa"] == "baseline"          # no global -m flags: loads on any x86-64
