@@ -78,6 +78,7 @@ if(MODE_BUILD_PYTHON)
   install(TARGETS _C LIBRARY DESTINATION mode)
 endif()
 
+option(MODE_REQUIRE_EMULATED "Fail the configure step when SIMDe is missing (CI)" OFF)
 if(MODE_BUILD_TESTS)
   enable_testing()
   add_executable(test_kernels cpp_tests/test_kernels.cpp)
@@ -104,6 +105,9 @@ if(MODE_BUILD_TESTS)
     target_compile_definitions(test_emulated PRIVATE MODE_EMULATED mode=mode_emu)
     target_compile_options(test_emulated PRIVATE -ffp-contract=off -Wno-uninitialized)
     add_test(NAME emulated COMMAND test_emulated)
+  elseif(MODE_REQUIRE_EMULATED)
+    message(FATAL_ERROR "SIMDe not found and MODE_REQUIRE_EMULATED is on (CI): the emulated "
+                        "AVX-512/AMX kernel test must run (apt-get install libsimde-dev)")
   else()
     message(WARNING "SIMDe not found: the emulated AVX-512/AMX kernel test is not built "
                     "(apt-get install libsimde-dev)")

@@ -168,12 +168,16 @@ void check_row_kernels(std::mt19937& rng) {
   if (kernels.empty()) std::printf("skip row kernels: no AVX2 or AVX-512 on this CPU\n");
 }
 
+// f() must throw std::invalid_argument whose message contains `needle` (another error with the
+// same type would otherwise pass).
 template <typename F>
-void expect_throw(F f, const char* what) {
+void expect_throw(F f, const char* needle, const char* what) {
   try {
     f();
-  } catch (const std::invalid_argument&) {
-    report(true, what);
+  } catch (const std::invalid_argument& e) {
+    const bool ok = std::string(e.what()).find(needle) != std::string::npos;
+    if (!ok) std::printf("     message was: %s\n", e.what());
+    report(ok, what);
     return;
   }
   report(false, what);
@@ -197,20 +201,23 @@ int main() {
   std::vector<float> w(64, 1.0f);
   expect_throw([&] { mode::PackedMatrix(w.data(), 8, 8, mode::WeightType::kF32, {},
                                         mode::Compute::kBF16); },
+               "compute='bfloat16' needs weights='bfloat16', got weights='float32'",
                "bfloat16 compute on float32 weights is refused");
   expect_throw([&] { mode::PackedMatrix(w.data(), 8, 8, mode::WeightType::kBF16, {},
                                         mode::Compute::kI8); },
+               "compute='int8' needs weights='int8', got weights='bfloat16'",
                "int8 compute on bfloat16 weights is refused");
-  expect_throw([] { mode::parse_compute("float16"); }, "an unknown compute precision is refused");
+  expect_throw([] { mode::parse_compute("float16"); }, "compute precision must be",
+               "an unknown compute precision is refused");
   expect_throw([] { mode::set_dot_kernel(mode::Layout::kQuads, "avx3"); },
-               "an unknown dot kernel is refused");
+               "unknown dot kernel 'avx3'; choose from 'auto'", "an unknown dot kernel is refused");
   expect_throw([] { mode::set_dot_kernel(mode::Layout::kPairs, "avx_vnni"); },
-               "AVX-VNNI (int8 only) is refused for bfloat16 compute");
+               "unknown dot kernel 'avx_vnni'", "AVX-VNNI (int8 only) is refused for bfloat16 compute");
   std::vector<float> bad(16, NAN);
   mode::PackedMatrix q(w.data(), 2, 8, mode::WeightType::kI8, {}, mode::Compute::kI8);
   std::vector<float> y(4);
   expect_throw([&] { mode::packed_linear(bad.data(), 2, 8, q, nullptr, y.data(), 2, 1); },
-               "int8 compute refuses non-finite activations");
+               "int8 compute: activations must be finite (row 0)", "int8 compute refuses non-finite activations");
   std::printf(failures ? "%d FAILURES\n" : "all passed\n", failures);
   return failures ? 1 : 0;
 }

@@ -92,10 +92,14 @@ void run_case(const Case& c, int threads, std::mt19937& rng) {
 }
 
 template <typename F>
-void expect_throw(F f, const char* what) {
+void expect_throw(F f, const char* needle, const char* what) {
   try {
     f();
-  } catch (const std::invalid_argument&) {
+  } catch (const std::invalid_argument& e) {
+    if (std::string(e.what()).find(needle) == std::string::npos) {
+      std::printf("     message was: %s\n", e.what());
+      check(false, what);
+    }
     return;
   }
   check(false, what);
@@ -197,27 +201,27 @@ int main() {
       run_packed_case(c, type, rng);
   for (auto mnk : {std::array<int64_t, 3>{1, 16, 8}, {14, 33, 300}, {7, 5, 1}, {40, 70, 513}})
     run_packed_linear(mnk[0], mnk[1], mnk[2], rng);
-  expect_throw([] { mode::parse_weight_type("float16"); }, "unknown weight type must throw");
-  expect_throw([] { mode::set_kernel_isa("neon"); }, "unknown isa must throw");
+  expect_throw([] { mode::parse_weight_type("float16"); }, "weight format must be", "unknown weight type must throw");
+  expect_throw([] { mode::set_kernel_isa("neon"); }, "isa must be 'auto'", "unknown isa must throw");
 
   std::vector<float> buf(64, 0.0f);
   std::vector<int64_t> ids{0, 2};
   std::vector<float> w{0.5f, 0.5f};
   mode::ExpertBank bank{buf.data(), buf.data(), buf.data(), 2, 2, 2};
   expect_throw([&] { mode::swiglu_experts_ref(buf.data(), 1, bank, ids.data(), w.data(), 2, buf.data(), 1); },
-               "expert id out of range must throw");
+               "expert id 2 out of range [0, 2)", "expert id out of range must throw");
   ids = {0, 1};
   w = {NAN, 0.5f};
   expect_throw([&] { mode::swiglu_experts_ref(buf.data(), 1, bank, ids.data(), w.data(), 2, buf.data(), 1); },
-               "non-finite weight must throw");
+               "router weight 0 is not finite", "non-finite weight must throw");
   w = {0.5f, 0.5f};
   expect_throw([&] { mode::swiglu_experts_ref(buf.data(), 1, bank, ids.data(), w.data(), 3, buf.data(), 1); },
-               "k > n_experts must throw");
+               "k must be in [1, n_experts=2], got 3", "k > n_experts must throw");
   expect_throw([&] { mode::swiglu_experts_ref(buf.data(), -1, bank, ids.data(), w.data(), 2, buf.data(), 1); },
-               "negative tokens must throw");
+               "tokens must be >= 0, got -1", "negative tokens must throw");
   bank.hidden = 0;
   expect_throw([&] { mode::swiglu_experts_ref(buf.data(), 1, bank, ids.data(), w.data(), 2, buf.data(), 1); },
-               "zero hidden must throw");
+               "hidden=0", "zero hidden must throw");
 
   std::printf(failures ? "%d FAILURES\n" : "all passed\n", failures);
   return failures ? 1 : 0;

@@ -34,14 +34,38 @@ def test_denoiser_tends_to_identity_as_sigma_vanishes():
     assert errs[0] > errs[1] > errs[2] and errs[2] < 1e-5
 
 
-def test_training_target_reconstructs_the_clean_action():
+class OracleNet(torch.nn.Module):
+    """Knows the clean actions: from its scaled input c_in x and c_noise = ln(sigma) / 4 it
+    recovers x and outputs the EDM target (a - c_skip x) / c_out, times `scale`."""
+
+    def __init__(self, actions, scale=1.0):
+        super().__init__()
+        self.actions, self.scale, self.edm = actions, scale, mode.EDM()
+
+    def forward(self, x_in, c_noise, cond, generator=None):
+        from mode.nn.denoiser import DenoiserOutput
+        sigma = (4 * c_noise.double()).exp()
+        c_skip, c_out, c_in, _ = (c.view(-1, 1, 1) for c in self.edm.scalings(sigma))
+        x = x_in.double() / c_in
+        out = (self.actions.double() - c_skip * x) / c_out
+        return DenoiserOutput(self.scale * out, torch.zeros(()), [])
+
+
+def test_loss_is_zero_for_a_network_that_outputs_the_target():
+    """edm.loss regresses (a - c_skip x) / c_out: a network that outputs exactly that has loss 0
+    (to float rounding), its denoiser returns the clean actions, and a wrong one does not."""
     edm = mode.EDM()
-    a = torch.randn(64, 10, 4, dtype=torch.float64)
-    sigma = edm.sample_sigma(64).double().view(-1, 1, 1)
-    x = a + sigma * torch.randn_like(a)
-    c_skip, c_out, _, _ = edm.scalings(sigma)
-    target = (a - c_skip * x) / c_out
-    torch.testing.assert_close(c_skip * x + c_out * target, a)
+    a = torch.rand(256, 10, 4, dtype=torch.float64) * 2 - 1
+    g = torch.Generator().manual_seed(0)
+    loss, info = edm.loss(OracleNet(a), a, {}, generator=g)
+    assert float(loss) < 1e-10 and float(info["mse"]) < 1e-10
+    assert float(info["sigma"].max()) > 5 and float(info["sigma"].min()) < 0.05   # wide sigmas
+    wrong, _ = edm.loss(OracleNet(a, scale=1.01), a, {}, generator=torch.Generator().manual_seed(0))
+    assert float(wrong) > 1e-5
+    sigma = torch.full((256,), 3.0, dtype=torch.float64)
+    x = a + 3.0 * torch.randn(a.shape, generator=g, dtype=torch.float64)
+    denoised, _ = edm.denoise(OracleNet(a), x, sigma, {})
+    torch.testing.assert_close(denoised, a)
 
 
 def test_loss_is_the_mse_to_the_target_plus_weighted_balance_loss():

@@ -42,6 +42,17 @@ def test_ema_decay_warm_up():
         model.weight.fill_(2.0)
     ema.update(model, 0)                          # decay 0: copies the weights
     assert float(ema.shadow["weight"]) == 2.0
+    # 0 < d < 1: shadow = d * old + (1 - d) * new, step by step (d = 1 - (1 + step)^(-2/3)).
+    shadow = 2.0
+    for step, value in ((3, 5.0), (10, -1.0), (50, 0.25)):
+        with torch.no_grad():
+            model.weight.fill_(value)
+        ema.update(model, step)
+        d = 1 - (1 + step) ** (-2 / 3)
+        assert 0 < d < 1
+        shadow = d * shadow + (1 - d) * value
+        assert float(ema.shadow["weight"]) == pytest.approx(shadow, rel=1e-6)
+    assert float(model.weight) == 0.25            # the model itself is untouched
 
 
 def test_batches_are_deterministic_and_cover_each_epoch():
