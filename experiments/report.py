@@ -467,32 +467,47 @@ def results_blocks() -> dict[str, str]:
     return {**blocks(), **{key: make() for key, make in OTHER_BLOCKS.items()}}
 
 
-def demo_text(d: dict) -> str:
-    """The README's paragraph on `mode demo`, from docs/demo_summary.json (its own output)."""
+def demo_text(summaries: list[dict]) -> str:
+    """The README's paragraph on `mode demo` and one row per committed run (docs/demo/*.json,
+    each a run's own demo_summary.json): the runs since the demo trains a fixed number of steps
+    first, the older time-budget runs after them."""
+    fixed = [d for d in summaries if "train_steps_done" in d]
+    d = (fixed or summaries)[-1]
     tasks = d["per_task"]
-    per_task = ", ".join(f"{t.removesuffix('-v3')} {r:.2f}" for t, r in sorted(tasks.items()))
-    lat = d["latency"]
     demos = d["collect"]["episodes"] // max(len(tasks), 1) if isinstance(
         d["collect"].get("episodes"), int) else "?"
-    return (f"`mode demo` collects {demos} scripted-expert demonstrations for each of "
+    text = (f"`mode demo` collects {demos} scripted-expert demonstrations for each of "
             f"Meta-World's MT10 tasks, trains a small MoDE ({d['parameters']['total'] / 1e6:.1f}M "
-            f"parameters, {d['parameters']['active'] / 1e6:.1f}M active) for "
-            f"{d['train_steps']} steps ({d['train_minutes']:.1f} minutes) on the CPU, evaluates "
-            f"the EMA policy through `compile_cached` on {d['episodes_per_task']} held-out "
-            f"layouts per task and prints the per-task success table and the `compile_cached` "
-            f"speed-up. Measured on {d['cpu']['model']} ({d['cpu']['cores']} cores; commit "
-            f"{(d['commit'] or '?')[:7]}; `docs/demo_summary.json`, the run's own summary): "
-            f"{d['timings']['total_s'] / 60:.0f} minutes in all, mean success "
-            f"{d['success_mean']:.2f} over MT10 ({per_task}; {d['episodes']} episodes, one "
-            f"seed), chunk latency {lat['pytorch_ms']:.1f} ms in PyTorch vs "
-            f"{lat['compile_cached_ms']:.1f} ms compiled ({lat['speedup']:.1f}x).")
+            f"parameters, {d['parameters']['active'] / 1e6:.1f}M active) for a fixed "
+            f"{d['train_steps']} steps on the CPU (it prints the time to expect first), "
+            f"evaluates the EMA policy through `compile_cached` on {d['episodes_per_task']} "
+            f"held-out layouts per task and prints the per-task success table and the "
+            f"`compile_cached` speed-up. Runs measured (`docs/demo/`, each run's own summary; "
+            f"success over MT10, {d['episodes']} episodes, one seed; chunk latency at batch 1):\n\n"
+            "| CPU | commit | training | train min | total min | MT10 success | PyTorch ms | "
+            "compiled ms |\n|---|---|---|---:|---:|---:|---:|---:|\n")
+    order = fixed + [s for s in summaries if s not in fixed]
+    for s in order:
+        lat = s["latency"]
+        how = (f"{s['train_steps']} steps" if s in fixed else
+               f"{s['train_steps']} steps (a time budget, before fixed steps)")
+        text += (f"| {s['cpu']['model']} ({s['cpu']['cores']} cores, {s['cpu']['kernel_isa']}) "
+                 f"| {(s['commit'] or '?')[:7]} | {how} | {s['train_minutes']:.1f} | "
+                 f"{s['timings']['total_s'] / 60:.1f} | {s['success_mean']:.2f} | "
+                 f"{lat['pytorch_ms']:.1f} | {lat['compile_cached_ms']:.1f} |\n")
+    per_task = ", ".join(f"{t.removesuffix('-v3')} {r:.2f}" for t, r in sorted(tasks.items()))
+    return text + f"\nPer task in the first row: {per_task}."
+
+
+def demo_summaries() -> list[dict]:
+    """docs/demo/*.json in name order."""
+    return [json.loads(p.read_text()) for p in sorted((HERE.parent / "docs" / "demo").glob("*.json"))]
 
 
 README_BLOCKS = {
     # The README's `mode demo` paragraph: `mode demo --out mode-demo && cp
-    # mode-demo/demo_summary.json docs/` then `report.py --only demo`.
-    "demo": lambda: demo_text(json.loads((HERE.parent / "docs" / "demo_summary.json")
-                                         .read_text())),
+    # mode-demo/demo_summary.json docs/demo/<cpu>_<commit>.json` then `report.py --only demo`.
+    "demo": lambda: demo_text(demo_summaries()),
 }
 
 

@@ -238,10 +238,10 @@ def cmd_convert(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from mode.demo import run_demo
+    from mode.demo import DEFAULT_STEPS, run_demo
 
     run_demo(args.out, tasks=args.tasks, demos_per_task=args.demos_per_task,
-             train_minutes=args.train_minutes, eval_episodes=args.eval_episodes,
+             train_steps=args.train_steps or DEFAULT_STEPS, eval_episodes=args.eval_episodes,
              workers=args.workers, fresh=args.fresh)
     return 0
 
@@ -348,7 +348,8 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--out", default="mode-demo")
     demo.add_argument("--tasks", default="mt10")
     demo.add_argument("--demos-per-task", type=positive(int), default=25)
-    demo.add_argument("--train-minutes", type=positive(float), default=6.0)
+    demo.add_argument("--train-steps", type=positive(int), default=None,
+                      help="training steps (default: mode.demo.DEFAULT_STEPS, 1500)")
     demo.add_argument("--eval-episodes", type=positive(int), default=5)
     demo.add_argument("--workers", type=int, default=2)
     demo.add_argument("--fresh", action="store_true", help="recollect even if demos exist")

@@ -1,8 +1,9 @@
 """`mode demo`: the main job end to end on an embedded default, sized for a 2-core CPU.
 
 1. collect Meta-World MT10 demonstrations from the scripted experts (state observations);
-2. train a small MoDE policy (instruction-conditioned, noise-routed experts) for a fixed time
-   budget: the step count is calibrated from the measured speed so the schedule completes;
+2. train a small MoDE policy (instruction-conditioned, noise-routed experts) for a fixed number
+   of steps (DEFAULT_STEPS), so that its success is the same on every CPU up to noise; a few
+   probe steps measure this CPU's speed first and the expected time is printed;
 3. evaluate the EMA policy through compile_cached on held-out layouts;
 4. time predict_action_chunk of the PyTorch policy against compile_cached on one observation;
 5. print the per-task success table and how to scale the run up.
@@ -18,12 +19,15 @@ from typing import Any
 
 DEFAULT_MODEL = {"embed_dim": 128, "n_layers": 4, "n_heads": 4, "attn_dropout": 0.0,
                  "resid_dropout": 0.0, "mlp_dropout": 0.0}
+# 1500 steps: about 10 minutes of training on a 2-core AVX2 EPYC (0.39 s per step), 7 on the
+# AMX Xeon; with collection and evaluation the whole demo takes 10-15 minutes on 2 cores.
+DEFAULT_STEPS = 1500
 DEFAULT_TRAIN = {"batch_size": 128, "lr": 3e-4, "warmup_frac": 0.05, "hold_frac": 0.15,
                  "ema_max": 0.999, "ckpt_every": 200, "log_every": 20}
 
 
-def calibrate_steps(run: Any, minutes: float, probe_steps: int = 8) -> tuple[int, float]:
-    """Training steps that fit in `minutes`, from the speed of a few probe steps (on a copy)."""
+def measure_rate(run: Any, probe_steps: int = 8) -> float:
+    """Training steps per second on this CPU, from a few probe steps (on a copy of the policy)."""
     import copy
     import tempfile
 
@@ -35,8 +39,7 @@ def calibrate_steps(run: Any, minutes: float, probe_steps: int = 8) -> tuple[int
         trainer.fit(stop_at=2)                          # warm-up (allocator, first-call costs)
         t0 = time.perf_counter()
         trainer.fit(stop_at=probe_steps)
-        rate = (probe_steps - 2) / (time.perf_counter() - t0)
-    return max(20, int(rate * minutes * 60)), rate
+        return (probe_steps - 2) / (time.perf_counter() - t0)
 
 
 def chunk_latency(policy: Any, fast: Any, obs: dict[str, Any], repeats: int = 20
@@ -58,7 +61,8 @@ def chunk_latency(policy: Any, fast: Any, obs: dict[str, Any], repeats: int = 20
 
 
 def run_demo(out: str | Path = "mode-demo", tasks: str = "mt10", demos_per_task: int = 25,
-             train_minutes: float = 6.0, eval_episodes: int = 5, eval_seeds: tuple[int, ...] = (0,),
+             train_steps: int = DEFAULT_STEPS, eval_episodes: int = 5,
+             eval_seeds: tuple[int, ...] = (0,),
              workers: int = 2, fresh: bool = False) -> dict[str, Any]:
     from . import __version__
     from .inference import compile_cached
@@ -93,12 +97,17 @@ def run_demo(out: str | Path = "mode-demo", tasks: str = "mt10", demos_per_task:
     run_dir = out / "run"
     run = prepare_run(data, run_dir, preset="small", state_key="state",
                       overrides={**DEFAULT_MODEL, **DEFAULT_TRAIN})
-    steps, rate = calibrate_steps(run, train_minutes)
+    if train_steps < 1:
+        raise ValueError(f"train_steps={train_steps}: must be >= 1")
+    steps = train_steps
+    rate = measure_rate(run)
+    expected_min = steps / rate / 60
     run.train_config = TrainConfig(**{**run.resolved["train"], "steps": steps})
     params = run.resolved["parameters"]
     print(f"[2/4] training a small MoDE ({params['total'] / 1e6:.2f}M parameters, "
-          f"{params['active'] / 1e6:.2f}M active) for {steps} steps (~{train_minutes:g} min at "
-          f"{rate:.2f} steps/s, batch {run.train_config.batch_size}) -> {run_dir}")
+          f"{params['active'] / 1e6:.2f}M active) for {steps} steps, batch "
+          f"{run.train_config.batch_size}: expect about {expected_min:.1f} min on this CPU "
+          f"({rate:.2f} steps/s measured) -> {run_dir}", flush=True)
     history = Trainer(run.policy, run.dataset, run.train_config, run_dir).fit()
     timings["train_s"] = time.perf_counter() - t
     print(f"      final loss {history[-1]['loss']:.4f} (first {history[0]['loss']:.4f})")
@@ -134,6 +143,7 @@ def run_demo(out: str | Path = "mode-demo", tasks: str = "mt10", demos_per_task:
           "--episodes-per-task 50 --seeds 0 1 2 --compiled")
     summary = {"format": "mode-demo/1", "version": __version__, "commit": git_commit(),
                "cpu": cpu_info(), "collect": collected, "train_steps": steps,
+               "train_steps_done": len(history), "expected_train_minutes": expected_min,
                "train_minutes": timings["train_s"] / 60, "final_loss": history[-1]["loss"],
                "success_mean": info["aggregate"]["success_mean"],
                "episodes": info["aggregate"]["episodes"],
