@@ -57,8 +57,23 @@ add_library(mode_kernels STATIC
   csrc/build_info.cpp)
 target_include_directories(mode_kernels PUBLIC csrc)
 target_link_libraries(mode_kernels PUBLIC Eigen3::Eigen OpenMP::OpenMP_CXX)
+# The commit the extension is built from ("-dirty" when tracked files differ; "unknown" outside
+# a git checkout), so that results name the code that produced them. Read when CMake configures.
+execute_process(COMMAND git rev-parse HEAD WORKING_DIRECTORY "${CMAKE_SOURCE_DIR}"
+  OUTPUT_VARIABLE MODE_GIT_COMMIT OUTPUT_STRIP_TRAILING_WHITESPACE ERROR_QUIET
+  RESULT_VARIABLE MODE_GIT_RC)
+if(MODE_GIT_RC EQUAL 0)
+  execute_process(COMMAND git status --porcelain --untracked-files=no
+    WORKING_DIRECTORY "${CMAKE_SOURCE_DIR}" OUTPUT_VARIABLE MODE_GIT_DIRTY ERROR_QUIET)
+  if(MODE_GIT_DIRTY)
+    string(APPEND MODE_GIT_COMMIT "-dirty")
+  endif()
+else()
+  set(MODE_GIT_COMMIT "unknown")
+endif()
 target_compile_definitions(mode_kernels PUBLIC EIGEN_DONT_PARALLELIZE
-  MODE_COMPILER_ID="${CMAKE_CXX_COMPILER_ID} ${CMAKE_CXX_COMPILER_VERSION}")
+  MODE_COMPILER_ID="${CMAKE_CXX_COMPILER_ID} ${CMAKE_CXX_COMPILER_VERSION}"
+  MODE_GIT_COMMIT="${MODE_GIT_COMMIT}")
 # -ffp-contract=off: no implicit a * b + c fusion, so the int8 dot kernels' scaling epilogue gives
 # the same bits on every ISA as its scalar reference (the FMA kernels fuse explicitly).
 target_compile_options(mode_kernels PRIVATE -Wall -Wextra -ffp-contract=off)

@@ -57,6 +57,7 @@ std::string cpu_feature_names() {
 std::map<std::string, std::string> build_info() {
   return {
       {"compiler", MODE_COMPILER_ID},
+      {"commit", MODE_GIT_COMMIT},
       {"compiled_isa", compiled_isa()},
       {"cpu_features", cpu_feature_names()},
       {"kernel_isas_compiled", join(compiled_isas())},

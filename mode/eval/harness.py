@@ -132,9 +132,13 @@ def memory_mb() -> tuple[float, float] | tuple[None, None]:
 
 
 def machine_info() -> dict[str, Any]:
-    import torch
-    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-            "torch": torch.__version__, "python": platform.python_version()}
+    """The CPU model and its kernel-relevant flags, the active kernel level, torch, Python and
+    the commit the installed mode was built from."""
+    from ..inference.native import build_info, cpu_info
+    cpu = cpu_info()
+    return {"cpu": cpu["model"], "cores": cpu["cores"], "cpu_flags": cpu["flags"],
+            "kernel_isa": cpu["kernel_isa"], "torch": cpu["torch"],
+            "python": platform.python_version(), "mode_commit": build_info().get("commit")}
 
 
 def summarize(episodes: list[dict], tasks: list[str], seeds: list[int]) -> dict[str, Any]:

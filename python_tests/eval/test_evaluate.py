@@ -74,6 +74,12 @@ def test_eval_info_schema_with_compiled_policy_in_workers(reach_data, tmp_path):
     videos = [e["video"] for e in saved["episodes"] if e["video"]]
     assert len(videos) == 1 and os.path.getsize(videos[0]) > 1000
     assert (out / "success.png").is_file() and info["plot"] == str(out / "success.png")
+    # The machine record names the CPU model (not just "x86_64") and the installed build.
+    from mode.inference.native import build_info, cpu_info
+    machine = saved["machine"]
+    assert machine["cpu"] == cpu_info()["model"] and machine["cores"] >= 1
+    assert machine["kernel_isa"] == cpu_info()["kernel_isa"]
+    assert machine["mode_commit"] == build_info()["commit"] and machine["mode_commit"]
 
 
 def test_async_rollouts_equal_synchronous_ones_when_nothing_overlaps(reach_data, tmp_path):
@@ -88,6 +94,10 @@ def test_async_rollouts_equal_synchronous_ones_when_nothing_overlaps(reach_data,
                 ("async2", {"lead": 2, "n_action_steps": 3, "join": "ensemble"})]}
     sync, same = runs["sync"]["episodes"][0], runs["async0"]["episodes"][0]
     assert (same["success"], same["length"]) == (sync["success"], sync["length"])
+    # The same actions at every step give the same dense rewards (an untrained policy's
+    # (False, 500) would match on success and length alone).
+    assert (same["sum_reward"], same["max_reward"]) == (sync["sum_reward"], sync["max_reward"])
+    assert sync["sum_reward"] > 0
     saved = json.loads((tmp_path / "async2" / "eval_info.json").read_text())
     assert saved["async"] == {"lead": 2, "n_action_steps": 3, "join": "ensemble"}
     agg = saved["aggregate"]
