@@ -284,21 +284,28 @@ def async_table(records: list[dict]) -> str:
 def sampling_table(results: Path) -> str:
     """Per-sample against per-token expert draws in training (router_sampling), beside dense,
     at 1500 steps on the same seeds and data order (experiments/compare.py)."""
-    rows = ["| run | training draws | seed 0 | seed 1 | seed 2 | mean | std | loss (last 50 steps) | "
-            "train min (each seed) |", "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    # The loss column is the denoising MSE for every run (MoDE's training loss adds
+    # gamma_LB x LB, which the dense twin has not: MSE is compared with MSE).
+    rows = ["| run | training draws | seed 0 | seed 1 | seed 2 | mean | std | denoising MSE "
+            "(last 50 steps) | train min (each seed) |",
+            "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    legacy = legacy_finals("mt10")
     what = {"mode": "one expert pair per sample", "token_sampling": "one pair per token",
             "dense_active": "(dense: no experts)"}
     for run, text in what.items():
-        recs = [json.loads(f.read_text()) for f in sorted(results.glob(f"{run}_seed[0-9].json"))]
+        recs = [{**json.loads(f.read_text()), "_stem": f.stem}
+                for f in sorted(results.glob(f"{run}_seed[0-9].json"))]
         if not recs:
             continue
+        mses = [final_mse(r, results, legacy) for r in recs]
+        mse = (f"{statistics.mean(mses):.4f}" if all(m is not None for m in mses) else "-")
         rates = [r["success_mean"] for r in recs]
         minutes = ", ".join("-" if not r.get("train_wall_s") else f"{r['train_wall_s'] / 60:.1f}"
                             for r in recs)
         std = statistics.pstdev(rates) if len(rates) > 1 else 0.0
         rows.append(f"| {run} | {text} | " + " | ".join(f"{x:.3f}" for x in rates) + " |" +
                     " |" * (3 - len(rates)) + f" {statistics.mean(rates):.3f} | {std:.3f} | "
-                    f"{statistics.mean(r['final_loss'] for r in recs):.4f} | {minutes} |")
+                    f"{mse} | {minutes} |")
     retrained = [json.loads(f.read_text()) for f in
                  sorted(results.glob("mode_seed[0-9]_cached_eval_isa.json"))]
     if retrained:
