@@ -3,6 +3,7 @@
 // the format stores them), both ISAs, with and without a shared expert, pre-norm and the authors'
 // form. (DenoiserStep, the step around the blocks, is checked against the PyTorch model in
 // python_tests/inference/test_cached_block.py.)
+#include <atomic>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -19,9 +20,10 @@
 #include "kernels/isa.h"
 #include "kernels/packed.h"
 
-// Heap allocations made by the calling thread, counted by the replaced global operator new
-// below: a warm call must make none (scratch_bytes() sees only the scratch pool).
-thread_local long t_allocations = 0;
+// Heap allocations made by any thread (the caller and every OpenMP worker), counted by the
+// replaced global operator new below: a warm call must make none (scratch_bytes() sees only the
+// scratch pool).
+std::atomic<long> g_allocations{0};
 
 namespace {
 
@@ -156,7 +158,9 @@ void run_block_case(mode::WeightType type, bool shared, bool prenorm, std::mt199
   c.mlp_shift = randn(S * D, 0.1f, rng);
   c.ids = {0, 3, 2, 1, 1, 0};
   c.weights = {0.7f, 0.3f, 0.5f, 0.5f, 0.9f, 0.1f};
-  mode::CachedBlock block(c, mode::PackedMatrix(w.qkv.data(), 3 * D, D, type, {}, compute),
+  // A block keeps the kernels it is packed with: one is packed per level below.
+  auto make_block = [&] {
+    return mode::CachedBlock(c, mode::PackedMatrix(w.qkv.data(), 3 * D, D, type, {}, compute),
                           mode::PackedMatrix(w.proj.data(), D, D, type, {}, compute),
                           std::make_unique<mode::PackedExperts>(w.w_in.data(), w.b_in.data(),
                                                                 w.w_out.data(), E, D, H, type,
@@ -165,6 +169,7 @@ void run_block_case(mode::WeightType type, bool shared, bool prenorm, std::mt199
                                        w.s_in.data(), w.s_b.data(), w.s_out.data(), 1, D, H, type,
                                        compute)
                                  : nullptr);
+  };
   // bf16 / int8 compute also round or quantise the activations: checked against the fp32
   // reference at those precisions' accuracy.
   const double tol = compute == mode::Compute::kF32 ? 1e-4 : compute == mode::Compute::kBF16
@@ -181,6 +186,7 @@ void run_block_case(mode::WeightType type, bool shared, bool prenorm, std::mt199
   const Vec h0 = randn(B * T * D, 1.0f, rng);
   for (const std::string& isa : mode::available_isas()) {
     mode::set_kernel_isa(isa);
+    const mode::CachedBlock block = make_block();
     for (int64_t s = 0; s < S; ++s) {
       Vec got = h0;
       block.forward(got.data(), B, T, s, 2);
@@ -203,9 +209,9 @@ void run_block_case(mode::WeightType type, bool shared, bool prenorm, std::mt199
     Vec first = h0, again = h0, other = h0, big(5 * T * D, 0.5f);
     block.forward(first.data(), B, T, 1, 2);
     const size_t held = mode::scratch_bytes();
-    const long allocs = t_allocations;
+    const long allocs = g_allocations.load();
     block.forward(again.data(), B, T, 1, 2);
-    const bool warm = mode::scratch_bytes() == held && t_allocations == allocs;
+    const bool warm = mode::scratch_bytes() == held && g_allocations.load() == allocs;
     block.forward(big.data(), 5, T, 1, 2);
     again = h0;
     block.forward(again.data(), B, T, 1, 2);
@@ -237,7 +243,7 @@ int main() {
 
 // The counting allocator (replaceable global allocation functions, [new.delete]).
 void* operator new(std::size_t n) {
-  ++t_allocations;
+  g_allocations.fetch_add(1, std::memory_order_relaxed);
   if (void* p = std::malloc(n ? n : 1)) return p;
   throw std::bad_alloc();
 }

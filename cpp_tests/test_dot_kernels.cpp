@@ -43,7 +43,6 @@ void quantize_row(const float* x, int64_t k, int8_t* q, float* scale) {
 void run_case(int64_t M, int64_t N, int64_t K, std::mt19937& rng) {
   const auto w = randn(N * K, rng), x = randn(M * K, rng);
   // pairs: bf16 weights and activations, products exact, fp32 sums.
-  mode::PackedMatrix pairs(w.data(), N, K, mode::WeightType::kBF16, {}, mode::Compute::kBF16);
   std::vector<double> ref(M * N, 0.0);
   for (int64_t m = 0; m < M; ++m)
     for (int64_t n = 0; n < N; ++n)
@@ -62,8 +61,9 @@ void run_case(int64_t M, int64_t N, int64_t K, std::mt19937& rng) {
       for (int64_t k = 0; k < K; ++k) s += int32_t(qx[m * K + k]) * qw[n * K + k];
       expect[m * N + n] = static_cast<float>(s) * (sx[m] * sw[n]) + 0.0f;
     }
-  mode::PackedMatrix quads(w.data(), N, K, mode::WeightType::kI8, {}, mode::Compute::kI8);
+  // Each check packs its weight under the setting it names (a weight keeps its kernels).
   auto check_pairs = [&](const std::string& label) {
+    mode::PackedMatrix pairs(w.data(), N, K, mode::WeightType::kBF16, {}, mode::Compute::kBF16);
     std::vector<float> y(M * N, -1.0f);
     mode::packed_linear(x.data(), M, K, pairs, nullptr, y.data(), N, 2);
     double err = 0, mag = 0;
@@ -77,6 +77,7 @@ void run_case(int64_t M, int64_t N, int64_t K, std::mt19937& rng) {
     report(err <= 1e-5 * (1 + mag) * std::sqrt(double(K)), what);
   };
   auto check_quads = [&](const std::string& label) {
+    mode::PackedMatrix quads(w.data(), N, K, mode::WeightType::kI8, {}, mode::Compute::kI8);
     std::vector<float> y(M * N, -1.0f);
     mode::packed_linear(x.data(), M, K, quads, nullptr, y.data(), N, 2);
     int64_t diff = 0;
@@ -183,6 +184,35 @@ void expect_throw(F f, const char* needle, const char* what) {
   report(false, what);
 }
 
+// A weight keeps the kernel set it was packed with: switching the level or the dot kernel later
+// changes neither its kernel nor a bit of its output; weights packed afterwards get the new one.
+void check_kernels_stay_with_the_weight(std::mt19937& rng) {
+  const int64_t M = 5, N = 40, K = 100;
+  const auto w = randn(N * K, rng), x = randn(M * K, rng);
+  const std::vector<std::string> isas = mode::available_isas();
+  for (auto [type, compute] : {std::pair{mode::WeightType::kF32, mode::Compute::kF32},
+                               {mode::WeightType::kBF16, mode::Compute::kBF16},
+                               {mode::WeightType::kI8, mode::Compute::kI8}}) {
+    const mode::Layout layout = mode::layout_of(type, compute);
+    mode::set_kernel_isa("generic");
+    const mode::PackedMatrix early(w.data(), N, K, type, {}, compute);
+    std::vector<float> before(M * N), after(M * N);
+    mode::packed_linear(x.data(), M, K, early, nullptr, before.data(), N, 2);
+    mode::set_kernel_isa(isas.back());
+    const mode::PackedMatrix late(w.data(), N, K, type, {}, compute);
+    mode::packed_linear(x.data(), M, K, early, nullptr, after.data(), N, 2);
+    const std::string label = "packed at generic, run at " + isas.back() + " (" +
+                              mode::compute_name(compute) + ")";
+    report(std::string(early.kernels().name) == "generic" &&
+               std::memcmp(before.data(), after.data(), before.size() * 4) == 0,
+           (label + ": keeps the generic kernel, the same bits").c_str());
+    report(std::string(late.kernels().name) == mode::dot_kernel_name(layout),
+           (label + ": a weight packed after the switch runs " + mode::dot_kernel_name(layout))
+               .c_str());
+  }
+  mode::set_kernel_isa("auto");
+}
+
 }  // namespace
 
 int main() {
@@ -195,9 +225,12 @@ int main() {
   std::printf("\n");
   std::mt19937 rng(3);
   for (auto mnk : {std::vector<int64_t>{1, 16, 32}, {14, 48, 1024}, {14, 33, 100}, {3, 17, 7},
-                   {40, 40, 130}, {16, 16, 64}, {6, 16, 64}, {11, 24, 192}, {17, 5, 200}, {32, 64, 96}, {33, 20, 65}})
+                   {40, 40, 130}, {16, 16, 64}, {6, 16, 64}, {11, 24, 192}, {17, 5, 200}, {32, 64, 96}, {33, 20, 65},
+                   // past one row block (kBlockM = 120), not a multiple of it
+                   {250, 40, 130}, {121, 33, 65}})
     run_case(mnk[0], mnk[1], mnk[2], rng);
   check_row_kernels(rng);
+  check_kernels_stay_with_the_weight(rng);
   std::vector<float> w(64, 1.0f);
   expect_throw([&] { mode::PackedMatrix(w.data(), 8, 8, mode::WeightType::kF32, {},
                                         mode::Compute::kBF16); },

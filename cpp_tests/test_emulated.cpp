@@ -11,7 +11,7 @@
 
 #include "kernels/bf16.h"
 #include "kernels/microkernels.h"
-#include "kernels/packed.h"
+#include "kernels/formats.h"
 
 namespace {
 

@@ -129,7 +129,7 @@ void int8_round_rows(std::vector<float>& w, int64_t rows, int64_t cols) {
 void run_packed_case(const Case& c, mode::WeightType type, std::mt19937& rng) {
   const int64_t T = c.tokens, D = c.dim, H = c.hidden, E = c.experts;
   auto [x, w_in, b_in, w_out] = random_inputs(c, rng);
-  mode::PackedExperts packed(w_in.data(), b_in.data(), w_out.data(), E, D, H, type);
+  const std::vector<float> w_in0 = w_in, w_out0 = w_out;   // as given (the packer rounds them)
   if (type == mode::WeightType::kBF16) {
     for (auto& f : w_in) f = bf16_round(f);
     for (auto& f : w_out) f = bf16_round(f);
@@ -140,7 +140,8 @@ void run_packed_case(const Case& c, mode::WeightType type, std::mt19937& rng) {
   }
   auto ref = naive(x, w_in, b_in, w_out, c);
   for (const std::string& isa : mode::available_isas()) {
-    mode::set_kernel_isa(isa);
+    mode::set_kernel_isa(isa);      // a weight keeps the kernels it is packed with: pack per level
+    mode::PackedExperts packed(w_in0.data(), b_in.data(), w_out0.data(), E, D, H, type);
     std::vector<float> out(T * D, -1.0f);
     packed.forward(x.data(), T, c.ids.data(), c.weights.data(), static_cast<int64_t>(c.ids.size()),
                    out.data(), 2);
@@ -192,6 +193,8 @@ int main() {
       {3, 7, 5, 2, {0, 1}, {-0.25f, 1.5f}},
       {0, 16, 16, 2, {1}, {1.0f}},
       {40, 31, 129, 4, {3, 0}, {0.9f, 0.1f}},
+      // More rows than one block (kBlockM = 120): three blocks of 84 / 83 / 83 rows.
+      {250, 24, 40, 3, {2, 0}, {0.6f, 0.4f}},
   };
   for (const auto& c : cases)
     for (int threads : {1, 2, 3}) run_case(c, threads, rng);
@@ -199,7 +202,8 @@ int main() {
   for (const auto& c : cases)
     for (auto type : {mode::WeightType::kF32, mode::WeightType::kBF16, mode::WeightType::kI8})
       run_packed_case(c, type, rng);
-  for (auto mnk : {std::array<int64_t, 3>{1, 16, 8}, {14, 33, 300}, {7, 5, 1}, {40, 70, 513}})
+  for (auto mnk : {std::array<int64_t, 3>{1, 16, 8}, {14, 33, 300}, {7, 5, 1}, {40, 70, 513},
+                    {250, 33, 70}, {121, 16, 20}})
     run_packed_linear(mnk[0], mnk[1], mnk[2], rng);
   expect_throw([] { mode::parse_weight_type("float16"); }, "weight format must be", "unknown weight type must throw");
   expect_throw([] { mode::set_kernel_isa("neon"); }, "isa must be 'auto'", "unknown isa must throw");

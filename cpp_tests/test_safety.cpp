@@ -95,15 +95,18 @@ int main() {
     for (auto& v : x) v = n01(rng);
     const int before = process_threads();
     mode::PreparedRows one, many;
-    mode::prepare_rows(x.data(), m, k, k, mode::Layout::kQuads, one, 1);
+    const mode::KernelSet quads = mode::choose_kernels(mode::WeightType::kI8, mode::Layout::kQuads);
+    const mode::KernelSet pairs =
+        mode::choose_kernels(mode::WeightType::kBF16, mode::Layout::kPairs);
+    mode::prepare_rows(x.data(), m, k, k, quads, one, 1);
     check(process_threads() == before, "prepare_rows(num_threads=1) starts no thread (was " +
                                            std::to_string(before) + ", now " +
                                            std::to_string(process_threads()) + ")");
-    mode::prepare_rows(x.data(), m, k, k, mode::Layout::kQuads, many, 4);
+    mode::prepare_rows(x.data(), m, k, k, quads, many, 4);
     check(one.q == many.q && one.scale == many.scale,
           "the threaded prepare path gives the single-thread bits (quads)");
-    mode::prepare_rows(x.data(), m, k, k, mode::Layout::kPairs, one, 1);
-    mode::prepare_rows(x.data(), m, k, k, mode::Layout::kPairs, many, 4);
+    mode::prepare_rows(x.data(), m, k, k, pairs, one, 1);
+    mode::prepare_rows(x.data(), m, k, k, pairs, many, 4);
     check(one.bf16 == many.bf16, "the threaded prepare path gives the single-thread bits (pairs)");
   }
   omp_set_num_threads(2);

@@ -446,6 +446,9 @@ PYBIND11_MODULE(_C, m) {
         return std::string(l == mode::Layout::kRows ? "rows" : l == mode::Layout::kPairs ? "pairs"
                                                                                         : "quads");
       })
+      .def_property_readonly("kernel", [](const PackedLinear& p) {
+        return std::string(p.matrix().kernels().name);
+      }, "The panel kernel this weight runs with, fixed when it was packed.")
       .def_property_readonly("nbytes", [](const PackedLinear& p) { return p.matrix().nbytes(); });
 
   py::class_<mode::PackedExperts>(m, "PackedExperts")
@@ -461,6 +464,9 @@ PYBIND11_MODULE(_C, m) {
       .def_property_readonly("dtype", [](const mode::PackedExperts& p) {
         return mode::weight_type_name(p.type());
       })
+      .def_property_readonly("kernel", [](const mode::PackedExperts& p) {
+        return std::string(p.kernels().name);
+      }, "The panel kernel these experts run with, fixed when they were packed.")
       .def_property_readonly("nbytes", &mode::PackedExperts::nbytes);
 
   py::class_<mode::CachedBlock, std::shared_ptr<mode::CachedBlock>>(m, "CachedBlock")
@@ -474,6 +480,9 @@ PYBIND11_MODULE(_C, m) {
            py::arg("step"), py::arg("num_threads") = 0,
            "Update the residual stream h [batch * tokens, dim] in place for one denoising step.")
       .def_property_readonly("steps", &mode::CachedBlock::steps)
+      .def_property_readonly("kernel", [](const mode::CachedBlock& b) {
+        return std::string(b.kernel_name());
+      }, "The experts' panel kernel, fixed when the block was packed.")
       .def_property_readonly("nbytes", &mode::CachedBlock::nbytes);
 
   py::class_<mode::DenoiserStep>(m, "DenoiserStep")

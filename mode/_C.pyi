@@ -36,6 +36,8 @@ class PackedLinear:
     @property
     def layout(self) -> str: ...
     @property
+    def kernel(self) -> str: ...
+    @property
     def nbytes(self) -> int: ...
 
 class PackedExperts:
@@ -51,6 +53,7 @@ class PackedExperts:
     dim: int
     hidden: int
     dtype: str
+    kernel: str
     nbytes: int
 
 class CachedBlock:
@@ -68,6 +71,7 @@ class CachedBlock:
         self, h: npt.NDArray[np.float32], batch: int, tokens: int, step: int, num_threads: int = 0,
     ) -> None: ...
     steps: int
+    kernel: str
     nbytes: int
 
 class DenoiserStep:

@@ -42,6 +42,7 @@ class CachedBlock {
   size_t nbytes() const;
   int64_t steps() const { return c_.steps; }
   int64_t dim() const { return c_.dim; }
+  const char* kernel_name() const { return experts_->kernels().name; }
 
  private:
   BlockConstants c_;

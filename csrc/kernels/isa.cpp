@@ -7,7 +7,7 @@
 #include <cstdlib>
 
 #include "kernels/check.h"
-#include "kernels/microkernels.h"
+#include "kernels/platform.h"
 
 #ifdef MODE_X86
 #include <cpuid.h>

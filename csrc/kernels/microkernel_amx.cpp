@@ -22,7 +22,7 @@
 #include <algorithm>
 #include <cstring>
 
-#include "kernels/packed.h"
+#include "kernels/formats.h"
 
 #ifdef MODE_EMULATED
 #define MODE_AMX

@@ -1,6 +1,6 @@
 // AVX2 + FMA micro-kernels: 6 tokens x 16 outputs per pass, 12 accumulators in registers.
 // Every function carries its own target attribute (no global -m flags), so this file is safe to
-// link into a build that runs on any x86-64 CPU; it is called only when active_isa() says so.
+// link into a build that runs on any x86-64 CPU; it runs only in the kernel sets (kernel_set.cpp) of the avx2 level and above.
 #include "kernels/microkernels.h"
 
 #ifdef MODE_X86
@@ -8,7 +8,7 @@
 
 #include <algorithm>
 
-#include "kernels/packed.h"
+#include "kernels/formats.h"
 
 namespace mode {
 namespace {

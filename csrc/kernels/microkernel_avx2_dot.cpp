@@ -20,7 +20,7 @@
 #include <cstring>
 #include <type_traits>
 
-#include "kernels/packed.h"
+#include "kernels/formats.h"
 
 #define MODE_AVX2 __attribute__((target("avx2,fma")))
 #define MODE_AVXVNNI __attribute__((target("avx2,fma,avxvnni")))

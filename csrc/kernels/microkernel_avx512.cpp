@@ -3,7 +3,7 @@
 // weight row once per pass. bf16 and int8 weights are widened in registers; activations stay
 // fp32 (the same numerics as the generic and AVX2 kernels, up to summation order).
 // Every function carries its own target attribute (no global -m flags): the file links into a
-// build for any x86-64 CPU and runs only when active_isa() is avx512.
+// build for any x86-64 CPU and runs only in the kernel sets of the avx512 level and above.
 #include "kernels/microkernels.h"
 
 #ifdef MODE_X86
@@ -15,7 +15,7 @@
 
 #include <algorithm>
 
-#include "kernels/packed.h"
+#include "kernels/formats.h"
 
 #ifdef MODE_EMULATED
 #define MODE_AVX512

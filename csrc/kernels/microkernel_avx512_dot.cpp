@@ -16,7 +16,7 @@
 #include <algorithm>
 #include <cstring>
 
-#include "kernels/packed.h"
+#include "kernels/formats.h"
 
 #ifdef MODE_EMULATED
 #define MODE_AVX512_DOT

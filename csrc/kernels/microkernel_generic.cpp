@@ -6,7 +6,7 @@
 #include "kernels/bf16.h"
 #include "kernels/int8.h"
 #include "kernels/microkernels.h"
-#include "kernels/packed.h"
+#include "kernels/formats.h"
 
 namespace mode {
 namespace {

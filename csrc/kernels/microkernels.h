@@ -1,4 +1,4 @@
-// The micro-kernels behind panel_kernel and the SwiGLU epilogue, one set per ISA.
+// The micro-kernels the kernel sets (kernels/kernel_set.h) are made of, one group per ISA.
 //
 // panel_<isa>(x, m, ldx, w, K, acc, accumulate, scale): acc[m][16] (+)= x[m, :K] . panel, where the
 // panel is [K][16] weights (fp32, bf16 bits or int8) widened to fp32 in registers; int8 partial
@@ -9,6 +9,8 @@
 #pragma once
 
 #include <cstdint>
+
+#include "kernels/platform.h"
 
 namespace mode {
 
@@ -44,10 +46,7 @@ void quads_scale(const int32_t* s, int64_t m, const float* xscale, const float* 
 float quantize_row_generic(const float* x, int64_t k, bool unsigned_q, int8_t* q, bool* finite);
 void bf16_row_generic(const float* x, int64_t k, uint16_t* out);
 
-// MODE_EMULATED (tests only): the AVX-512 and AMX sources compiled against SIMDe and a tile
-// model (kernels/emulated.h), on any CPU.
-#if (defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))) || defined(MODE_EMULATED)
-#define MODE_X86 1
+#ifdef MODE_X86
 void panel_avx2(const float* x, int64_t m, int64_t ldx, const float* w, int64_t K, float* acc,
                 bool accumulate, const float* scale);
 void panel_avx2(const float* x, int64_t m, int64_t ldx, const uint16_t* w, int64_t K, float* acc,

@@ -152,6 +152,7 @@ class PackedLinear(_Handled):
                                                torch.float32), weights, compute)
         self.out_features, self.in_features = self._impl.shape
         self.weights, self.compute = weights, compute
+        self.kernel = self._impl.kernel           # fixed at packing (set_kernel_isa: later ones)
         self.nbytes = self._impl.nbytes
         self._register()
 
@@ -178,6 +179,7 @@ class PackedExperts(_Handled):
                                         for t, name in ((w_in, "w_in"), (b_in, "b_in"),
                                                         (w_out, "w_out"))), weights, compute)
         self.weights, self.compute = weights, compute
+        self.kernel = self._impl.kernel           # fixed at packing (set_kernel_isa: later ones)
         self.nbytes = self._impl.nbytes
         self._register()
 
@@ -204,9 +206,11 @@ def kernel_isa() -> str:
 
 
 def set_kernel_isa(isa: str) -> None:
-    """Run the packed kernels at level `isa` ("generic", "avx2", "avx512", "amx"), or "auto" (the
-    highest this CPU runs, or the MODE_KERNEL_ISA environment variable when set). A level the
-    CPU cannot run raises ValueError: there is no silent fallback."""
+    """Pack weights from now on for level `isa` ("generic", "avx2", "avx512", "amx"), or "auto"
+    (the highest this CPU runs, or the MODE_KERNEL_ISA environment variable when set). A packed
+    weight keeps the kernels it was packed with: the setting reaches weights packed (and
+    compile_cached models built) afterwards, never one already packed. A level the CPU cannot
+    run raises ValueError: there is no silent fallback."""
     _C.set_kernel_isa(isa)
 
 
@@ -216,7 +220,7 @@ def available_isas() -> list[str]:
 
 
 def dot_kernel(compute: str) -> str:
-    """The kernel `compute` ("float32", "bfloat16", "int8") runs on at the active level: the
+    """The kernel a weight of `compute` ("float32", "bfloat16", "int8") packed now runs on: the
     level's name for float32; for bfloat16 "amx", "avx512_bf16", "avx2" or "generic", for int8
     "amx", "avx512_vnni", "avx_vnni", "avx2" or "generic" ("generic": the scalar reference,
     at the generic level)."""
@@ -229,9 +233,10 @@ def available_dot_kernels(compute: str) -> list[str]:
 
 
 def set_dot_kernel(compute: str, name: str) -> None:
-    """Run `compute` ("bfloat16" or "int8") on kernel `name` (one of available_dot_kernels), or
-    "auto": the fastest of the active level. For tests and A/B benchmarks; an unknown name or one
-    this CPU cannot run raises ValueError."""
+    """Pack `compute` ("bfloat16" or "int8") weights from now on for kernel `name` (one of
+    available_dot_kernels), or "auto": the fastest of the active level. Weights already packed
+    keep theirs. For tests and A/B benchmarks; an unknown name or one this CPU cannot run raises
+    ValueError."""
     _C.set_dot_kernel(compute, name)
 
 

@@ -64,10 +64,10 @@ def test_int8_compute_is_bit_exact_on_every_level(M, N, K, threads):
     qw, sw = quantize_rows(w)
     s = (qx.long() @ qw.long().T).numpy().astype(np.float32)      # exact int32 sums
     expected = torch.from_numpy(s * (sx.numpy() * sw.numpy().T))
-    lin = native.PackedLinear(w, "int8", "int8")
     for path in paths("int8"):
-        with running_on("int8", path):
-            got = lin(x, threads=threads)
+        with running_on("int8", path):           # a weight keeps the kernels it is packed with
+            lin = native.PackedLinear(w, "int8", "int8")
+        got = lin(x, threads=threads)
         assert torch.equal(got, expected), path
 
 
@@ -82,12 +82,13 @@ def test_each_dot_kernel_matches_the_reference_at_batch_1_to_14(compute, kernel)
     g = torch.Generator().manual_seed(7)
     N, K = 40, 200
     w = torch.randn(N, K, generator=g)
-    lin = native.PackedLinear(w, compute, compute)
+    with running_on(compute, ("kernel", kernel)):
+        assert native.dot_kernel(compute) == kernel
+        lin = native.PackedLinear(w, compute, compute)
+    assert lin.kernel == kernel                  # kept after the setting is back to auto
     for M in range(1, 15):
         x = torch.randn(M, K, generator=g)
-        with running_on(compute, ("kernel", kernel)):
-            assert native.dot_kernel(compute) == kernel
-            got = lin(x)
+        got = lin(x)
         if compute == "int8":
             qx, sx = quantize_rows(x)
             qw, sw = quantize_rows(w)
@@ -105,11 +106,11 @@ def test_bf16_compute_rounds_activations_and_weights_only(M, N, K):
     w, x = torch.randn(N, K, generator=g), torch.randn(M, K, generator=g)
     b = torch.randn(N, generator=g)
     ref = x.bfloat16().double() @ w.bfloat16().double().T + b.double()
-    lin = native.PackedLinear(w, "bfloat16", "bfloat16")
-    assert lin._impl.layout == "pairs"
     for path in paths("bfloat16"):
         with running_on("bfloat16", path):
-            got = lin(x, b)
+            lin = native.PackedLinear(w, "bfloat16", "bfloat16")
+        assert lin._impl.layout == "pairs"
+        got = lin(x, b)
         torch.testing.assert_close(got.double(), ref, atol=1e-5 * (1 + K ** 0.5), rtol=1e-5)
 
 
@@ -121,11 +122,11 @@ def test_experts_agree_across_levels_and_stay_near_fp32(compute):
     w_out = torch.randn(E, D, H, generator=g) / H ** 0.5
     x, ids, rw = torch.randn(14, D, generator=g), torch.tensor([2, 0]), torch.tensor([0.7, 0.3])
     fp32 = native.PackedExperts(w_in, b_in, w_out)(x, ids, rw)
-    packed = native.PackedExperts(w_in, b_in, w_out, compute, compute)
     outs = {}
     for path in paths(compute):
         with running_on(compute, path):
-            outs[path] = packed(x, ids, rw)
+            packed = native.PackedExperts(w_in, b_in, w_out, compute, compute)
+        outs[path] = packed(x, ids, rw)
     for path, out in outs.items():
         # Paths differ only in summation order and in the SiLU's expf (generic vs vector).
         torch.testing.assert_close(out, outs[("level", "generic")], atol=2e-3, rtol=2e-3,

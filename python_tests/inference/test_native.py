@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 import mode
 from mode import _C
 from mode.inference import native as kernels
+from conftest import random_cond, tiny_config
 from mode.nn import SwiGLUExperts, swiglu_reference
 
 
@@ -191,15 +192,16 @@ def test_packed_experts_equal_the_reference(T, D, H, E, dtype, threads, data):
     weights = torch.rand(k) + 0.1
     w_in, b_in, w_out = bank(E, D, H, seed=T * 7 + H)
     x = torch.randn(T, D)
-    packed = kernels.PackedExperts(w_in, b_in, w_out, dtype)
     rounded = (stored(w_in, dtype), stored(w_out, dtype))
     ref = loop_reference(x, rounded[0], b_in, rounded[1], ids, weights)
     for isa_name in kernels.available_isas():
         kernels.set_kernel_isa(isa_name)
         try:
-            got = packed(x, ids, weights, threads=threads)
+            packed = kernels.PackedExperts(w_in, b_in, w_out, dtype)
         finally:
             kernels.set_kernel_isa("auto")
+        assert packed.kernel == isa_name or (isa_name == "amx" and packed.kernel == "avx512")
+        got = packed(x, ids, weights, threads=threads)
         tol = 2e-5 * (1 + ref.abs().max().item() if T else 1)
         torch.testing.assert_close(got.double(), ref, atol=tol, rtol=1e-4)
 
@@ -320,3 +322,30 @@ def test_packed_kernels_trace_under_torch_compile():
     got = torch.compile(f, fullgraph=True, backend="eager")(x)
     torch.testing.assert_close(got, f(x))
     torch.library.opcheck(torch.ops.mode.packed_experts.default, (x, experts._handle, ids, w))
+
+
+def test_a_packed_weight_keeps_the_kernels_it_was_packed_with():
+    """The kernel set is chosen when a weight is packed and kept with it: switching the level
+    afterwards changes neither the kernel a packed weight names nor a bit of its output, and a
+    compile_cached model built at one level keeps sampling as it did there."""
+    g = torch.Generator().manual_seed(11)
+    w, x = torch.randn(40, 70, generator=g), torch.randn(5, 70, generator=g)
+    cfg = tiny_config(n_layers=2)
+    model = mode.MoDE(cfg).eval()
+    cond = random_cond(cfg, 2)
+    noise = torch.randn(2, cfg.action_horizon, cfg.action_dim)
+    top = kernels.available_isas()[-1]
+    try:
+        kernels.set_kernel_isa("generic")
+        lins = {c: kernels.PackedLinear(w, c, c) for c in ("float32", "bfloat16", "int8")}
+        early = {c: lin(x) for c, lin in lins.items()}
+        cached = mode.compile_cached(model)
+        sampled = cached.sample(cond, noise)
+        kernels.set_kernel_isa(top)
+        for c, lin in lins.items():
+            assert lin.kernel == "generic"
+            assert torch.equal(lin(x), early[c]), c
+            assert kernels.PackedLinear(w, c, c).kernel == kernels.dot_kernel(c)
+        assert torch.equal(cached.sample(cond, noise), sampled)
+    finally:
+        kernels.set_kernel_isa("auto")
