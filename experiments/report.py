@@ -492,7 +492,7 @@ def demo_text(summaries: list[dict]) -> str:
             f"`compile_cached` speed-up. Runs measured (`docs/demo/`, each run's own summary; "
             f"success over MT10, {d['episodes']} episodes, one seed; chunk latency at batch 1):\n\n"
             "| CPU | commit | training | train min | total min | MT10 success | PyTorch ms | "
-            "compiled ms |\n|---|---|---|---:|---:|---:|---:|---:|\n")
+            "compiled ms (precision; fp32 before 'auto') |\n|---|---|---|---:|---:|---:|---:|---:|\n")
     order = fixed + [s for s in summaries if s not in fixed]
     for s in order:
         lat = s["latency"]
@@ -501,7 +501,8 @@ def demo_text(summaries: list[dict]) -> str:
         text += (f"| {s['cpu']['model']} ({s['cpu']['cores']} cores, {s['cpu']['kernel_isa']}) "
                  f"| {(s['commit'] or '?')[:7]} | {how} | {s['train_minutes']:.1f} | "
                  f"{s['timings']['total_s'] / 60:.1f} | {s['success_mean']:.2f} | "
-                 f"{lat['pytorch_ms']:.1f} | {lat['compile_cached_ms']:.1f} |\n")
+                 f"{lat['pytorch_ms']:.1f} | {lat['compile_cached_ms']:.1f}"
+                 f"{' (' + lat['compile_cached_precision'] + ')' if 'compile_cached_precision' in lat else ''} |\n")
     per_task = ", ".join(f"{t.removesuffix('-v3')} {r:.2f}" for t, r in sorted(tasks.items()))
     return text + f"\nPer task in the first row: {per_task}."
 

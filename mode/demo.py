@@ -126,6 +126,8 @@ def run_demo(out: str | Path = "mode-demo", tasks: str = "mt10", demos_per_task:
     obs = policy_obs(env.reset(0), env.instruction)
     env.close()
     speed = chunk_latency(policy, fast, obs)
+    speed["compile_cached_precision"] = fast.fast.compute        # precision="auto"'s choice
+    speed["compile_cached_deviation"] = fast.fast.choice.deviation if fast.fast.choice else 0.0
     timings["total_s"] = time.perf_counter() - t_start
 
     print()
@@ -133,7 +135,9 @@ def run_demo(out: str | Path = "mode-demo", tasks: str = "mt10", demos_per_task:
     print()
     print(f"predict_action_chunk, batch 1, {policy.config.steps} DDIM steps: PyTorch "
           f"{speed['pytorch_ms']:.2f} ms, compile_cached {speed['compile_cached_ms']:.2f} ms "
-          f"({speed['speedup']:.1f}x faster)")
+          f"({speed['speedup']:.1f}x faster; precision='auto' chose "
+          f"{speed['compile_cached_precision']}, deviation "
+          f"{speed['compile_cached_deviation']:.1e} from float32 on its probe)")
     print(f"wall time: collect {timings['collect_s']:.0f} s, train {timings['train_s']:.0f} s, "
           f"evaluate {timings['eval_s']:.0f} s, total {timings['total_s']:.0f} s")
     print(f"results: {out / 'eval' / 'eval_info.json'}, {out / 'eval' / 'success.png'}")

@@ -20,10 +20,14 @@ def test_mode_bench_small_preset(tmp_path, capsys):
                          "compile_cached bfloat16", "compile_cached int8",
                          "compile_cached bfloat16 compute", "compile_cached int8 compute"}
     assert rows["pytorch uncached"]["speedup_chunk_vs_uncached"] == 1.0
-    assert rows["compile_cached float32"]["max_abs_err_vs_uncached"] <= 1e-4
-    assert rows["pytorch cached fp32"]["max_abs_err_vs_uncached"] <= 1e-4
+    # Every row within its format's bound (measured here: fp32 2.4e-7, bf16 weights 8e-4, int8
+    # weights 3.1e-3, bf16 compute 9.5e-4, W8A8 4.5e-3; the bounds leave about 7-10x).
+    bounds = {"pytorch uncached": 0.0, "pytorch cached fp32": 1e-4, "compile_cached float32": 1e-4,
+              "compile_cached bfloat16": 1e-2, "compile_cached int8": 3e-2,
+              "compile_cached bfloat16 compute": 1e-2, "compile_cached int8 compute": 3e-2}
+    for method, bound in bounds.items():
+        assert rows[method]["max_abs_err_vs_uncached"] <= bound, (method, rows[method])
     assert rows["compile_cached int8"]["weight_bytes"] < rows["compile_cached float32"]["weight_bytes"]
-    assert rows["compile_cached int8 compute"]["max_abs_err_vs_uncached"] < 0.1
     for r in rows.values():
         assert 0 < r["step"]["median_s"] < r["chunk"]["median_s"]
     printed = capsys.readouterr().out

@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from .edm import EDM
+from .rtc import Inpaint
 
 SCHEDULES = ("exponential", "karras", "linear")
 
@@ -50,9 +51,13 @@ def ddim(denoiser: Callable[[Tensor, Tensor], Tensor], x: Tensor, sigmas: Tensor
                                                            device=x.device)), x, sigmas)
 
 
-def ddim_steps(denoise_step: Callable[[Tensor, int], Tensor], x: Tensor, sigmas: Tensor) -> Tensor:
+def ddim_steps(denoise_step: Callable[[Tensor, int], Tensor], x: Tensor, sigmas: Tensor,
+               inpaint: Inpaint | None = None) -> Tensor:
     """ddim with a denoiser addressed by step index, denoise_step(x, i) = D(x; sigmas[i]) (the
-    cached model, whose constants are per step)."""
+    cached model, whose constants are per step). `inpaint` pins a prefix of the chunk at every
+    noise level, the start included (real-time chunking, mode.diffusion.rtc)."""
+    if inpaint is not None:
+        x = inpaint.apply(x, float(sigmas[0]))
     for i in range(len(sigmas) - 1):
         s, s_next = float(sigmas[i]), float(sigmas[i + 1])
         d = denoise_step(x, i)
@@ -61,6 +66,8 @@ def ddim_steps(denoise_step: Callable[[Tensor, int], Tensor], x: Tensor, sigmas:
         else:
             r = s_next / s
             x = r * x + (1 - r) * d
+        if inpaint is not None:
+            x = inpaint.apply(x, s_next)
     return x
 
 
@@ -105,13 +112,13 @@ def nonfinite_rows(t: Tensor, most: int = 5) -> list[int]:
 
 def sample(model: Any, cond: dict[str, Tensor], noise: Tensor, steps: int = 10,
            schedule: str = "exponential", sigma_min: float = 1e-3, sigma_max: float = 80.0,
-           edm: EDM | None = None) -> Tensor:
+           edm: EDM | None = None, inpaint: Inpaint | None = None) -> Tensor:
     """Reference DDIM sampling of action chunks with a MoDE model in eval mode.
 
     noise: standard normal [B, chunk, action_dim]; it is scaled by sigma_max here. Returns actions
     [B, chunk, action_dim]. The same noise always gives the same actions. A NaN or inf in the
     conditioning is a ValueError naming the key and batch index; non-finite actions are an
-    error, never returned.
+    error, never returned. `inpaint` pins a prefix (real-time chunking, mode.diffusion.rtc).
     """
     if getattr(model, "training", False):
         raise ValueError("sample: the model is in training mode (dropout, sampled routing); "
@@ -122,5 +129,7 @@ def sample(model: Any, cond: dict[str, Tensor], noise: Tensor, steps: int = 10,
     edm = edm or EDM.for_model(model)
     sigmas = get_sigmas(schedule, steps, sigma_min, sigma_max)
     with torch.inference_mode():
-        return check_finite_actions(ddim(lambda x, s: edm.denoise(model, x, s, cond)[0],
-                                         noise * sigmas[0].item(), sigmas))
+        B = noise.shape[0]
+        step = lambda x, i: edm.denoise(model, x, torch.full(  # noqa: E731
+            (B,), float(sigmas[i]), dtype=x.dtype, device=x.device), cond)[0]
+        return check_finite_actions(ddim_steps(step, noise * sigmas[0].item(), sigmas, inpaint))

@@ -12,7 +12,14 @@ How chunks meet (`join`), for the action of step t among the chunks that cover t
 - "ensemble": ACT's temporal ensembling: a weighted mean over every chunk that covers t with
   weights exp(-m * i), i = 0 for the oldest (m = `ensemble_decay`; ACT uses 0.01);
 - "blend": a linear cross-fade over the first `overlap` steps after a takeover,
-  (1 - a) * previous + a * newest with a = (j + 1) / (overlap + 1) at the j-th step.
+  (1 - a) * previous + a * newest with a = (j + 1) / (overlap + 1) at the j-th step;
+- "rtc": real-time chunking: each chunk is computed knowing the actions the robot executes
+  meanwhile. The request passes the current chunk's remaining actions (prev_chunk_left_over)
+  and inference_delay d, the number of control steps the computation takes: at least `lead`,
+  and the most any chunk so far took to arrive (measured in control steps), capped at
+  n_action_steps. The new chunk's first d actions continue the current chunk (inpainting,
+  mode.diffusion.rtc) and it switches in at its takeover. Needs d <= n_action_steps <= chunk - d
+  (LeRobot's rule); the policy must support it (supports_rtc()).
 
 A chunk that is not ready when it should take over (`on_late`): "continue" keeps executing the
 previous chunk (whose actions reach further than its horizon) and hands over when the new one
@@ -36,7 +43,7 @@ from torch import Tensor
 
 from ..diffusion.sampling import nonfinite_rows
 
-JOINS = ("switch", "ensemble", "blend")
+JOINS = ("switch", "ensemble", "blend", "rtc")
 ON_LATE = ("continue", "wait")
 
 
@@ -120,6 +127,16 @@ class AsyncPolicy:
             raise ValueError(f"overlap={overlap!r}: blending needs 1 <= overlap and lead + "
                              f"n_action_steps + overlap <= chunk ({T}): the previous chunk must "
                              "reach the end of the cross-fade")
+        if join == "rtc":
+            supports = getattr(policy, "supports_rtc", None)
+            if not callable(supports) or not supports():
+                raise ValueError(f"join='rtc': {type(policy).__name__} does not support real-time "
+                                 "chunking (supports_rtc)")
+            if not lead <= n <= T - lead:
+                raise ValueError(f"join='rtc' needs lead <= n_action_steps <= chunk - lead (a new "
+                                 f"chunk continues {lead} actions of the previous one and must "
+                                 f"reach past its own execution), got lead={lead}, "
+                                 f"n_action_steps={n}, chunk={T}")
         if join == "ensemble" and not (isinstance(ensemble_decay, (int, float))
                                        and math.isfinite(ensemble_decay) and ensemble_decay >= 0):
             raise ValueError(f"ensemble_decay={ensemble_decay!r}: must be a finite number >= 0")
@@ -152,6 +169,8 @@ class AsyncPolicy:
             self._error: BaseException | None = None
             self.stalls = 0          # steps whose action waited for the background thread
             self.stall_s = 0.0
+            self.arrival_steps: list[int] = []   # control steps each chunk took to arrive
+            self.rtc_delays: list[int] = []      # the inference_delay each rtc request passed
 
     def close(self) -> None:
         """Stop the background thread; the runner cannot be used afterwards."""
@@ -190,7 +209,8 @@ class AsyncPolicy:
             t = self._t
             if self._pending is None and t >= self._next_takeover - self.lead:
                 takeover = max(self._next_takeover, t)
-                future = self._executor.submit(self.policy.predict_action_chunk, _snapshot(obs))
+                future = self._executor.submit(self.policy.predict_action_chunk, _snapshot(obs),
+                                               **self._rtc_arguments(t))
                 self._pending = (future, t, takeover)
                 self._next_takeover = takeover + self.n_action_steps
             self._collect(t)
@@ -222,12 +242,27 @@ class AsyncPolicy:
                                    f"failed on the background thread: {type(err).__name__}: "
                                    f"{err}") from err
         actions = future.result()
+        self.arrival_steps.append(t - start)
         self._chunks.append(_Chunk(start, max(takeover, t), actions))
+
+    def _rtc_arguments(self, t: int) -> dict[str, Any]:
+        """join='rtc': the remaining actions of the newest chunk covering step t and the delay
+        to pin (see the module docstring); {} otherwise and for the first chunk."""
+        if self.join != "rtc":
+            return {}
+        live = [c for c in self._chunks if c.start <= t < c.start + c.actions.shape[-2]]
+        if not live:
+            return {}
+        left = live[-1].actions[..., t - live[-1].start:, :].clone()
+        measured = max(self.arrival_steps, default=0)
+        delay = min(max(self.lead, measured), self.n_action_steps, left.shape[-2])
+        self.rtc_delays.append(delay)
+        return {"inference_delay": delay, "prev_chunk_left_over": left}
 
     def _action(self, t: int) -> Tensor:
         live = [c for c in self._chunks if c.covers(t)]     # oldest first
         newest = live[-1]
-        if self.join == "switch" or len(live) == 1:
+        if self.join in ("switch", "rtc") or len(live) == 1:
             return newest.at(t).clone()
         if self.join == "ensemble":
             w = torch.exp(-self.ensemble_decay * torch.arange(len(live), dtype=torch.float64))

@@ -14,13 +14,15 @@ from typing import Any, Callable, Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
-from ..diffusion import ddim_steps, get_sigmas
+from ..diffusion import Inpaint, ddim_steps, get_sigmas
 from ..diffusion.sampling import check_finite, check_finite_actions, check_noise
 from ..nn import MoDE
 from . import native
 from .action_queue import ActionQueue
 from .folds import CachedDenoiser, NativeCachedDenoiser, TorchCachedDenoiser
 from .route_table import RouteTable, check_cacheable
+from .precision import (PRECISIONS, TOLERANCE, check_tolerance, choose, certify_failure,
+                        deviation, probe_conditioning, reference)
 from .threads import ThreadGovernor
 
 BACKENDS = ("native", "torch")
@@ -113,6 +115,11 @@ class CachedMoDE:
         self.sigmas = get_sigmas(schedule, steps, sigma_min, sigma_max)
         self.rebuilds = 0
         self.governor = ThreadGovernor(threads) if backend == "native" else None
+        # Set by compile_cached: what precision="auto" measured, and the certify check.
+        self.choice = None
+        self.tolerance = TOLERANCE
+        self.certify_pending = False
+        self.certified: float | None = None
         self._build()
 
     def _weights_fingerprint(self) -> tuple:
@@ -146,10 +153,19 @@ class CachedMoDE:
         """The native blocks (backend "native"), one callable per transformer block."""
         return getattr(self.denoiser, "native", [])
 
-    def sample(self, cond: dict[str, Tensor], noise: Tensor) -> Tensor:
+    def sample(self, cond: dict[str, Tensor], noise: Tensor, inpaint: Inpaint | None = None
+               ) -> Tensor:
         """noise: standard normal [B, chunk, action_dim] -> actions [B, chunk, action_dim].
         NaN / inf in cond is a ValueError naming the key and batch index; non-finite actions
-        are a FloatingPointError, never returned."""
+        are a FloatingPointError, never returned. `inpaint` pins a prefix of the chunk
+        (real-time chunking, mode.diffusion.rtc): the routes are those of the step, as always.
+        With compile_cached(certify=True) the first call is also checked against float32."""
+        if self.certify_pending:
+            return self._certified(cond, noise, inpaint)
+        return self._sample(cond, noise, inpaint)
+
+    def _sample(self, cond: dict[str, Tensor], noise: Tensor, inpaint: Inpaint | None
+                ) -> Tensor:
         check_noise(self.cfg, noise)
         self.model.check_inputs(noise, torch.zeros(noise.shape[0]), cond)
         check_finite(cond)
@@ -157,7 +173,23 @@ class CachedMoDE:
         with torch.inference_mode():
             cond_tokens = self.denoiser.cond_tokens(cond)
             return check_finite_actions(ddim_steps(lambda x, i: self._step(x, cond_tokens, i),
-                                                   noise * self.sigmas[0].item(), self.sigmas))
+                                                   noise * self.sigmas[0].item(), self.sigmas,
+                                                   inpaint))
+
+    def _certified(self, cond: dict[str, Tensor], noise: Tensor, inpaint: Inpaint | None
+                   ) -> Tensor:
+        """_sample(), compared once with the float32 PyTorch sampler on the same inputs:
+        ValueError beyond the tolerance (compile_cached(certify=True)); `certified` keeps the
+        deviation measured."""
+        out = self._sample(cond, noise, inpaint)
+        name, steps, lo, hi = self.schedule
+        ref = reference(self.model, (name, steps, lo, hi), cond, noise, inpaint)
+        dev = deviation(out, ref)
+        self.certified = dev
+        if dev > self.tolerance:
+            raise certify_failure(self.compute, dev, self.tolerance)
+        self.certify_pending = False
+        return out
 
     def _step(self, x: Tensor, cond_tokens: Tensor, i: int) -> Tensor:
         """D(x; sigma_i) on the governor's thread count (native) or torch's (torch backend)."""
@@ -168,8 +200,10 @@ class CachedMoDE:
 
     def __repr__(self) -> str:
         name, steps, lo, hi = self.schedule
+        how = f", auto: {self.choice}" if self.choice is not None else ""
         return (f"CachedMoDE(schedule={name!r}, steps={steps}, sigma=[{lo}, {hi}], "
-                f"weights={self.weights!r}, compute={self.compute!r}, backend={self.backend!r})")
+                f"weights={self.weights!r}, compute={self.compute!r}, backend={self.backend!r}"
+                f"{how})")
 
 
 @runtime_checkable
@@ -182,52 +216,102 @@ class ChunkPolicy(Protocol):
     config: Any
 
     def predict_with(self, obs: dict[str, Any], noise: Tensor | None,
-                     sampler: Callable[[dict[str, Tensor], Tensor], Tensor]) -> Tensor: ...
+                     sampler: Callable[..., Tensor], inference_delay: int = 0,
+                     prev_chunk_left_over: Tensor | None = None) -> Tensor: ...
 
 
 class CachedPolicy(ActionQueue):
-    """compile_cached(policy): the policy's encoders with the cached denoiser; the schedule
-    defaults to the policy's own sampling settings."""
+    """compile_cached(policy): the policy's encoders with the cached denoiser `fast` (a
+    CachedMoDE on the policy's own sampling schedule)."""
 
-    def __init__(self, policy: ChunkPolicy, **kwargs: Any):
-        cfg = policy.config
-        kwargs = {"steps": cfg.steps, "schedule": cfg.schedule, "sigma_min": cfg.sigma_min,
-                  "sigma_max": cfg.sigma_max, **{k: v for k, v in kwargs.items() if v is not None}}
+    def __init__(self, policy: ChunkPolicy, fast: CachedMoDE):
         self.policy = policy
-        self.fast = CachedMoDE(policy.model, **kwargs)
-        self.n_action_steps = cfg.n_action_steps
+        self.fast = fast
+        self.n_action_steps = policy.config.n_action_steps
         self.reset()
+
+    def __repr__(self) -> str:
+        return f"CachedPolicy({self.fast!r})"
 
     @property
     def config(self) -> Any:
         """The policy's configuration (its sampling settings, chunk and action sizes)."""
         return self.policy.config
 
-    def predict_action_chunk(self, obs: dict[str, Any], noise: Tensor | None = None) -> Tensor:
-        return self.policy.predict_with(obs, noise, self.fast.sample)
+    def supports_rtc(self) -> bool:
+        """Real-time chunking by inpainting on the cached path (see MoDEPolicy)."""
+        return True
+
+    def predict_action_chunk(self, obs: dict[str, Any], noise: Tensor | None = None,
+                             inference_delay: int = 0,
+                             prev_chunk_left_over: Tensor | None = None) -> Tensor:
+        """The policy's predict_action_chunk through the cached model: the same arguments
+        (LeRobot's real-time chunking ones included) and, for the same noise, the same actions
+        to float tolerance."""
+        return self.policy.predict_with(obs, noise, self.fast.sample,
+                                        inference_delay=inference_delay,
+                                        prev_chunk_left_over=prev_chunk_left_over)
 
 
 def compile_cached(model: Any, steps: int | None = None, schedule: str | None = None,
                    sigma_min: float | None = None, sigma_max: float | None = None,
                    weights: str | None = None, backend: str = "native",
                    threads: int | str = "auto", dtype: str | None = None,
-                   compute: str | None = None) -> Any:
+                   compute: str | None = None, precision: str | None = None,
+                   certify: bool = False, tolerance: float = TOLERANCE) -> Any:
     """Precompute the experts of every denoising step and return a fast inference object.
 
     For a MoDE model: a CachedMoDE (schedule defaults: 10 steps, exponential, sigma in
     [1e-3, 80]). For a policy (a ChunkPolicy, e.g. MoDEPolicy): a CachedPolicy with the same
     predict_action_chunk / select_action, whose schedule defaults to the policy's own sampling
-    settings. `weights`: "float32" (default), "bfloat16" or "int8" storage (see CachedMoDE;
-    `dtype` is an alias); `compute`: "float32" (default), "bfloat16" or "int8" (see CachedMoDE). Raises NotCacheableError (a ValueError) for token routing and the
-    baselines instead of silently falling back.
+    settings. Raises NotCacheableError (a ValueError) for token routing and the baselines instead
+    of silently falling back.
+
+    `precision` is the one knob: "auto" (the default) takes the fastest compute this CPU has
+    among "int8", "bfloat16" and "float32" whose actions on a probe of the model's inputs stay
+    within `tolerance` of float32 (mode.inference.precision; the choice and its deviation are in
+    `repr` and `.choice`, and logged); "float32", "bfloat16" or "int8" pick one. `weights` /
+    `compute` (/ `dtype`, an alias of weights) are explicit overrides for benchmarks (see
+    CachedMoDE), and giving them with `precision` is an error. `certify=True` compares the first
+    real chunk with the float32 PyTorch sampler and raises ValueError beyond `tolerance`.
     """
+    explicit = weights is not None or compute is not None or dtype is not None
+    if precision is not None and explicit:
+        raise ValueError(f"precision={precision!r} and weights/compute/dtype both given: "
+                         "precision is the one knob; weights/compute are explicit overrides")
+    if precision is not None and precision not in PRECISIONS:
+        raise ValueError(f"precision={precision!r}: must be one of {list(PRECISIONS)}")
+    tolerance = check_tolerance(tolerance)
+    if precision is None:
+        precision = "float32" if explicit or backend != "native" else "auto"
+    if precision == "auto" and backend != "native":
+        raise ValueError("precision='auto' chooses among the native kernels; with "
+                         "backend='torch' give precision='float32' or 'bfloat16'")
+    if not explicit and precision != "auto":
+        weights, compute = precision, (None if backend != "native" else precision)
     weights = resolve_weights(weights, dtype, compute)
-    if not isinstance(model, MoDE) and isinstance(model, ChunkPolicy):
-        return CachedPolicy(model, steps=steps, schedule=schedule, sigma_min=sigma_min,
-                            sigma_max=sigma_max, weights=weights, backend=backend,
-                            threads=threads, compute=compute)
-    return CachedMoDE(model, steps=10 if steps is None else steps,
-                      schedule=schedule or "exponential",
-                      sigma_min=1e-3 if sigma_min is None else sigma_min,
-                      sigma_max=80.0 if sigma_max is None else sigma_max,
-                      weights=weights, backend=backend, threads=threads, compute=compute)
+    is_policy = not isinstance(model, MoDE) and isinstance(model, ChunkPolicy)
+    net = model.model if is_policy else model
+    if is_policy:
+        cfg = model.config
+        steps = cfg.steps if steps is None else steps
+        schedule, sigma_min, sigma_max = (schedule or cfg.schedule,
+                                          cfg.sigma_min if sigma_min is None else sigma_min,
+                                          cfg.sigma_max if sigma_max is None else sigma_max)
+    sched = dict(steps=10 if steps is None else steps, schedule=schedule or "exponential",
+                 sigma_min=1e-3 if sigma_min is None else sigma_min,
+                 sigma_max=80.0 if sigma_max is None else sigma_max)
+    choice = None
+    if precision == "auto":
+        check_cacheable(net)
+        probe = getattr(model, "probe_conditioning", None) if is_policy else None
+        cond = probe() if callable(probe) else probe_conditioning(net.cfg)
+        fast, choice = choose(lambda c: CachedMoDE(net, **sched, weights=c, compute=c,
+                                                   backend=backend, threads=threads),
+                              net, tuple(sched[k] for k in ("schedule", "steps", "sigma_min",
+                                                             "sigma_max")), cond, tolerance)
+    else:
+        fast = CachedMoDE(net, **sched, weights=weights, backend=backend, threads=threads,
+                          compute=compute)
+    fast.choice, fast.tolerance, fast.certify_pending = choice, tolerance, bool(certify)
+    return CachedPolicy(model, fast) if is_policy else fast

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from ..diffusion import get_sigmas
+from ..diffusion import RTC_SCHEDULES, get_sigmas
 from ..nn.registry import DenoiserConfig, architecture_of, config_from_dict
 from ..nn.registry import preset as denoiser_preset
 from ..utils.validation import DictConfig, check_finite_numbers, check_ints
@@ -52,6 +52,13 @@ class PolicyConfig(DictConfig):
     """Actions executed from each predicted chunk before replanning (the paper: the whole chunk)."""
     shift_pad: int = 4
     """DrQ random-shift padding in training (0 disables)."""
+    rtc_schedule: str = "hard"
+    """Real-time chunking (predict_action_chunk with inference_delay and prev_chunk_left_over):
+    how the previous chunk's remaining actions are pinned, "hard" (the first inference_delay
+    actions exactly; default), "linear", "exp" or "ones" (mode.diffusion.rtc)."""
+    rtc_horizon: int = 0
+    """The soft schedules' horizon: how many leading actions of a new chunk follow the previous
+    chunk at all (0: as many as are left over)."""
     state_norm: str = "mean_std"
     """How states (and goal states) are normalised: "mean_std" (mode's default) or "min_max"
     to [-1, 1] (LeRobot's diffusion-policy default for states). Actions are always min-max."""
@@ -66,7 +73,7 @@ class PolicyConfig(DictConfig):
 
         check_ints(self, ("action_dim", "image_size", "task_dim", "steps", "n_action_steps",
                           "format_version"))
-        check_ints(self, ("state_dim", "shift_pad"), minimum=0)
+        check_ints(self, ("state_dim", "shift_pad", "rtc_horizon"), minimum=0)
         check_finite_numbers(self, ("sigma_min", "sigma_max"))
         try:                  # the sampler's own checks, at load time rather than first use
             get_sigmas(self.schedule, self.steps, self.sigma_min, self.sigma_max)
@@ -74,6 +81,8 @@ class PolicyConfig(DictConfig):
             raise ValueError(f"PolicyConfig: {e}") from None
         if self.goal not in GOALS:
             fail("goal", f"must be one of {GOALS}")
+        if self.rtc_schedule not in RTC_SCHEDULES:
+            fail("rtc_schedule", f"must be one of {RTC_SCHEDULES}")
         if self.state_norm not in STATE_NORMS:
             fail("state_norm", f"must be one of {STATE_NORMS}")
         if self.state_key is None and not self.cameras:

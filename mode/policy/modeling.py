@@ -23,7 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from ..data.normalize import NormStats
-from ..diffusion import EDM, sample
+from ..diffusion import EDM, Inpaint, make_inpaint, sample
 from ..inference import ActionQueue
 from ..nn.encoders import FiLMResNet, random_shift
 from ..nn.registry import build_denoiser
@@ -237,29 +237,46 @@ class MoDEPolicy(ActionQueue, nn.Module):
                              mask_total=mask_total,
                              dim_mask=self.stats.action_dim_mask(member, B))
 
+    def supports_rtc(self) -> bool:
+        """Real-time chunking: predict_action_chunk takes LeRobot's inference_delay and
+        prev_chunk_left_over (inpainting, any trained policy; mode.diffusion.rtc)."""
+        return True
+
     @torch.no_grad()
-    def predict_action_chunk(self, obs: dict[str, Any], noise: Tensor | None = None) -> Tensor:
-        """[B, chunk, action_dim] actions in environment units; `noise` makes it deterministic."""
+    def predict_action_chunk(self, obs: dict[str, Any], noise: Tensor | None = None,
+                             inference_delay: int = 0,
+                             prev_chunk_left_over: Tensor | None = None) -> Tensor:
+        """[B, chunk, action_dim] actions in environment units; `noise` makes it deterministic.
+
+        Real-time chunking: with prev_chunk_left_over ([B, T_prev, action_dim] or [T_prev,
+        action_dim], environment units: the previous chunk's actions from this observation's step
+        on, which the robot executes while this chunk is computed) and inference_delay d, the
+        first d actions continue it (config.rtc_schedule: exactly, by default)."""
         cfg = self.config
-        return self.predict_with(obs, noise, lambda cond, n: sample(
+        return self.predict_with(obs, noise, lambda cond, n, inpaint=None: sample(
             self.model, cond, n, steps=cfg.steps, schedule=cfg.schedule,
-            sigma_min=cfg.sigma_min, sigma_max=cfg.sigma_max, edm=self.edm))
+            sigma_min=cfg.sigma_min, sigma_max=cfg.sigma_max, edm=self.edm, inpaint=inpaint),
+            inference_delay=inference_delay, prev_chunk_left_over=prev_chunk_left_over)
 
     @torch.no_grad()
     def predict_with(self, obs: dict[str, Any], noise: Tensor | None,
-                     sampler: Callable[[dict[str, Tensor], Tensor], Tensor]) -> Tensor:
-        """Encode (in eval mode), sample normalised actions with `sampler`, un-normalise.
-        Accepts the inference forms of the module docstring; unbatched in, unbatched out."""
+                     sampler: Callable[..., Tensor], inference_delay: int = 0,
+                     prev_chunk_left_over: Tensor | None = None) -> Tensor:
+        """Encode (in eval mode), sample normalised actions with `sampler(cond, noise[,
+        inpaint])`, un-normalise. Accepts the inference forms of the module docstring; unbatched
+        in, unbatched out. A previous chunk to continue becomes an Inpaint (mode.diffusion.rtc)."""
         obs, batched = self.prepare_observation(obs)
         B = self.check_observation(obs)
         cfg = self.config
         if noise is None:
             noise = torch.randn(B, cfg.model.action_horizon, cfg.action_dim,
                                 device=self.model_device)
+        inpaint = self._inpaint(obs, noise, inference_delay, prev_chunk_left_over)
         was_training = self.training
         self.eval()
         try:
-            out = sampler(self.encode(obs), noise)
+            cond = self.encode(obs)
+            out = sampler(cond, noise) if inpaint is None else sampler(cond, noise, inpaint)
         finally:
             self.train(was_training)
         member = self._member(obs)
@@ -267,6 +284,69 @@ class MoDEPolicy(ActionQueue, nn.Module):
         if member is not None and bool((member == member.reshape(-1)[0]).all()):
             actions = actions[..., : int(self.stats.action_dims[member.reshape(-1)[0]])]
         return actions if batched else actions[0]
+
+    @torch.no_grad()
+    def probe_conditioning(self, batch: int = 8, seed: int = 0) -> dict[str, Tensor]:
+        """The denoiser conditioning of `batch` observations drawn from the policy's own
+        statistics: states (and goal states) shift + scale * N(0, 1) per dimension, its tasks in
+        turn, random camera images, the mixture's members in turn. compile_cached's
+        precision="auto" measures each precision on it."""
+        cfg = self.config
+        g = torch.Generator().manual_seed(seed)
+        obs: dict[str, Any] = {}
+        member = None
+        if self.stats.is_mixture:
+            member = torch.arange(batch) % self.stats.n_members
+            obs["dataset_id"] = member
+
+        def draw(key: str) -> Tensor:
+            shift, scale = self.stats.state_affine(key, cfg.state_norm)
+            z = torch.randn(batch, cfg.state_dim, generator=g)
+            rows = [t if t.dim() == 1 else t[member] for t in (shift, scale)]
+            return (rows[0] + rows[1] * z[..., : rows[0].shape[-1]]).float()
+
+        if cfg.state_key:
+            obs["observation.state"] = draw(cfg.state_key)
+        for cam in cfg.cameras:
+            obs[f"observation.images.{cam}"] = torch.randint(
+                0, 256, (batch, 3, cfg.image_size, cfg.image_size), generator=g, dtype=torch.uint8)
+        if cfg.goal == "state":
+            obs["observation.goal"] = draw(cfg.state_key)
+        else:
+            tasks = cfg.task_vocab or cfg.task_names or ["pick up the object"]
+            obs["task"] = [tasks[i % len(tasks)] for i in range(batch)]
+        was_training = self.training
+        self.eval()
+        try:
+            return self.encode(obs)
+        finally:
+            self.train(was_training)
+
+    def _inpaint(self, obs: dict[str, Any], noise: Tensor, delay: int, prev: Any
+                 ) -> Inpaint | None:
+        """The previous chunk's remaining actions, normalised, as an Inpaint (None: no RTC)."""
+        isint = isinstance(delay, int) and not isinstance(delay, bool)
+        if not isint or delay < 0:
+            raise ValueError(f"inference_delay={delay!r}: must be an int >= 0")
+        if prev is None:
+            if delay:
+                raise ValueError(f"inference_delay={delay} needs prev_chunk_left_over (the "
+                                 "previous chunk's actions not executed yet)")
+            return None
+        cfg = self.config
+        prev = torch.as_tensor(prev, dtype=torch.float32, device=noise.device)
+        if prev.dim() == 2:                            # one leftover for every sample
+            prev = prev.unsqueeze(0).expand(noise.shape[0], *prev.shape)
+        if prev.dim() != 3 or not 1 <= prev.shape[-1] <= cfg.action_dim:
+            raise ValueError(f"prev_chunk_left_over: expected [B, T_prev, {cfg.action_dim}] or "
+                             f"[T_prev, {cfg.action_dim}], got {tuple(prev.shape)}")
+        if not torch.isfinite(prev).all():
+            raise ValueError("prev_chunk_left_over: contains NaN or inf")
+        if prev.shape[-1] < cfg.action_dim:            # a mixture member's smaller action size
+            prev = torch.nn.functional.pad(prev, (0, cfg.action_dim - prev.shape[-1]))
+        prev = self.stats.normalize_actions(prev, self._member(obs))
+        return make_inpaint(prev, delay, cfg.model.action_horizon, noise, cfg.rtc_schedule,
+                            cfg.rtc_horizon)
 
     # ---- persistence ---------------------------------------------------------------------
     def save_pretrained(self, directory: str | Path, state_dict: dict[str, Tensor] | None = None

@@ -114,11 +114,14 @@ def test_mixture_training_save_load_resume_and_fine_tuning(files, tmp_path):
     noise = torch.randn(2, 5, 3)
     out = loaded.predict_action_chunk(obs_b, noise=noise)
     assert out.shape == (2, 5, 2)                   # member b's own action size
-    lo, hi = loaded.stats.member(1).action_min, loaded.stats.member(1).action_max
-    assert torch.all(out >= lo - 1.5 * (hi - lo)) and torch.all(out <= hi + 1.5 * (hi - lo))
+    # Exactly member b's un-normalisation of the network's chunk (member a's, or a dropped
+    # sample, would give other values).
+    raw = mode.sample(loaded.model.eval(), loaded.encode(obs_b), noise)
+    torch.testing.assert_close(out, loaded.stats.member(1).unnormalize_actions(raw[..., :2]))
+    assert not torch.allclose(out, loaded.stats.member(0).unnormalize_actions(raw)[..., :2])
     with pytest.raises(ValueError, match="dataset_id"):
         loaded.predict_action_chunk({"observation.state": torch.randn(2, 4), "task": [task] * 2})
-    fast = mode.compile_cached(loaded)
+    fast = mode.compile_cached(loaded, precision="float32")
     torch.testing.assert_close(fast.predict_action_chunk(obs_b, noise=noise), out,
                                rtol=1e-4, atol=1e-4)
 

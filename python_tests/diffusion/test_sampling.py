@@ -115,7 +115,7 @@ def test_small_mode_learns_a_bimodal_2d_toy():
 def test_non_finite_conditioning_is_refused_naming_key_and_batch_index(path):
     cfg = tiny_config()
     model = mode.MoDE(cfg).eval()
-    fast = mode.compile_cached(model)
+    fast = mode.compile_cached(model, precision="float32")
     run = (lambda c, n: mode.sample(model, c, n)) if path == "reference" else fast.sample
     noise = torch.randn(4, cfg.action_horizon, cfg.action_dim)
     clean = random_cond(cfg, 4)
@@ -136,12 +136,12 @@ def test_non_finite_actions_are_never_returned(path):
     with torch.no_grad():                                  # a corrupt weight in every expert
         model.blocks[0].moe.experts.w_out[:, 0, 0] = float("nan")
     run = (lambda c, n: mode.sample(model, c, n)) if path == "reference" else \
-        mode.compile_cached(model).sample
+        mode.compile_cached(model, precision="float32").sample
     if path == "compiled":                                 # constants are checked when packed
         bad = mode.MoDE(cfg).eval()
         with torch.no_grad():
             bad.head.bias[0] = float("nan")
         with pytest.raises(ValueError, match="head_b: must be finite"):
-            mode.compile_cached(bad)
+            mode.compile_cached(bad, precision="float32")
     with pytest.raises(FloatingPointError, match="NaN or inf actions at batch index"):
         run(random_cond(cfg, 2), torch.randn(2, cfg.action_horizon, cfg.action_dim))

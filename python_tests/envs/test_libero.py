@@ -82,8 +82,13 @@ def test_state_parts_rebuilt_from_simulator_observations():
            "robot0_eef_pos": np.ones(3), "robot0_eef_quat": q}
     np.testing.assert_allclose(state_vector(raw, "joint_states+gripper_states"),
                                [0, 1, 2, 3, 4, 5, 6, 0.1, -0.1], rtol=1e-6)
-    assert state_vector(raw, "ee_states").shape == (6,)
-    assert state_vector({**raw, "object-state": np.arange(5.0)}, "object_states").shape == (5,)
+    # The inputs make every value known: position, then the axis-angle of the quaternion.
+    np.testing.assert_allclose(state_vector(raw, "ee_states"), [1, 1, 1, 0, 0, 0.8], atol=1e-6)
+    np.testing.assert_allclose(state_vector(raw, "ee_pos+ee_ori"), [1, 1, 1, 0, 0, 0.8],
+                               atol=1e-6)
+    np.testing.assert_allclose(
+        state_vector({**raw, "object-state": np.arange(5.0)}, "ee_states+gripper_states+object_states"),
+        [1, 1, 1, 0, 0, 0.8, 0.1, -0.1, 0, 1, 2, 3, 4], atol=1e-6)
     with pytest.raises(ValueError, match="can rebuild"):
         state_vector(raw, "wrist_force")
 

@@ -170,7 +170,7 @@ def policy(tmp_path_factory):
 
 @pytest.mark.parametrize("compiled", [False, True], ids=["policy", "compile_cached"])
 def test_lead_zero_equals_the_synchronous_policy(policy, compiled):
-    agent = mode.compile_cached(policy) if compiled else policy
+    agent = mode.compile_cached(policy, precision="float32") if compiled else policy
     rng = np.random.default_rng(0)
     states = rng.normal(size=(12, 6))            # float64, unbatched: as a simulator gives them
     torch.manual_seed(0)
@@ -186,7 +186,7 @@ def test_lead_zero_equals_the_synchronous_policy(policy, compiled):
 
 def test_a_policy_runner_uses_chunks_from_the_right_observations(policy):
     # lead 2: the action at step 5 (n = 3) is index 2 of the chunk computed at step 3.
-    agent = mode.compile_cached(policy)
+    agent = mode.compile_cached(policy, precision="float32")
     states = np.random.default_rng(1).normal(size=(6, 6)).astype(np.float32)
     torch.manual_seed(3)
     with AsyncPolicy(agent, n_action_steps=3, lead=2, on_late="wait") as runner:
@@ -197,3 +197,84 @@ def test_a_policy_runner_uses_chunks_from_the_right_observations(policy):
     for t in range(3):
         assert torch.equal(got[t], first[t])
         assert torch.equal(got[3 + t], second[2 + t])
+
+
+class RtcRecorder(Recorder):
+    """A Recorder that supports real-time chunking: it records the arguments and, like
+    inpainting with the hard mask, starts its chunk with the first inference_delay actions left
+    over."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.rtc_calls = []
+
+    def supports_rtc(self):
+        return True
+
+    def predict_action_chunk(self, obs, noise=None, inference_delay=0, prev_chunk_left_over=None):
+        chunk = super().predict_action_chunk(obs, noise)
+        self.rtc_calls.append((int(obs["step"][0]), inference_delay,
+                               None if prev_chunk_left_over is None
+                               else prev_chunk_left_over[..., 0].tolist()))
+        if prev_chunk_left_over is not None and inference_delay:
+            chunk = chunk.clone()
+            chunk[:inference_delay] = prev_chunk_left_over[:inference_delay]
+        return chunk
+
+
+def test_rtc_join_passes_the_remaining_actions_and_the_delay_by_hand():
+    # n = 3, lead = 2, chunk 6: chunk k is asked at 3k - 2 (k >= 1) and takes over at 3k.
+    policy = RtcRecorder()
+    with AsyncPolicy(policy, n_action_steps=3, lead=2, join="rtc", on_late="wait") as runner:
+        got = run(runner, 9)
+    # Chunk 0 (asked at 0): 0..5. At step 1 the remaining actions of chunk 0 are 1..5 and the
+    # delay is lead = 2, so chunk 1 (100..105 from step 1's observation) starts with the 1, 2
+    # executed at steps 1, 2: [1, 2, 102, 103, 104, 105]; at step 4 its remainder is
+    # [103, 104, 105], of which 103, 104 are executed at steps 4, 5 while chunk 2 is computed.
+    assert policy.rtc_calls[0] == (0, 0, None)
+    assert policy.rtc_calls[1] == (1, 2, [1.0, 2.0, 3.0, 4.0, 5.0])
+    assert policy.rtc_calls[2] == (4, 2, [103.0, 104.0, 105.0])
+    assert got == [0, 1, 2, 102, 103, 104, 402, 403, 404]
+    # Each pinned prefix is what the robot executed during the computation.
+    for start, delay, left in policy.rtc_calls[1:]:
+        assert left[:delay] == got[start:start + delay]
+    assert runner.rtc_delays == [2, 2, 2]          # "wait": no chunk arrives after its takeover
+
+
+def test_rtc_join_measures_a_late_chunk_and_raises_the_delay():
+    # Chunks that take ~3 control steps of 20 ms to arrive: the delay passed grows from lead = 1
+    # to what was measured, capped at n_action_steps.
+    policy = RtcRecorder(delay_s=0.07)
+    with AsyncPolicy(policy, n_action_steps=3, lead=1, join="rtc") as runner:
+        for t in range(12):
+            runner.select_action({"step": np.array([t], np.float64)})
+            time.sleep(0.02)
+    assert runner.rtc_delays[0] == 1 and max(runner.rtc_delays) > 1
+    assert all(1 <= d <= 3 for d in runner.rtc_delays)
+    assert max(runner.arrival_steps) >= 2
+
+
+def test_rtc_join_refuses_what_it_cannot_do():
+    with pytest.raises(ValueError, match="does not support real-time chunking"):
+        AsyncPolicy(Recorder(), n_action_steps=3, lead=2, join="rtc")
+    with pytest.raises(ValueError, match=r"lead <= n_action_steps <= chunk - lead"):
+        AsyncPolicy(RtcRecorder(), n_action_steps=1, lead=2, join="rtc")
+    with pytest.raises(ValueError, match=r"lead <= n_action_steps <= chunk - lead"):
+        AsyncPolicy(RtcRecorder(), n_action_steps=2, lead=3, join="rtc")
+    with pytest.raises(ValueError, match=r"lead \+ n_action_steps <= chunk"):   # n <= chunk - lead
+        AsyncPolicy(RtcRecorder(), n_action_steps=3, lead=4, join="rtc")
+
+
+def test_rtc_join_on_a_policy_continues_each_chunk(tmp_path):
+    """A real policy (and its cached form): at every takeover the executed actions continue the
+    previous chunk's, which the pinned prefix guarantees."""
+    path = make_file(tmp_path / "demos.hdf5", n_per_task=2)
+    ds = mode.DemoDataset(path, ["state"], chunk=5)
+    policy = tiny_policy(ds).eval()
+    obs = {"observation.state": torch.zeros(6), "task": TASKS[0]}
+    for agent in (policy, mode.compile_cached(policy, precision="float32")):
+        torch.manual_seed(0)
+        with AsyncPolicy(agent, n_action_steps=2, lead=2, join="rtc", on_late="wait") as runner:
+            for _ in range(8):
+                runner.select_action(obs)
+            assert runner.rtc_delays and set(runner.rtc_delays) == {2}

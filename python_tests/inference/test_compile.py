@@ -38,7 +38,8 @@ def test_fp32_cached_sampling_equals_the_reference(overrides, backend):
     noise = torch.randn(3, cfg.action_horizon, cfg.action_dim)
     for schedule, steps in (("exponential", 10), ("karras", 4)):
         ref = mode.sample(model, cond, noise, steps=steps, schedule=schedule)
-        fast = mode.compile_cached(model, steps=steps, schedule=schedule, backend=backend)
+        fast = mode.compile_cached(model, steps=steps, schedule=schedule, backend=backend,
+                                     precision="float32")
         got = fast.sample(cond, noise)
         assert (got - ref).abs().max() <= 1e-4
         if cfg.has_router and schedule == "exponential":
@@ -51,7 +52,7 @@ def test_small_preset_cached_equals_reference_over_ten_steps():
     model = trained_like(mode.MoDE(cfg))
     cond = random_cond(cfg, 2)
     noise = torch.randn(2, cfg.action_horizon, cfg.action_dim)
-    fast = mode.compile_cached(model)
+    fast = mode.compile_cached(model, precision="float32")
     ref = mode.sample(model, cond, noise)
     assert (fast.sample(cond, noise) - ref).abs().max() <= 1e-4
     # The routes really change along the schedule in this model (a real test of the table).
@@ -81,7 +82,7 @@ def test_route_table_matches_eval_routing_at_each_step():
 def test_token_routing_is_refused():
     model = mode.MoDE(tiny_config(routing="token")).eval()
     with pytest.raises(mode.NotCacheableError, match="routing='token'"):
-        mode.compile_cached(model)
+        mode.compile_cached(model, precision="float32")
 
 
 def test_bad_arguments():
@@ -96,7 +97,7 @@ def test_bad_arguments():
         mode.compile_cached(model, weights="int8", backend="torch")
     with pytest.raises(ValueError, match="backend"):
         mode.compile_cached(model, backend="gpu")
-    fast = mode.compile_cached(model)
+    fast = mode.compile_cached(model, precision="float32")
     cfg = model.cfg
     with pytest.raises(ValueError, match="noise: expected"):
         fast.sample(random_cond(cfg, 1), torch.randn(1, 4, 3))
@@ -107,7 +108,7 @@ def test_bad_arguments():
 def test_weight_changes_rebuild_the_table():
     cfg = tiny_config(n_layers=2)
     model = trained_like(mode.MoDE(cfg))
-    fast = mode.compile_cached(model)
+    fast = mode.compile_cached(model, precision="float32")
     cond = random_cond(cfg, 2)
     noise = torch.randn(2, cfg.action_horizon, cfg.action_dim)
     fast.sample(cond, noise)
@@ -143,7 +144,7 @@ def test_a_buffer_change_rebuilds_too():
     step's noise embedding, and the compiled object must follow."""
     cfg = tiny_config(n_layers=2, noise_embedding="fourier")
     model = trained_like(mode.MoDE(cfg))
-    fast = mode.compile_cached(model)
+    fast = mode.compile_cached(model, precision="float32")
     cond = random_cond(cfg, 2)
     noise = torch.randn(2, cfg.action_horizon, cfg.action_dim)
     fast.sample(cond, noise)
@@ -180,7 +181,7 @@ def test_int8_weights_are_close_and_native_only():
     fast = mode.compile_cached(model, dtype="int8")
     err = (fast.sample(cond, noise) - ref).abs().max()
     assert err < 0.05 * ref.abs().max()
-    assert fast.nbytes < 0.35 * mode.compile_cached(model).nbytes
+    assert fast.nbytes < 0.35 * mode.compile_cached(model, precision="float32").nbytes
     with pytest.raises(ValueError, match="native backend only"):
         mode.compile_cached(model, dtype="int8", backend="torch")
 
@@ -195,7 +196,7 @@ def test_every_kernel_level_gives_the_same_sampling(isa):
     ref = mode.sample(model, cond, noise)
     native.set_kernel_isa(isa)
     try:
-        got = mode.compile_cached(model).sample(cond, noise)
+        got = mode.compile_cached(model, precision="float32").sample(cond, noise)
     finally:
         native.set_kernel_isa("auto")
     assert (got - ref).abs().max() <= 1e-4
@@ -203,7 +204,7 @@ def test_every_kernel_level_gives_the_same_sampling(isa):
 
 def test_native_block_rejects_bad_calls():
     cfg = tiny_config(n_layers=1)
-    fast = mode.compile_cached(mode.MoDE(cfg).eval(), steps=3)
+    fast = mode.compile_cached(mode.MoDE(cfg).eval(), steps=3, precision="float32")
     block = fast.layers[0]
     h = torch.randn(2, cfg.n_tokens, cfg.embed_dim)
     with pytest.raises(ValueError, match="step 3 outside"):
@@ -222,7 +223,7 @@ def test_native_block_rejects_bad_calls():
 
 def test_native_step_rejects_bad_calls():
     cfg = tiny_config(n_layers=1)
-    fast = mode.compile_cached(mode.MoDE(cfg).eval(), steps=3)
+    fast = mode.compile_cached(mode.MoDE(cfg).eval(), steps=3, precision="float32")
     step = fast.denoiser.step_kernel
     x = torch.randn(2, cfg.action_horizon, cfg.action_dim)
     cond = torch.randn(2, 3, cfg.embed_dim)                   # goal + 2 observation tokens
@@ -253,7 +254,7 @@ def test_native_step_rejects_bad_calls():
         with pytest.raises(ValueError, match=match):
             mode.inference.native.DenoiserStep(**{**args, **change})
     other = mode.compile_cached(mode.MoDE(tiny_config(n_layers=1, embed_dim=16, n_heads=2)).eval(),
-                                steps=3).layers
+                                steps=3, precision="float32").layers
     with pytest.raises(ValueError, match="every block must have dim 32"):
         mode.inference.native.DenoiserStep(**{**args, "blocks": blocks + other})
     kernel = mode.inference.native.DenoiserStep(**args)
@@ -270,7 +271,7 @@ def test_native_step_equals_its_composition_under_torch_compile(overrides):
     custom ops and PyTorch glue. Both must give D(x; sigma_i)."""
     cfg = tiny_config(n_layers=2, **overrides)
     model = trained_like(mode.MoDE(cfg))
-    fast = mode.compile_cached(model, steps=4)
+    fast = mode.compile_cached(model, steps=4, precision="float32")
     torch._dynamo.reset()                   # one graph per step index; start from no graphs
     with torch.inference_mode():
         ct = fast.denoiser.cond_tokens(random_cond(cfg, 3))

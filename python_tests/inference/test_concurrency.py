@@ -19,7 +19,7 @@ from policy_fixtures import make_file, tiny_policy
 def test_compiled_policy_from_several_threads_gives_the_serial_results(tmp_path):
     ds = mode.DemoDataset(make_file(tmp_path / "d.hdf5", n_per_task=2), ["state"], chunk=5)
     policy = tiny_policy(ds).eval()
-    fast = mode.compile_cached(policy)
+    fast = mode.compile_cached(policy, precision="float32")
     g = torch.Generator().manual_seed(0)
     tasks = sorted(set(ds.instructions.values()))
     cases = [({"observation.state": torch.randn(3, 6, generator=g), "task": [tasks[i % 3]] * 3},
@@ -91,14 +91,14 @@ def test_kernels_use_torch_thread_count_and_leave_it_unchanged(tmp_path):
         for n in (1, 2):
             torch.set_num_threads(n)             # sets the shared libgomp's count too
             omp_before = mode.build_info()["omp_max_threads"]
-            fast = mode.compile_cached(policy)
+            fast = mode.compile_cached(policy, precision="float32")
             clocks = FakeClocks(share=1.0)
             fast.fast.governor = ThreadGovernor(wall_clock=clocks.wall, cpu_clock=clocks.cpu)
             seen = spy_threads(fast)
             fast.predict_action_chunk(obs)
             assert seen and set(seen) == {n}
             assert torch.get_num_threads() == n
-            pinned = mode.compile_cached(policy, threads=3)
+            pinned = mode.compile_cached(policy, threads=3, precision="float32")
             seen = spy_threads(pinned)
             pinned.predict_action_chunk(obs)
             assert set(seen) == {3} and torch.get_num_threads() == n
@@ -115,8 +115,8 @@ def test_a_starved_caller_drops_to_one_thread_and_gets_the_same_actions(tmp_path
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
-        free = mode.compile_cached(policy, threads=2).predict_action_chunk(obs, noise=noise)
-        fast = mode.compile_cached(policy)
+        free = mode.compile_cached(policy, threads=2, precision="float32").predict_action_chunk(obs, noise=noise)
+        fast = mode.compile_cached(policy, precision="float32")
         clocks = FakeClocks(share=0.5)                 # every 10 ms step runs 5 ms: starved
         fast.fast.governor = ThreadGovernor(wall_clock=clocks.wall, cpu_clock=clocks.cpu,
                                             window_s=0.005, probe_after=64)

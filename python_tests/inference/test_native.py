@@ -339,7 +339,7 @@ def test_a_packed_weight_keeps_the_kernels_it_was_packed_with():
         kernels.set_kernel_isa("generic")
         lins = {c: kernels.PackedLinear(w, c, c) for c in ("float32", "bfloat16", "int8")}
         early = {c: lin(x) for c, lin in lins.items()}
-        cached = mode.compile_cached(model)
+        cached = mode.compile_cached(model, precision="float32")
         sampled = cached.sample(cond, noise)
         kernels.set_kernel_isa(top)
         for c, lin in lins.items():

@@ -25,12 +25,12 @@ def numpy_cond(cond):
 
 @pytest.mark.parametrize("overrides", VARIANTS,
                          ids=lambda d: ",".join(f"{k}={v}" for k, v in d.items()) or "mode")
-def test_onnxruntime_equals_compile_cached(overrides, tmp_path):
+def test_onnxruntime_equals_compile_cached(overrides, tmp_path, precision="float32"):
     cfg = tiny_config(n_layers=3, **overrides)
     model = trained_like(mode.MoDE(cfg))
     for schedule, steps in (("exponential", 10), ("karras", 4)):
         folder = mode.export_onnx(model, tmp_path / "export", steps=steps, schedule=schedule)
-        fast = mode.compile_cached(model, steps=steps, schedule=schedule)
+        fast = mode.compile_cached(model, steps=steps, schedule=schedule, precision="float32")
         for batch in (1, 3):                          # one graph for every batch size
             cond = random_cond(cfg, batch)
             noise = torch.randn(batch, cfg.action_horizon, cfg.action_dim)
@@ -48,7 +48,7 @@ def test_only_routed_experts_are_in_the_graph_and_weights_are_stored_once(tmp_pa
     model = trained_like(mode.MoDE(cfg))
     folder = mode.export_onnx(model, tmp_path / "export")
     graph = onnx.load(str(folder / "denoiser.onnx"), load_external_data=False).graph
-    table = mode.compile_cached(model).table
+    table = mode.compile_cached(model, precision="float32").table
     for l in range(cfg.n_layers):
         routed = {int(e) for e in table.ids[:, l].flatten()}
         ifs = [n for n in graph.node if n.op_type == "If" and
@@ -67,7 +67,7 @@ def dataset(tmp_path_factory):
 def test_policy_export_takes_observations_as_simulators_give_them(dataset, tmp_path):
     policy = tiny_policy(dataset).eval()
     folder = mode.export_onnx(policy, tmp_path / "policy")
-    fast = mode.compile_cached(policy)
+    fast = mode.compile_cached(policy, precision="float32")
     state = np.random.default_rng(0).normal(size=6)               # float64, unbatched
     noise = torch.randn(5, 3)
     got = mode.onnx_sample(folder, {"observation.state": state, "task": TASKS[2]}, noise.numpy())
@@ -94,7 +94,7 @@ def test_goal_state_policy_export(tmp_path, state_norm):
     folder = mode.export_onnx(policy, tmp_path / "policy")
     obs = {"observation.state": np.ones(6, np.float32), "observation.goal": np.zeros(6)}
     noise = torch.randn(1, 5, 3)
-    ref = mode.compile_cached(policy).predict_action_chunk(obs, noise=noise)
+    ref = mode.compile_cached(policy, precision="float32").predict_action_chunk(obs, noise=noise)
     assert np.abs(mode.onnx_sample(folder, obs, noise.numpy()) - ref.numpy()).max() <= 1e-4
 
 
@@ -148,7 +148,7 @@ def test_reexport_replaces_whole_exports_and_a_failed_one_loses_nothing(tmp_path
     first = mode.onnx_sample(folder, numpy_cond(cond), noise.numpy())
     mode.export_onnx(b, folder)                      # the new weights, not a cached session
     second = mode.onnx_sample(folder, numpy_cond(cond), noise.numpy())
-    assert np.abs(second - mode.compile_cached(b).sample(cond, noise).numpy()).max() <= 1e-4
+    assert np.abs(second - mode.compile_cached(b, precision="float32").sample(cond, noise).numpy()).max() <= 1e-4
     assert np.abs(first - second).max() > 1e-3
 
     def disk_full(*args, **kwargs):

@@ -84,5 +84,5 @@ def test_compile_cached_refuses_a_thread_count_for_the_torch_backend():
     with pytest.raises(ValueError, match="native backend"):
         mode.compile_cached(model, backend="torch", threads=2)
     with pytest.raises(ValueError, match="positive int"):
-        mode.compile_cached(model, threads=0)
+        mode.compile_cached(model, threads=0, precision="float32")
     assert mode.compile_cached(model, backend="torch").governor is None

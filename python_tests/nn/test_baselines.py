@@ -138,7 +138,7 @@ def test_baseline_policies_round_trip_and_refuse_caching(dataset, tmp_path, arch
     assert torch.equal(policy.eval().predict_action_chunk(obs, noise=noise),
                        loaded.predict_action_chunk(obs, noise=noise))
     with pytest.raises(mode.NotCacheableError, match="no noise-routed experts"):
-        mode.compile_cached(loaded)
+        mode.compile_cached(loaded, precision="float32")
 
 
 def test_mode_train_with_a_baseline_architecture(dataset, tmp_path, capsys):

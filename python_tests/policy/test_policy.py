@@ -165,7 +165,7 @@ def test_compile_cached_policy_matches_the_policy(dataset):
     with torch.no_grad():
         for p in policy.parameters():
             p.add_(0.05 * torch.randn_like(p))
-    fast = mode.compile_cached(policy)
+    fast = mode.compile_cached(policy, precision="float32")
     obs = obs_batch(dataset, [3, 4, 5])
     noise = torch.randn(3, 5, 3)
     diff = (fast.predict_action_chunk(obs, noise) - policy.predict_action_chunk(obs, noise)).abs()
@@ -203,7 +203,7 @@ def test_the_committed_version_1_policy_still_loads_and_acts_the_same():
     torch.testing.assert_close(noise, expected["noise"], rtol=0, atol=0)
     torch.testing.assert_close(policy.predict_action_chunk(obs, noise=noise), expected["actions"],
                                rtol=1e-5, atol=1e-5)
-    fast = mode.compile_cached(policy)
+    fast = mode.compile_cached(policy, precision="float32")
     torch.testing.assert_close(fast.predict_action_chunk(obs, noise=noise), expected["actions"],
                                rtol=1e-4, atol=1e-4)
 
@@ -213,7 +213,7 @@ def test_inference_takes_numpy_float64_and_unbatched_observations(dataset, compi
     """A simulator's observation (numpy, float64, no batch dimension, one instruction string)
     gives the actions of the equivalent float32 batch of one, unbatched."""
     policy = tiny_policy(dataset)
-    agent = mode.compile_cached(policy) if compiled else policy
+    agent = mode.compile_cached(policy, precision="float32") if compiled else policy
     obs = obs_batch(dataset, [0])
     raw = {"observation.state": obs["observation.state"][0].double().numpy(),
            "task": obs["task"][0]}

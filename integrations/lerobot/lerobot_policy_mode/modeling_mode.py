@@ -118,9 +118,21 @@ class ModePolicy(PreTrainedPolicy):
             batch = {**batch, "task": tasks}
         return batch
 
+    def supports_rtc(self) -> bool:
+        """Real-time chunking by inpainting (mode.diffusion.rtc), on the cached path too:
+        lerobot-rollout --inference.type=rtc passes inference_delay and prev_chunk_left_over."""
+        return True
+
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
-        return self._runner().predict_action_chunk(self._goal(batch), noise=kwargs.get("noise"))
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None,
+                             inference_delay: int = 0, prev_chunk_left_over: Tensor | None = None,
+                             **kwargs: Any) -> Tensor:
+        """The chunk in environment units (mode normalises inside); with prev_chunk_left_over
+        (the previous chunk's unexecuted actions, as this method returned them) and
+        inference_delay d, the first d actions continue it."""
+        return self._runner().predict_action_chunk(
+            self._goal(batch), noise=noise, inference_delay=inference_delay,
+            prev_chunk_left_over=prev_chunk_left_over)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:

@@ -64,6 +64,32 @@ def test_lerobot_train_then_eval_style_loading(variant, tmp_path):
     torch.testing.assert_close(a, b)
 
 
+def test_predict_action_chunk_binds_the_way_lerobots_rtc_rollout_does(tmp_path):
+    """LeRobot's rollout checks inspect.signature(policy.predict_action_chunk).bind(policy,
+    inference_delay=0, prev_chunk_left_over=None) and supports_rtc(); then a chunk computed with
+    the previous one's remainder starts with its first inference_delay actions."""
+    import inspect
+    saved = train("state", tmp_path / "run")
+    cfg = PreTrainedConfig.from_pretrained(saved)
+    cfg.pretrained_path = saved
+    meta = LeRobotDatasetMetadata("local/state", root=FIXTURES / "state")
+    policy = make_policy(cfg, ds_meta=meta)
+    pre, _ = make_pre_post_processors(cfg, pretrained_path=str(saved))
+    signature = inspect.signature(type(policy).predict_action_chunk)
+    signature.bind(policy, {}, inference_delay=0, prev_chunk_left_over=None)
+    assert "noise" in signature.parameters          # the rollout's noise-injection probe
+    assert policy.supports_rtc()
+    frame = LeRobotDataset("local/state", root=FIXTURES / "state")[6]
+    obs = {k: v for k, v in frame.items() if k.startswith("observation.")}
+    obs["task"] = frame["task"]
+    batch = pre(obs)
+    first = policy.predict_action_chunk(batch, noise=torch.randn(1, 4, 2))
+    left = first[:, 1:]
+    nxt = policy.predict_action_chunk(batch, noise=torch.randn(1, 4, 2), inference_delay=2,
+                                      prev_chunk_left_over=left)
+    torch.testing.assert_close(nxt[:, :2], left[:, :2], atol=1e-5, rtol=0)
+
+
 def test_training_resumes_and_refuses_a_foreign_folder(tmp_path):
     saved = train("state", tmp_path / "run")
     (tmp_path / "other").mkdir()

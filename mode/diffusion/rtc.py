@@ -1,0 +1,97 @@
+"""Real-time chunking by inpainting: a new chunk that continues the actions still being executed.
+
+While a chunk is computed the robot keeps executing the previous one, so the first d actions of
+the new chunk (d = the inference delay in control steps) are already decided: they are the
+previous chunk's remaining actions. The sampler pins them (RePaint-style replacement, the
+gradient-free form of real-time chunking; no autograd, so it runs on the cached native path too):
+with the fixed initial noise n, after every DDIM step to sigma' the prefix is replaced by
+w * (a_prev + sigma' n) + (1 - w) * x, and the last step (sigma' = 0) by w * a_prev + (1 - w) * x,
+where w [chunk] are the prefix weights. The routes of a noise-routed MoDE depend on sigma only,
+so a pinned prefix changes no route and expert caching stays exact.
+
+Prefix weights, by schedule (LeRobot's RTC names; d = delay, h = horizon):
+- "hard" (default; LeRobot's ZEROS): 1 for the first d actions, 0 after;
+- "linear": 1 for the first d, then falling linearly towards 0 over [d, h), 0 from h on;
+- "exp": as "linear" with the ramp u shaped to u * expm1(u) / (e - 1);
+- "ones": 1 for the first h actions, 0 after.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+RTC_SCHEDULES = ("hard", "linear", "exp", "ones")
+
+
+def prefix_weights(schedule: str, delay: int, horizon: int, length: int) -> Tensor:
+    """Weights [length] (float64) of the pinned prefix: see the module docstring."""
+    if schedule not in RTC_SCHEDULES:
+        raise ValueError(f"rtc schedule {schedule!r}: must be one of {RTC_SCHEDULES}")
+    horizon = max(0, min(horizon, length))
+    delay = max(0, min(delay, horizon if schedule != "hard" else length))
+    w = torch.zeros(length, dtype=torch.float64)
+    if schedule == "hard":
+        w[:delay] = 1.0
+        return w
+    if schedule == "ones":
+        w[:horizon] = 1.0
+        return w
+    w[:delay] = 1.0
+    ramp = horizon - delay
+    if ramp > 0:
+        u = torch.linspace(1.0, 0.0, ramp + 2, dtype=torch.float64)[1:-1]
+        if schedule == "exp":
+            u = u * torch.expm1(u) / (math.e - 1)
+        w[delay:horizon] = u
+    return w
+
+
+@dataclass
+class Inpaint:
+    """A prefix to pin while sampling a chunk, in the network's normalised action space.
+
+    prefix: [B, chunk, A] the previous chunk's remaining actions (zero past their end);
+    weights: [chunk] prefix weights (prefix_weights); noise: [B, chunk, A] the chunk's standard
+    normal initial noise (the pinned prefix carries the same noise as the rest at each sigma)."""
+
+    prefix: Tensor
+    weights: Tensor
+    noise: Tensor
+
+    def __post_init__(self) -> None:
+        if self.prefix.shape != self.noise.shape or self.prefix.dim() != 3:
+            raise ValueError(f"Inpaint: prefix {tuple(self.prefix.shape)} and noise "
+                             f"{tuple(self.noise.shape)} must both be [B, chunk, action_dim]")
+        if self.weights.shape != (self.prefix.shape[1],):
+            raise ValueError(f"Inpaint: weights must be [{self.prefix.shape[1]}], got "
+                             f"{tuple(self.weights.shape)}")
+        self._w = self.weights.to(self.prefix.dtype).view(1, -1, 1)
+
+    def apply(self, x: Tensor, sigma: float) -> Tensor:
+        """x at noise level sigma with the prefix pinned (sigma 0: the clean prefix)."""
+        pinned = self.prefix if sigma == 0.0 else self.prefix + sigma * self.noise
+        return self._w * pinned + (1 - self._w) * x
+
+
+def make_inpaint(prev: Tensor, delay: int, chunk: int, noise: Tensor, schedule: str = "hard",
+                 horizon: int = 0) -> Inpaint:
+    """The Inpaint of a previous chunk's remaining actions `prev` [B, T_prev, A] (normalised,
+    T_prev <= chunk) for an inference delay of `delay` steps; horizon 0 means T_prev."""
+    if prev.dim() != 3 or prev.shape[0] != noise.shape[0] or prev.shape[2] != noise.shape[2]:
+        raise ValueError(f"prev_chunk_left_over: expected [{noise.shape[0]}, <= {chunk}, "
+                         f"{noise.shape[2]}], got {tuple(prev.shape)}")
+    T_prev = prev.shape[1]
+    if T_prev > chunk:
+        raise ValueError(f"prev_chunk_left_over: {T_prev} actions for a chunk of {chunk}")
+    if not 0 <= delay <= T_prev:
+        raise ValueError(f"inference_delay={delay}: must be in [0, {T_prev}] (the actions left "
+                         "over from the previous chunk)")
+    prefix = torch.zeros_like(noise)
+    prefix[:, :T_prev] = prev.to(noise)
+    weights = prefix_weights(schedule, delay, horizon or T_prev, chunk)
+    weights[T_prev:] = 0.0                   # nothing to continue past the previous chunk's end
+    return Inpaint(prefix, weights, noise)
