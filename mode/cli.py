@@ -91,8 +91,10 @@ def rollout_hook(episodes: int, data: list[str], out: str) -> Any:
             compiled = True
         except NotCacheableError:
             compiled = False
+        # The rollouts are kept beside the run (<out>/val_rollouts/step_<n>/eval_info.json).
         info = evaluate(str(folder), sorted(tasks), episodes, seeds=[0], workers=1,
-                        compiled=compiled, progress=False)
+                        compiled=compiled, progress=False,
+                        out=Path(out) / "val_rollouts" / f"step_{step:08d}")
         return {"val_success": info["aggregate"]["success_mean"]}
     return hook
 

@@ -135,14 +135,25 @@ void quads_amx_two(const PreparedRows& x, int64_t r0, int64_t m, const PackedMat
 }
 #endif
 
+// A level's rows-layout panel for the weight type, from its three panel_<isa> overloads.
+template <void (*F32)(const float*, int64_t, int64_t, const float*, int64_t, float*, bool,
+                      const float*),
+          void (*BF16)(const float*, int64_t, int64_t, const uint16_t*, int64_t, float*, bool,
+                       const float*),
+          void (*I8)(const float*, int64_t, int64_t, const int8_t*, int64_t, float*, bool,
+                     const float*)>
+KernelSet::RowsPanel rows_of(WeightType type) {
+  return type == WeightType::kF32    ? rows_panel<float, F32>
+         : type == WeightType::kBF16 ? rows_panel<uint16_t, BF16>
+                                     : rows_panel<int8_t, I8>;
+}
+
 // The level's own kernels: the rows-layout panels, prepare_rows' row kernels, the epilogue.
 void fill_level(KernelSet& ks, WeightType type, Isa isa) {
   ks.quantize_row = quantize_row_generic;
   ks.bf16_row = bf16_row_generic;
   ks.epilogue = swiglu_epilogue_generic;
-  ks.rows = type == WeightType::kF32    ? rows_panel<float, panel_generic>
-            : type == WeightType::kBF16 ? rows_panel<uint16_t, panel_generic>
-                                        : rows_panel<int8_t, panel_generic>;
+  ks.rows = rows_of<panel_generic, panel_generic, panel_generic>(type);
   ks.name = "generic";
 #ifdef MODE_X86
   if (isa >= kAvx2) {
@@ -150,17 +161,13 @@ void fill_level(KernelSet& ks, WeightType type, Isa isa) {
     ks.epilogue = swiglu_epilogue_avx2;
     ks.quantize_row = quantize_row_avx2;
     ks.bf16_row = bf16_row_avx2;
-    ks.rows = type == WeightType::kF32    ? rows_panel<float, panel_avx2>
-              : type == WeightType::kBF16 ? rows_panel<uint16_t, panel_avx2>
-                                          : rows_panel<int8_t, panel_avx2>;
+    ks.rows = rows_of<panel_avx2, panel_avx2, panel_avx2>(type);
     ks.name = "avx2";
   }
   if (isa >= kAvx512) {              // AMX CPUs run the rows layout on the AVX-512 kernel
     ks.quantize_row = quantize_row_avx512;
     ks.bf16_row = bf16_row_avx512;
-    ks.rows = type == WeightType::kF32    ? rows_panel<float, panel_avx512>
-              : type == WeightType::kBF16 ? rows_panel<uint16_t, panel_avx512>
-                                          : rows_panel<int8_t, panel_avx512>;
+    ks.rows = rows_of<panel_avx512, panel_avx512, panel_avx512>(type);
     ks.name = "avx512";
   }
 #else

@@ -267,6 +267,7 @@ class CachedBlock(_Handled):
             _cpu_view(route_ids.contiguous(), "route_ids", torch.int64),
             _f32(route_weights, "route_weights"),
             int(n_heads), float(eps), bool(prenorm), weights, compute)
+        self.kernel = self._impl.kernel           # the experts' kernel, fixed at packing
         self.nbytes = self._impl.nbytes
         self._register()
 

@@ -143,7 +143,11 @@ def test_training_with_validation_rollouts(reach_data, tmp_path, capsys):
                  "embed_dim=32", "n_layers=2", "n_heads=4", "task_dim=16",
                  "progress=false"]) == 0
     history = json.loads((out / "history.json").read_text())
-    assert 0.0 <= history[-1]["val_success"] <= 1.0 and "val_success" not in history[0]
+    assert "val_success" not in history[0]
+    # The logged figure is the mean of the rollouts kept beside the run.
+    info = json.loads((out / "val_rollouts" / "step_00000002" / "eval_info.json").read_text())
+    outcomes = [float(e["success"]) for e in info["episodes"]]
+    assert len(outcomes) == 1 and history[-1]["val_success"] == sum(outcomes) / len(outcomes)
     synthetic = tmp_path / "synthetic.hdf5"
     mode.write_demos(synthetic, [{"actions": np.zeros((12, 4), np.float32),
                                   "obs": {"state": np.zeros((12, 39), np.float32)},

@@ -127,12 +127,32 @@ def test_experts_agree_across_levels_and_stay_near_fp32(compute):
         with running_on(compute, path):
             packed = native.PackedExperts(w_in, b_in, w_out, compute, compute)
         outs[path] = packed(x, ids, rw)
+    ref = rounded_experts_reference(x, w_in, b_in, w_out, ids, rw, compute)
     for path, out in outs.items():
-        # Paths differ only in summation order and in the SiLU's expf (generic vs vector).
-        torch.testing.assert_close(out, outs[("level", "generic")], atol=2e-3, rtol=2e-3,
-                                   msg=str(path))
+        # Against a reference that rounds the activations (and weights) as the kernels do: what
+        # is left is fp32 summation order and the SiLU's expf, and, rarely, a hidden activation
+        # that lands on the other side of a rounding boundary (one quantum of one unit).
+        err = ((out.double() - ref).abs().max() / ref.abs().max()).item()
+        assert err < 2e-4, (path, err)
         rel = ((out - fp32).norm() / fp32.norm()).item()
         assert rel < (1e-2 if compute == "bfloat16" else 3e-2), (path, rel)
+
+
+def rounded_experts_reference(x, w_in, b_in, w_out, ids, rw, compute):
+    """The experts with activations and weights rounded as the kernels round them: bf16 (round
+    to nearest even) or int8 per row (quantize_rows), products and sums in float64."""
+    def rnd(t):
+        if compute == "bfloat16":
+            return t.bfloat16().double()
+        q, s = quantize_rows(t)
+        return q.double() * s.double()
+    H = w_in.shape[1] // 2
+    xr, out = rnd(x), torch.zeros(x.shape[0], w_in.shape[2], dtype=torch.float64)
+    for e, weight in zip(ids.tolist(), rw.tolist()):
+        up = xr @ rnd(w_in[e]).T + b_in[e].double()
+        hidden = weight * up[:, :H] * torch.nn.functional.silu(up[:, H:])
+        out += rnd(hidden.float()) @ rnd(w_out[e]).T
+    return out
 
 
 def test_compute_precision_needs_its_weight_format():

@@ -1,0 +1,139 @@
+"""The paper chunk at batch 1, native fp32 against W8A8, beside the two floors measured on the same
+machine in the same runs: weight bytes over the read bandwidth, and multiply-adds over the rate
+the active dot kernel reaches on cache-resident weights. Says which floor binds and how close
+each path gets to it (issue 30: W8A8 >= 2.0x fp32 on AVX2-only CPUs, 70% of the binding floor).
+
+  python bench/bench_floors.py [--runs 3] [--chunks 5] [--out bench/results/floors_<cpu>.json]
+
+Each run is a fresh process (a run's medians over --chunks chunks); the summary takes the median
+over runs. Probes: torch.sum over 1 GiB (read GB/s, torch's threads); packed_linear at 14 rows on
+a weight that fits the L2 caches (int8 W8A8 and fp32), multiply-adds per second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+import mode
+from mode.bench import bench_model, cpu_info, timed
+from mode.inference import native
+
+TOKENS = 14            # the paper layout at batch 1: noise + goal + 2 observations + 10 actions
+
+
+def read_bandwidth() -> float:
+    x = torch.ones(1 << 28)                            # 1 GiB of float32
+    x.sum()
+    return 4 * x.numel() / timed(lambda: x.sum(), 7, 20)["median_s"] / 1e9
+
+
+def dot_rate(compute: str, n: int, k: int) -> float:
+    """Multiply-adds per second of packed_linear at 14 rows, weight [n, k] in cache."""
+    lin = native.PackedLinear(torch.randn(n, k), compute, compute)
+    x = torch.randn(TOKENS, k)
+    for _ in range(20):
+        lin(x)
+    reps = 200
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        lin(x)
+    return TOKENS * n * k * reps / (time.perf_counter() - t0)
+
+
+def one_run(chunks: int, preset: str = "paper") -> dict:
+    cfg, model, cond, noise = bench_model(preset, 1)
+    active = mode.count_parameters(model)["active"]
+    out = {"active_params": active, "probes": {
+        "read_gbs": read_bandwidth(),
+        "int8_macs": dot_rate("int8", 512, 2048),
+        "fp32_macs": dot_rate("float32", 512, 1024)}, "paths": {}}
+    for precision in ("float32", "int8"):
+        fast = mode.compile_cached(model, precision=precision, threads=torch.get_num_threads())
+        fast.sample(cond, noise)
+        times = []
+        for _ in range(chunks):
+            t0 = time.perf_counter()
+            fast.sample(cond, noise)
+            times.append(time.perf_counter() - t0)
+        out["paths"][precision] = {"chunk_ms": 1e3 * statistics.median(times),
+                                   "chunks_ms": [1e3 * t for t in times],
+                                   "kernel": getattr(fast.layers[0], "kernel", None) if fast.layers else None}
+        del fast
+    return out
+
+
+def summarize(runs: list[dict]) -> dict:
+    med = lambda xs: statistics.median(xs)  # noqa: E731
+    active, steps = runs[0]["active_params"], 10
+    macs = active * TOKENS * steps                 # per chunk (every active weight, every token)
+    probes = {k: med([r["probes"][k] for r in runs]) for k in runs[0]["probes"]}
+    paths = {}
+    for p, bytes_per in (("float32", 4), ("int8", 1)):
+        ms = med([r["paths"][p]["chunk_ms"] for r in runs])
+        memory = 1e3 * active * bytes_per * steps / (probes["read_gbs"] * 1e9)
+        compute = 1e3 * macs / probes["int8_macs" if p == "int8" else "fp32_macs"]
+        binding = "memory" if memory >= compute else "compute"
+        floor = max(memory, compute)
+        paths[p] = {"chunk_ms_median": ms, "chunk_ms_runs": [r["paths"][p]["chunk_ms"] for r in runs],
+                    "kernel": runs[0]["paths"][p]["kernel"], "memory_floor_ms": memory,
+                    "compute_floor_ms": compute, "binding_floor": binding,
+                    "fraction_of_floor": floor / ms}
+    return {"probes": probes, "macs_per_chunk": macs, "paths": paths,
+            "int8_speedup_vs_fp32": paths["float32"]["chunk_ms_median"] /
+            paths["int8"]["chunk_ms_median"],
+            "targets": {"int8 >= 2.0x fp32": None, "int8 >= 70% of its binding floor": None}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--runs", type=int, default=3)
+    p.add_argument("--chunks", type=int, default=5)
+    p.add_argument("--out", default=None)
+    p.add_argument("--preset", default="paper", help="paper (the target's) or small (a smoke run)")
+    p.add_argument("--one-run", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.one_run:
+        print(json.dumps(one_run(args.chunks, args.preset)))
+        return 0
+    runs = []
+    for i in range(args.runs):
+        done = subprocess.run([sys.executable, __file__, "--one-run", "--chunks",
+                               str(args.chunks), "--preset", args.preset], capture_output=True,
+                              text=True, check=True)
+        runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        print(f"run {i}: " + ", ".join(f"{k} {v['chunk_ms']:.0f} ms"
+                                       for k, v in runs[-1]["paths"].items()), flush=True)
+    summary = summarize(runs)
+    summary["targets"] = {
+        "int8 >= 2.0x fp32": summary["int8_speedup_vs_fp32"] >= 2.0,
+        "int8 >= 70% of its binding floor": summary["paths"]["int8"]["fraction_of_floor"] >= 0.7}
+    # The checkout the script ran from, and the commit the extension was configured at (an
+    # editable build keeps the commit of its last CMake configure).
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                          cwd=Path(__file__).parent).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True, cwd=Path(__file__).parent).stdout
+    result = {"cpu": cpu_info(), "preset": args.preset, "batch": 1, "runs": runs, **summary,
+              "commit": head + ("-dirty" if dirty.strip() else ""),
+              "extension_configured_at": native.build_info().get("commit")}
+    for name, path in summary["paths"].items():
+        print(f"{name:8s} {path['chunk_ms_median']:7.1f} ms/chunk ({path['kernel']}); floors: "
+              f"memory {path['memory_floor_ms']:.0f} ms, compute {path['compute_floor_ms']:.0f} ms "
+              f"({path['binding_floor']} binds, {100 * path['fraction_of_floor']:.0f}% of it)")
+    print(f"int8 {summary['int8_speedup_vs_fp32']:.2f}x fp32; probes {summary['probes']}")
+    out = Path(args.out or Path(__file__).parent / "results" / "floors.json")
+    out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
