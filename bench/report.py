@@ -301,10 +301,20 @@ def isa_targets(paper: dict, small: dict, avx2_forced: dict | None = None) -> st
     avx2 = [r for r in avx2 if isinstance(r.get("machine"), dict)
             and r["machine"].get("kernel_isa") == "avx2"
             and ratio(r, "paper", 1, "native_int8_compute", "native_fp32", "chunk") is not None]
+    # bench_floors.py runs on a CPU without AVX-512 (the EPYC): the ratio of its medians.
+    floors = [json.loads(f.read_text()) for f in sorted(RESULTS.glob("floors_*.json"))]
+    floors = [r for r in floors if "avx512f" not in r["cpu"].get("flags", [])]
     if avx2:
         v = ratio(avx2[-1], "paper", 1, "native_int8_compute", "native_fp32", "chunk")
         out.append(f"| AVX2-only CPU: int8 W8A8 >= 1.5x native fp32 (paper B=1 chunk) | {v:.2f}x "
                    f"| {verdict(v, v >= 1.5)} |")
+    elif floors:
+        r = floors[-1]
+        v = r["int8_speedup_vs_fp32"]
+        out.append(f"| AVX2-only CPU: int8 W8A8 >= 1.5x native fp32 (paper B=1 chunk) | {v:.2f}x "
+                   f"({r['cpu']['model']}, bench_floors.py, median of {len(r['runs'])} runs) | "
+                   f"{verdict(v, v >= 1.5)} (>= 2.0x, the newer target: "
+                   f"{verdict(v, v >= 2.0)}) |")
     else:
         proxy = (f"; on {avx2_forced['cpu']['model']} forced to the avx2 level, paper B=1 chunk: "
                  f"{avx2_proxy(avx2_forced)}" if avx2_forced else "")
