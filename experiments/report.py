@@ -25,6 +25,8 @@ from fnmatch import fnmatch
 from pathlib import Path
 
 from collect_results import read_episodes
+from diagnosis_report import FORMAT as DIAGNOSIS, diagnosis_records, diagnosis_table, \
+    outcome_mismatches
 from mode.utils import doc_blocks
 from common import label
 
@@ -39,10 +41,11 @@ def load(results: Path, pattern: str) -> list[dict]:
 
 def notes(path: Path = HERE / "notes.toml") -> dict[str, dict]:
     """Annotations by result stem or glob of stems: `note` (text printed under its table) and
-    `timing` ("not comparable": its training time is left out of the tables)."""
+    `timing` ("not comparable": its training time is left out of the tables) and, for the
+    diagnosis runs, `conclusion` (the sentence its row of the diagnosis table ends with)."""
     table = tomllib.loads(path.read_text()) if path.is_file() else {}
     for stem, fields in table.items():
-        unknown = set(fields) - {"note", "timing"}
+        unknown = set(fields) - {"note", "timing", "conclusion"}
         if unknown:
             raise SystemExit(f"{path}: [{stem}] has unknown keys {sorted(unknown)}")
     return table
@@ -53,7 +56,7 @@ def summaries(results: Path) -> list[dict]:
     ann = notes()
     out = []
     for r in load(results, "*.json"):
-        if "steps_done" in r:
+        if "steps_done" in r and r.get("format") != DIAGNOSIS:
             fields = {k: v for pattern, f in ann.items() if fnmatch(r["_stem"], pattern)
                       for k, v in f.items()}
             out.append({**r, **{f"_{k}": v for k, v in fields.items()}})
@@ -392,6 +395,10 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
     cost = results / "image_cost.json"
     if cost.is_file():
         out["image_cost"] = cost_table(json.loads(cost.read_text()))
+    diag = diagnosis_records(results)
+    for setup in sorted({r["setup"] for r in diag}):
+        out[f"diagnosis_{setup}"] = diagnosis_table([r for r in diag if r["setup"] == setup],
+                                                    notes())
     return out
 
 
@@ -534,7 +541,7 @@ def check(results_doc: Path, readme: Path) -> int:
                   if replace_blocks(body, {key: text}, doc) != body]
         missing = [key for key in doc_blocks.marked_keys(body, "RESULTS") if key not in texts]
         stale += [f"{doc.name}:{key} (no committed files make it)" for key in missing]
-    bad = episode_mismatches()
+    bad = episode_mismatches() + outcome_mismatches(diagnosis_records(RESULTS))
     if stale or bad:
         if stale:
             print(f"stale blocks (regenerate with report.py): {stale}", file=sys.stderr)

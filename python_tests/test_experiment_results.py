@@ -107,3 +107,38 @@ def test_notes_refuse_unknown_keys(tmp_path):
 
 def test_the_committed_results_rebuild_the_committed_docs():
     assert report.check(report.DOCS / "RESULTS.md", EXPERIMENTS.parent / "README.md") == 0
+
+
+def diagnosis_record(curve_success: list[tuple[int, dict[str, list[bool]]]]) -> dict:
+    """A mode-diagnosis/1 summary whose curve points come from per-task outcomes."""
+    curve, outcomes = [], {}
+    for step, per_task in curve_success:
+        rates = {t: sum(v) / len(v) for t, v in per_task.items()}
+        curve.append({"step": step, "success_mean": sum(rates.values()) / len(rates),
+                      "per_task": rates, "episodes": sum(len(v) for v in per_task.values()),
+                      "router": {"max_prob": [0.5, 0.7], "entropy": [1.0, 0.8]}})
+        outcomes[str(step)] = [[t, i, s] for t, v in per_task.items() for i, s in enumerate(v)]
+    return {"format": "mode-diagnosis/1", "variant": "mode", "seed": 0, "setup": "libero_object",
+            "demos_per_task": 50, "steps": curve[-1]["step"], "curve": curve,
+            "outcomes": outcomes, "final": None, "raw": None, "final_mse": 0.0421,
+            "train_s_per_step": 0.5, "steps_done": curve[-1]["step"]}
+
+
+def test_diagnosis_table_renders_the_curve_and_checks_the_outcomes(tmp_path):
+    import diagnosis_report
+    rec = diagnosis_record([(1000, {"a": [True, False], "b": [False, False]}),
+                            (4000, {"a": [True, True], "b": [True, False]})])
+    (tmp_path / "libero_object_diag_mode_4000steps_seed0.json").write_text(json.dumps(rec))
+    records = diagnosis_report.diagnosis_records(tmp_path)
+    text = diagnosis_report.diagnosis_table(records, {"libero_object_diag_mode_*": {
+        "conclusion": "more steps help."}})
+    assert "| @1000 | @4000 |" in text
+    assert "| mode (seed 0) | 50 | 4000 | 0.25 | 0.75 | 0.750 (4) |  | 0.0421 | 0.60 | 0.50 |" in text
+    assert text.endswith("- mode (seed 0, 4000 steps): more steps help.")
+    assert diagnosis_report.outcome_mismatches(records) == []
+    rec["outcomes"]["4000"][0][2] = False                 # an outcome that contradicts the curve
+    (tmp_path / "libero_object_diag_mode_4000steps_seed0.json").write_text(json.dumps(rec))
+    assert diagnosis_report.outcome_mismatches(diagnosis_report.diagnosis_records(tmp_path)) == \
+        ["libero_object_diag_mode_4000steps_seed0 step 4000"]
+    # The comparison tables never read a diagnosis summary as a run of theirs.
+    assert report.summaries(tmp_path) == []

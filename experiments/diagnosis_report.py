@@ -1,0 +1,77 @@
+"""The diagnosis table of docs/RESULTS.md (issue 29) from experiments/diagnose.py's committed
+summaries (format mode-diagnosis/1): one row per run, success at each evaluated checkpoint, the
+final fit and the routers' sharpness, and the conclusion written for it in notes.toml. A library
+of report.py, which renders it as the block diagnosis_<setup>.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from fnmatch import fnmatch
+from pathlib import Path
+
+FORMAT = "mode-diagnosis/1"
+
+
+def diagnosis_records(results: Path) -> list[dict]:
+    out = []
+    for p in sorted(results.glob("*.json")):
+        r = json.loads(p.read_text())
+        if isinstance(r, dict) and r.get("format") == FORMAT:
+            out.append({**r, "_stem": p.stem})
+    return out
+
+
+def outcome_mismatches(records: list[dict]) -> list[str]:
+    """Runs whose committed per-episode outcomes do not give the success of their curve."""
+    bad = []
+    for r in records:
+        for point in r["curve"]:
+            outcomes = r["outcomes"].get(str(point["step"]), [])
+            if not outcomes:
+                bad.append(f"{r['_stem']} step {point['step']}: no outcomes")
+                continue
+            by: dict[str, list[bool]] = {}
+            for task, _, success in outcomes:
+                by.setdefault(task, []).append(bool(success))
+            rates = {t: sum(v) / len(v) for t, v in by.items()}
+            if any(abs(rates[t] - point["per_task"][t]) > 1e-9 for t in rates) or \
+                    set(rates) != set(point["per_task"]):
+                bad.append(f"{r['_stem']} step {point['step']}")
+    return bad
+
+
+def diagnosis_table(records: list[dict], notes: dict[str, dict]) -> str:
+    """Rows in run order (variant, then steps); columns: the evaluated steps' success (EMA, the
+    fixed episode set), the final evaluation on more episodes, raw weights, denoising MSE over
+    the last 50 steps, the routers' mean largest probability at the last checkpoint, s/step."""
+    steps = sorted({c["step"] for r in records for c in r["curve"]})
+    head = ("| run | demos / task | steps | " + " | ".join(f"@{s}" for s in steps) +
+            " | final (episodes) | raw weights | denoising MSE | router max prob | s / step |")
+    rows = [head, "| --- | ---: | ---: | " + " | ".join("---:" for _ in steps) +
+            " | ---: | ---: | ---: | ---: | ---: |"]
+    lines = []
+    for r in sorted(records, key=lambda r: (r["variant"], r["steps"], r["seed"])):
+        at = {c["step"]: c for c in r["curve"]}
+        cells = [f"{at[s]['success_mean']:.2f}" if s in at else "" for s in steps]
+        final = r.get("final")
+        final_cell = (f"{final['success_mean']:.3f} ({final['episodes']})" if final else
+                      f"{r['curve'][-1]['success_mean']:.3f} ({r['curve'][-1]['episodes']})")
+        raw = f"{r['raw']['success_mean']:.2f}" if r.get("raw") else ""
+        router = r["curve"][-1].get("router")
+        sharp = f"{statistics.mean(router['max_prob']):.2f}" if router else "(dense)"
+        per_step = r.get("train_s_per_step")
+        note = {k: v for pattern, f in notes.items() if fnmatch(r["_stem"], pattern)
+                for k, v in f.items()}
+        timing = "-" if per_step is None or note.get("timing") == "not comparable" else \
+            f"{per_step:.2f}"
+        rows.append(f"| {r['variant']} (seed {r['seed']}) | {r['demos_per_task']} | {r['steps']} | "
+                    + " | ".join(cells) + f" | {final_cell} | {raw} | {r['final_mse']:.4f} | "
+                    f"{sharp} | {timing} |")
+        if note.get("conclusion"):
+            lines.append(f"- {r['variant']} (seed {r['seed']}, {r['steps']} steps): "
+                         f"{note['conclusion']}")
+        if note.get("note"):
+            lines.append(f"- Note on {r['variant']} (seed {r['seed']}): {note['note']}")
+    return "\n".join(rows + ([""] + lines if lines else []))
