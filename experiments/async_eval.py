@@ -2,6 +2,7 @@
 meet, and the control-step latency with and without the background thread at a robot's pace.
 
   python experiments/async_eval.py success --runs experiments/runs/mode_seed{0,1,2}
+  python experiments/async_eval.py delay --runs experiments/runs/mode_seed0 --horizons 4 6
   python experiments/async_eval.py latency --runs experiments/runs/mode_seed0 --out \
       experiments/results/async_latency.json
   python experiments/report.py --only async    # -> the asynchronous-inference table of RESULTS.md
@@ -12,6 +13,13 @@ through AsyncPolicy with lead 2 and horizon 6 (a chunk takes over 2 control step
 observation it was computed from, on_late="wait" so the figures do not depend on the machine's
 speed) joined by switch, ensemble and blend (overlap 2), plus lead 0 at horizon 6 (synchronous
 at the same horizon: the control for the effect of the 2-step delay). -> <run>/async_eval.json
+
+delay: real-time chunking (issue 31): success against a simulated inference delay of d control
+steps (AsyncPolicy lead = d, on_late="wait", so each chunk takes exactly d steps) for every
+admissible execution horizon s (max(1, d) <= s <= chunk - d; --horizons restricts them), joined by
+switch, ensemble, blend (overlap 1) and rtc (the chunk continues the d actions executed while it
+was computed), beside the synchronous policy at horizon s (the robot waits: the delay costs time,
+not actions). Same layouts and noise for every runner. -> <run>/rtc_eval.json
 
 latency: paced rollouts (control_hz) of the trained run's size and of the paper preset (weights
 of the same architecture untrained: the cost of a chunk does not depend on what was learnt), in
@@ -60,6 +68,56 @@ def success(runs: list[str], workers: int) -> None:
         summary = {"run": result["run"], "seed": result["seed"], "git": git_commit(),
                    "variants": rows}
         (run_dir / "async_eval.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+
+def delay_grid(chunk: int, delays: list[int], horizons: list[int] | None) -> list[tuple]:
+    """(name, d, s, AsyncPolicy settings or None) for every admissible (d, s) and join."""
+    out, synced = [], set()
+    for d in delays:
+        for s in range(max(1, d), chunk - d + 1):
+            if horizons and s not in horizons:
+                continue
+            if s not in synced:           # the robot waits: one row per horizon, delay 0
+                synced.add(s)
+                out.append(("sync", 0, s, {"lead": 0, "n_action_steps": s, "on_late": "wait",
+                                           "join": "switch"}))
+            if d == 0:
+                continue
+            base = {"lead": d, "n_action_steps": s, "on_late": "wait"}
+            out += [("switch", d, s, {**base, "join": "switch"}),
+                    ("ensemble", d, s, {**base, "join": "ensemble", "ensemble_decay": 0.01}),
+                    ("rtc", d, s, {**base, "join": "rtc"})]
+            if d + s + 1 <= chunk:
+                out.append(("blend", d, s, {**base, "join": "blend", "overlap": 1}))
+    return out
+
+
+def delay(runs: list[str], workers: int, delays: list[int], horizons: list[int] | None) -> None:
+    import mode
+    for run in runs:
+        run_dir = Path(run)
+        result = json.loads((run_dir / "result.json").read_text())
+        n = result["episodes"] // len(result["per_task"])
+        chunk = mode.MoDEPolicy.from_pretrained(run_dir / "policy").config.model.action_horizon
+        target = run_dir / "rtc_eval.json"
+        rows = json.loads(target.read_text())["rows"] if target.is_file() else []
+        done = {(r["join"], r["delay"], r["horizon"]) for r in rows}
+        for name, d, s, asynchronous in delay_grid(chunk, delays, horizons):
+            if (name, d, s) in done:
+                continue
+            info = evaluate(run_dir / "policy", sorted(result["per_task"]), n,
+                            seeds=[result["seed"]], out=run_dir / f"eval_rtc_{name}_d{d}_s{s}",
+                            workers=workers, compiled=True, asynchronous=asynchronous,
+                            progress=False)
+            check_episodes(info, f"{run_dir} {name} d={d} s={s}")
+            rows.append({"join": name, "delay": d, "horizon": s, "settings": asynchronous,
+                         "success_mean": info["aggregate"]["success_mean"],
+                         "episodes": info["aggregate"]["episodes"],
+                         "per_task": {t: v["success_mean"] for t, v in info["per_task"].items()}})
+            print(f"{run_dir.name} {name:8s} d={d} s={s} success "
+                  f"{rows[-1]['success_mean']:.3f}", flush=True)
+            target.write_text(json.dumps({"run": result["run"], "seed": result["seed"],
+                                          "git": git_commit(), "rows": rows}, indent=1) + "\n")
 
 
 def paper_policy(run_dir: Path, directory: Path) -> Path:
@@ -143,7 +201,11 @@ def latency(runs: list[str], out: Path, rates: list[float], episodes: int, lead:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=["success", "latency"])
+    p.add_argument("what", choices=["success", "delay", "latency"])
+    p.add_argument("--delays", type=int, nargs="+", default=[0, 1, 2, 3, 4],
+                   help="delay: simulated inference delays in control steps")
+    p.add_argument("--horizons", type=int, nargs="*", default=None,
+                   help="delay: only these execution horizons (default: every admissible one)")
     p.add_argument("--runs", nargs="+", required=True, help="run directories (compare.py)")
     p.add_argument("--workers", type=int, default=2, help="success: simulator processes")
     p.add_argument("--out", type=Path,
@@ -162,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.what == "success":
         success(args.runs, args.workers)
+    elif args.what == "delay":
+        delay(args.runs, args.workers, args.delays, args.horizons)
     else:
         latency(args.runs, args.out, args.control_hz, args.episodes, args.lead, args.compute,
                 args.policies.split(","), args.append)
