@@ -75,7 +75,9 @@ class CachedMoDE:
     activations and accumulation fp32 in every format), "bfloat16" (bf16 activations into
     VDPBF16PS / AMX, weights "bfloat16") or "int8" (W8A8: activations quantised per row, exact
     int32 sums on VNNI / AMX, weights "int8"); the last two round the activations, so they
-    change the numerics and are never chosen for the user. "torch": the same folded computation in PyTorch eager on weight views (the
+    change the numerics: compile_cached's precision="auto" takes one only when its actions on a
+    probe stay within the tolerance of float32 (mode.inference.precision). "torch": the same
+    folded computation in PyTorch eager on weight views (the
     paper's cached MLP in PyTorch), computed in the weights' dtype (float32 or bfloat16; int8 is
     native only); its `denoiser` is an nn.Module that torch.compile can freeze.
 
