@@ -51,7 +51,8 @@ def case(name: str, arch: str, batch: int, repeats: int, budget: float) -> list[
     flops = forward_flops(model, cond, x)
     runs = [(f"{arch.replace('-', '_')}_eager", None)]
     if arch == "mode":
-        runs.append(("mode_cached", mode.compile_cached(model, threads=torch.get_num_threads())))
+        runs.append(("mode_cached", mode.compile_cached(model, precision="float32",
+                                                     threads=torch.get_num_threads())))
     rows = []
     for method, fast in runs:
         # Step 5 of the 10-step schedule; the eager forward runs at sigma 2.0 (a mid-schedule

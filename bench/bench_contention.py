@@ -57,7 +57,8 @@ def run_methods(model, cond, noise, seconds: float) -> dict:
     out = {}
     for name, threads in (("eager", None), ("native_full", full), ("native_auto", "auto"),
                           ("native_one", 1)):
-        fast = None if threads is None else mode.compile_cached(model, threads=threads)
+        fast = None if threads is None else mode.compile_cached(model, threads=threads,
+                                                                 precision="float32")
         _, chunk = step_and_chunk(model, fast, cond, noise, 0, 1.0)
         out[name] = chunk_times(chunk, seconds)
         if threads == "auto":

@@ -167,7 +167,8 @@ def build(method: str, model: mode.MoDE, dense: dict) -> tuple[object, mode.MoDE
     if method.startswith("dense_"):
         _, which, kind = method.split("_")
         twin = dense[which]
-        return (None if kind == "eager" else mode.compile_cached(twin, threads=pinned())), twin
+        return (None if kind == "eager" else mode.compile_cached(twin, threads=pinned(),
+                                                                 precision="float32")), twin
     if method.startswith("compiled_"):
         return torch_compiled(model, "float32" if method.endswith("fp32") else "bfloat16"), model
     backend = "torch" if method.startswith("cached_torch") else "native"

@@ -25,7 +25,7 @@ from mode.eval import evaluate, memory_mb
 
 
 def inferences(policy_dir: str, n: int) -> dict:
-    fast = mode.compile_cached(mode.MoDEPolicy.from_pretrained(policy_dir))
+    fast = mode.compile_cached(mode.MoDEPolicy.from_pretrained(policy_dir), precision="float32")
     env = MetaWorldTask(MT10[0])
     obs = env.policy_obs(env.reset(0))
     env.close()
