@@ -52,3 +52,12 @@ def tiny_policy(dataset, **fields):
                                    task_dim=32, steps=fields.pop("steps", 10),
                                    model_overrides=overrides, **fields)
     return mode.MoDEPolicy(cfg, stats)
+
+
+def obs_batch(dataset, idx):
+    """Observations (no actions) of dataset windows, with the state + task layout of
+    tiny_policy."""
+    from mode.data import collate
+    config = mode.PolicyConfig.create("small", state_dim=6, action_dim=3, chunk=5)
+    batch = collate([dataset[i] for i in idx], config)
+    return {k: v for k, v in batch.items() if not k.startswith("action")}

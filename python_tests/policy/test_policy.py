@@ -8,20 +8,13 @@ import mode
 from mode.nn.encoders import FiLMResNet, random_shift
 from mode.data import collate
 from mode.policy import CheckpointError
-from policy_fixtures import TASKS, make_file, tiny_policy
+from policy_fixtures import TASKS, make_file, obs_batch, tiny_policy
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     path = make_file(tmp_path_factory.mktemp("data") / "demos.hdf5", n_per_task=6)
     return mode.DemoDataset(path, ["state"], chunk=5)
-
-
-def obs_batch(dataset, idx):
-    """Observations (no actions) of dataset windows, with the state + task layout."""
-    config = mode.PolicyConfig.create("small", state_dim=6, action_dim=3, chunk=5)
-    batch = collate([dataset[i] for i in idx], config)
-    return {k: v for k, v in batch.items() if not k.startswith("action")}
 
 
 def test_policy_predicts_chunks_in_environment_units(dataset):

@@ -8,21 +8,14 @@ import pytest
 import torch
 
 import mode
-from mode.data.collate import collate
 from mode.diffusion import make_inpaint, prefix_weights
-from policy_fixtures import make_file, tiny_policy
+from policy_fixtures import make_file, obs_batch, tiny_policy
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     path = make_file(tmp_path_factory.mktemp("data") / "demos.hdf5", n_per_task=4)
     return mode.DemoDataset(path, ["state"], chunk=5)
-
-
-def observations(dataset, idx):
-    config = mode.PolicyConfig.create("small", state_dim=6, action_dim=3, chunk=5)
-    batch = collate([dataset[i] for i in idx], config)
-    return {k: v for k, v in batch.items() if not k.startswith("action")}
 
 
 def spread(policy, seed=0):
@@ -67,7 +60,7 @@ def test_inpaint_pins_the_prefix_at_every_noise_level():
 
 def test_a_new_chunk_continues_the_previous_one(dataset):
     policy = spread(tiny_policy(dataset))
-    obs = observations(dataset, [0, 40])
+    obs = obs_batch(dataset, [0, 40])
     first = policy.predict_action_chunk(obs, noise=torch.randn(2, 5, 3))
     # Two actions of the first chunk were executed; the robot executes two more while the next
     # chunk is computed (delay 2): the next chunk starts with those two, exactly.
@@ -91,7 +84,7 @@ def test_a_new_chunk_continues_the_previous_one(dataset):
 
 def test_cached_path_equals_pytorch_with_a_prefix_and_keeps_the_routes(dataset):
     policy = spread(tiny_policy(dataset))
-    obs = observations(dataset, [3, 60, 90])
+    obs = obs_batch(dataset, [3, 60, 90])
     left = torch.randn(3, 4, 3) * 0.3
     noise = torch.randn(3, 5, 3)
     fast = mode.compile_cached(policy, precision="float32")
@@ -116,7 +109,7 @@ def test_cached_path_equals_pytorch_with_a_prefix_and_keeps_the_routes(dataset):
 
 def test_rtc_arguments_are_checked(dataset):
     policy = tiny_policy(dataset).eval()
-    obs = observations(dataset, [0, 1])
+    obs = obs_batch(dataset, [0, 1])
     with pytest.raises(ValueError, match="inference_delay=2 needs prev_chunk_left_over"):
         policy.predict_action_chunk(obs, inference_delay=2)
     with pytest.raises(ValueError, match="inference_delay=-1"):
