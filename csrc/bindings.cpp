@@ -79,6 +79,13 @@ void check_threads(int num_threads) {
                           "] (0 = OpenMP default), got " + std::to_string(num_threads));
 }
 
+template <typename T>
+std::vector<T> to_vector(const py::array& a, const char* name, const std::vector<py::ssize_t>& shape) {
+  check_array<T>(a, name, shape);
+  const auto* p = static_cast<const T*>(a.data());
+  return std::vector<T>(p, p + a.size());
+}
+
 py::array_t<float> swiglu_experts_ref(const py::array& x, const py::array& w_in,
                                       const py::array& b_in, const py::array& w_out,
                                       const py::array& ids, const py::array& weights,
@@ -106,10 +113,9 @@ py::array_t<float> swiglu_experts_ref(const py::array& x, const py::array& w_in,
 
   const py::ssize_t T = x.shape(0);
   py::array_t<float> out({T, D});
-  const auto* idp0 = static_cast<const int64_t*>(ids.data());
-  const auto* wp0 = static_cast<const float*>(weights.data());
-  const std::vector<int64_t> id_copy(idp0, idp0 + k);    // private: see packed_experts_forward
-  const std::vector<float> w_copy(wp0, wp0 + k);
+  // Private copies: see packed_experts_forward.
+  const std::vector<int64_t> id_copy = to_vector<int64_t>(ids, "ids", {k});
+  const std::vector<float> w_copy = to_vector<float>(weights, "weights", {k});
   mode::ExpertBank bank;
   bank.w_in = static_cast<const float*>(w_in.data());
   bank.b_in = static_cast<const float*>(b_in.data());
@@ -207,10 +213,8 @@ py::array_t<float> packed_experts_forward(const mode::PackedExperts& self, const
   const auto* xp = static_cast<const float*>(x.data());
   // Private copies: with the GIL released another thread may change the caller's arrays, and the
   // kernel checks the ids once, then indexes the weights with them.
-  const auto* idp = static_cast<const int64_t*>(ids.data());
-  const auto* wp = static_cast<const float*>(weights.data());
-  const std::vector<int64_t> id_copy(idp, idp + k);
-  const std::vector<float> w_copy(wp, wp + k);
+  const std::vector<int64_t> id_copy = to_vector<int64_t>(ids, "ids", {k});
+  const std::vector<float> w_copy = to_vector<float>(weights, "weights", {k});
   float* op = out.mutable_data();
   {
     py::gil_scoped_release release;
@@ -219,12 +223,6 @@ py::array_t<float> packed_experts_forward(const mode::PackedExperts& self, const
   return out;
 }
 
-template <typename T>
-std::vector<T> to_vector(const py::array& a, const char* name, const std::vector<py::ssize_t>& shape) {
-  check_array<T>(a, name, shape);
-  const auto* p = static_cast<const T*>(a.data());
-  return std::vector<T>(p, p + a.size());
-}
 
 std::shared_ptr<mode::CachedBlock> make_cached_block(
     const py::array& qkv_w, const py::array& proj_w, const py::tuple& experts,

@@ -40,15 +40,16 @@ def get_sigmas(schedule: str = "exponential", steps: int = 10, sigma_min: float 
     return torch.cat([sigmas, sigmas.new_zeros(1)])
 
 
-def ddim(denoiser: Callable[[Tensor, Tensor], Tensor], x: Tensor, sigmas: Tensor) -> Tensor:
+def ddim(denoiser: Callable[[Tensor, Tensor], Tensor], x: Tensor, sigmas: Tensor,
+         inpaint: Inpaint | None = None) -> Tensor:
     """Integrate from x at sigmas[0] down the schedule: x <- (s'/s) x + (1 - s'/s) D(x; s).
 
     `denoiser(x, sigma [B])` returns D(x; sigma). The last step (s' = 0) returns D. Deterministic:
-    no noise is added, no clipping, no guidance.
+    no noise is added, no clipping, no guidance. `inpaint`: as for ddim_steps.
     """
     B = x.shape[0]
     return ddim_steps(lambda x, i: denoiser(x, torch.full((B,), float(sigmas[i]), dtype=x.dtype,
-                                                           device=x.device)), x, sigmas)
+                                                           device=x.device)), x, sigmas, inpaint)
 
 
 def ddim_steps(denoise_step: Callable[[Tensor, int], Tensor], x: Tensor, sigmas: Tensor,
@@ -129,7 +130,5 @@ def sample(model: Any, cond: dict[str, Tensor], noise: Tensor, steps: int = 10,
     edm = edm or EDM.for_model(model)
     sigmas = get_sigmas(schedule, steps, sigma_min, sigma_max)
     with torch.inference_mode():
-        B = noise.shape[0]
-        step = lambda x, i: edm.denoise(model, x, torch.full(  # noqa: E731
-            (B,), float(sigmas[i]), dtype=x.dtype, device=x.device), cond)[0]
-        return check_finite_actions(ddim_steps(step, noise * sigmas[0].item(), sigmas, inpaint))
+        return check_finite_actions(ddim(lambda x, s: edm.denoise(model, x, s, cond)[0],
+                                         noise * sigmas[0].item(), sigmas, inpaint))

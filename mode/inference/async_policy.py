@@ -250,7 +250,7 @@ class AsyncPolicy:
         to pin (see the module docstring); {} otherwise and for the first chunk."""
         if self.join != "rtc":
             return {}
-        live = [c for c in self._chunks if c.start <= t < c.start + c.actions.shape[-2]]
+        live = [c for c in self._chunks if c.covers(t)]     # the chunk _action(t) executes
         if not live:
             return {}
         left = live[-1].actions[..., t - live[-1].start:, :].clone()
