@@ -1,20 +1,38 @@
 #!/usr/bin/env bash
 # Issue 29's diagnosis queue on a 2-core machine: two lanes side by side, one torch thread and
 # one simulator worker each (two 2-thread processes on two cores would make OpenMP spin against
-# each other). Every run resumes from its last checkpoint and skips the evaluations it has, so
-# rerunning this after an interruption loses at most ckpt-every steps per lane.
+# each other). A lane is a list of <steps>:<variant> items run one process each, in order; every
+# run resumes from its last checkpoint and skips the evaluations it has, so rerunning this after
+# an interruption loses at most ckpt-every steps per lane.
 #   experiments/diagnose_queue.sh [python]     # logs: experiments/runs/libero_object/lane_*.log
+# Short runs (4000 steps) are evaluated once, on the same 10 official initial states per task as
+# the landed 4000-step pair; the 15000-step curves at 1k/2k/4k/8k and on all 50 at the end.
 set -euo pipefail
+export OMP_NUM_THREADS=1
 cd "$(dirname "$0")"
 py=${1:-python}
 out=runs/libero_object
 mkdir -p "$out"
-common=(--setup libero_object --seed 0 --steps 15000 --ckpt-every 1000 --threads 1 --workers 1
-        --eval-steps 1000 2000 4000 8000 --eval-episodes 10 --final-episodes 50 --raw)
-nohup "$py" diagnose.py "${common[@]}" \
-  --variants mode,mode_task_table,mode_topk_routing,mode_d256 >> "$out/lane_a.log" 2>&1 &
-echo "lane a: pid $!"
-nohup "$py" diagnose.py "${common[@]}" \
-  --variants dense_active,dense_active_task_table,mode_25demos,dense_active_d256 \
-  >> "$out/lane_b.log" 2>&1 &
-echo "lane b: pid $!"
+LANE_A=${LANE_A:-"4000:mode_task_table 4000:mode_topk_routing 15000:mode"}
+LANE_B=${LANE_B:-"4000:dense_active_task_table 4000:mode_lb0 15000:dense_active"}
+
+lane() {
+  local log=$1; shift
+  for item in "$@"; do
+    local steps=${item%%:*} variant=${item#*:}
+    local evals=(--eval-steps "$steps" --eval-episodes 10 --final-episodes 10)
+    if [ "$steps" -ge 15000 ]; then
+      evals=(--eval-steps 1000 2000 4000 8000 --eval-episodes 10 --final-episodes 50 --raw)
+    fi
+    echo "== $(date -u +%FT%TZ) $variant $steps steps" >> "$log"
+    "$py" diagnose.py --setup libero_object --seed 0 --steps "$steps" --ckpt-every 1000 \
+      --threads 1 --workers 1 "${evals[@]}" --variants "$variant" >> "$log" 2>&1 || return 1
+  done
+}
+
+# shellcheck disable=SC2086  # the lane lists split on spaces on purpose
+nohup bash -c "$(declare -f lane); py=$py; lane $out/lane_a.log $LANE_A" > /dev/null 2>&1 &
+echo "lane a: pid $! ($LANE_A)"
+# shellcheck disable=SC2086
+nohup bash -c "$(declare -f lane); py=$py; lane $out/lane_b.log $LANE_B" > /dev/null 2>&1 &
+echo "lane b: pid $! ($LANE_B)"

@@ -98,12 +98,28 @@ class EDM:
         number of real steps over all shards, makes the shards' losses sum to the global mean.
         `dim_mask` [B, A] (dataset mixtures) averages each step's error over real action
         dimensions only.
+
+        A model with cfg.rtc_prefix_steps = P > 0 (real-time chunking trained with prefixes,
+        mode.diffusion.rtc) gets a clean prefix of d ~ U{0..P} actions per sample, flagged in
+        cond["prefix"] and left out of the loss; the loss still divides by all real steps (so
+        data-parallel shards sum to the global objective), while info["mse"] is the mean over
+        the steps that carry a loss (comparable with a model trained without prefixes).
         """
         B = actions.shape[0]
         draws = as_draws(generator, B)
         sigma = self.sample_sigma(B, draws, actions.device).to(actions.dtype)
         noise = draws.randn(*actions.shape, dtype=actions.dtype).to(actions.device)
         x = actions + sigma.view(-1, 1, 1) * noise
+        prefix_steps = getattr(getattr(model, "cfg", None), "rtc_prefix_steps", 0)
+        keep = None
+        if prefix_steps:
+            d = (draws.rand(B, dtype=torch.float64) * (prefix_steps + 1)).floor()
+            d = d.clamp_max(prefix_steps).to(actions.device)                         # [B]
+            steps = torch.arange(actions.shape[1], device=actions.device)
+            prefix = (steps.unsqueeze(0) < d.unsqueeze(1)).to(actions.dtype)        # [B, chunk]
+            x = torch.where(prefix.unsqueeze(-1) > 0, actions, x)
+            cond = {**cond, "prefix": prefix}
+            keep = 1 - prefix
         c_skip, c_out, c_in, c_noise = (c.view(-1, 1, 1) for c in self.scalings(sigma))
         target = (actions - c_skip * x) / c_out
         out = model(c_in * x, c_noise.view(-1), cond, generator=draws)
@@ -113,14 +129,19 @@ class EDM:
         else:
             dm = dim_mask.to(sq).unsqueeze(1)
             err = (sq * dm).sum(-1) / dm.sum(-1).clamp_min(1.0)
+        if mask is not None and mask.shape != err.shape:
+            raise ValueError(f"mask: expected shape {list(err.shape)}, got {list(mask.shape)}")
+        m = torch.ones_like(err) if mask is None else mask.to(err.dtype)
         if mask is None:
+            total = m.sum()
             mse = err.mean()
         else:
-            if mask.shape != err.shape:
-                raise ValueError(f"mask: expected shape {list(err.shape)}, got {list(mask.shape)}")
-            m = mask.to(err.dtype)
             total = m.sum() if mask_total is None else torch.as_tensor(mask_total).to(err)
             mse = (err * m).sum() / total.clamp_min(1.0)
+        logged = mse
+        if keep is not None:
+            mse = (err * m * keep).sum() / total.clamp_min(1.0)
+            logged = (err * m * keep).sum() / (m * keep).sum().clamp_min(1.0)
         lb_weight = getattr(getattr(model, "cfg", None), "lb_weight", 0.0)
         loss = mse + lb_weight * out.lb_loss
-        return loss, {"mse": mse.detach(), "lb_loss": out.lb_loss.detach(), "sigma": sigma}
+        return loss, {"mse": logged.detach(), "lb_loss": out.lb_loss.detach(), "sigma": sigma}

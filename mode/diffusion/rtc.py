@@ -9,6 +9,12 @@ w * (a_prev + sigma' n) + (1 - w) * x, and the last step (sigma' = 0) by w * a_p
 where w [chunk] are the prefix weights. The routes of a noise-routed MoDE depend on sigma only,
 so a pinned prefix changes no route and expert caching stays exact.
 
+The trained form (MoDEConfig.rtc_prefix_steps > 0; Black, Ren, Equi, Levine 2025, "Training-Time
+Action Conditioning"): the denoiser was trained with a clean prefix of d actions whose tokens
+carry a learned flag embedding and no loss, so at inference the prefix is the previous actions
+themselves, without noise, at every step (Inpaint.trained; the hard schedule), and the flag
+marks them (Inpaint.flags, cond["prefix"]). Gradient-free and noise-routed as well.
+
 Prefix weights, by schedule (LeRobot's RTC names; d = delay, h = horizon):
 - "hard" (default; LeRobot's ZEROS): 1 for the first d actions, 0 after;
 - "linear": 1 for the first d, then falling linearly towards 0 over [d, h), 0 from h on;
@@ -56,11 +62,14 @@ class Inpaint:
 
     prefix: [B, chunk, A] the previous chunk's remaining actions (zero past their end);
     weights: [chunk] prefix weights (prefix_weights); noise: [B, chunk, A] the chunk's standard
-    normal initial noise (the pinned prefix carries the same noise as the rest at each sigma)."""
+    normal initial noise (the pinned prefix carries the same noise as the rest at each sigma).
+    trained: the trained form (module docstring): the prefix stays clean at every sigma, and its
+    tokens are flagged; the weights are then hard (0 / 1)."""
 
     prefix: Tensor
     weights: Tensor
     noise: Tensor
+    trained: bool = False
 
     def __post_init__(self) -> None:
         if self.prefix.shape != self.noise.shape or self.prefix.dim() != 3:
@@ -69,18 +78,40 @@ class Inpaint:
         if self.weights.shape != (self.prefix.shape[1],):
             raise ValueError(f"Inpaint: weights must be [{self.prefix.shape[1]}], got "
                              f"{tuple(self.weights.shape)}")
+        if self.trained and not bool(((self.weights == 0) | (self.weights == 1)).all()):
+            raise ValueError("Inpaint: the trained form pins a hard prefix (weights 0 or 1)")
         self._w = self.weights.to(self.prefix.dtype).view(1, -1, 1)
 
+    @property
+    def delay(self) -> int:
+        """Actions pinned exactly (weight 1) at the start of the chunk."""
+        ones = (self.weights == 1).long()
+        return int(ones.cumprod(0).sum())
+
+    def flags(self) -> Tensor:
+        """cond["prefix"] of the trained form: [B, chunk], 1 on the pinned prefix."""
+        w = self.weights.to(self.prefix)
+        return w.unsqueeze(0).expand(self.prefix.shape[0], -1)
+
     def apply(self, x: Tensor, sigma: float) -> Tensor:
-        """x at noise level sigma with the prefix pinned (sigma 0: the clean prefix)."""
-        pinned = self.prefix if sigma == 0.0 else self.prefix + sigma * self.noise
+        """x at noise level sigma with the prefix pinned (sigma 0, or the trained form: the
+        clean prefix)."""
+        pinned = self.prefix if sigma == 0.0 or self.trained else self.prefix + sigma * self.noise
         return self._w * pinned + (1 - self._w) * x
 
 
 def make_inpaint(prev: Tensor, delay: int, chunk: int, noise: Tensor, schedule: str = "hard",
-                 horizon: int = 0) -> Inpaint:
+                 horizon: int = 0, trained_max: int = 0) -> Inpaint:
     """The Inpaint of a previous chunk's remaining actions `prev` [B, T_prev, A] (normalised,
-    T_prev <= chunk) for an inference delay of `delay` steps; horizon 0 means T_prev."""
+    T_prev <= chunk) for an inference delay of `delay` steps; horizon 0 means T_prev.
+    trained_max > 0: the trained form for a denoiser trained with prefixes of up to that many
+    actions (the hard schedule; a longer delay is refused: the model never saw one)."""
+    if trained_max and schedule != "hard":
+        raise ValueError(f"rtc schedule {schedule!r}: the trained form pins a hard prefix; use "
+                         "'hard' (or rtc='inpaint' for the soft schedules)")
+    if trained_max and delay > trained_max:
+        raise ValueError(f"inference_delay={delay}: this policy was trained with prefixes of at "
+                         f"most {trained_max} actions (MoDEConfig.rtc_prefix_steps)")
     if prev.dim() != 3 or prev.shape[0] != noise.shape[0] or prev.shape[2] != noise.shape[2]:
         raise ValueError(f"prev_chunk_left_over: expected [{noise.shape[0]}, <= {chunk}, "
                          f"{noise.shape[2]}], got {tuple(prev.shape)}")
@@ -94,4 +125,4 @@ def make_inpaint(prev: Tensor, delay: int, chunk: int, noise: Tensor, schedule: 
     prefix[:, :T_prev] = prev.to(noise)
     weights = prefix_weights(schedule, delay, horizon or T_prev, chunk)
     weights[T_prev:] = 0.0                   # nothing to continue past the previous chunk's end
-    return Inpaint(prefix, weights, noise)
+    return Inpaint(prefix, weights, noise, trained=bool(trained_max))

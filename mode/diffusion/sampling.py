@@ -129,6 +129,8 @@ def sample(model: Any, cond: dict[str, Tensor], noise: Tensor, steps: int = 10,
         check_finite(cond)
     edm = edm or EDM.for_model(model)
     sigmas = get_sigmas(schedule, steps, sigma_min, sigma_max)
+    if inpaint is not None and inpaint.trained:
+        cond = {**cond, "prefix": inpaint.flags()}
     with torch.inference_mode():
         return check_finite_actions(ddim(lambda x, s: edm.denoise(model, x, s, cond)[0],
                                          noise * sigmas[0].item(), sigmas, inpaint))

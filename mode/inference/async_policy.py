@@ -19,7 +19,8 @@ How chunks meet (`join`), for the action of step t among the chunks that cover t
   and the most any chunk so far took to arrive (measured in control steps), capped at
   n_action_steps. The new chunk's first d actions continue the current chunk (inpainting,
   mode.diffusion.rtc) and it switches in at its takeover. Needs d <= n_action_steps <= chunk - d
-  (LeRobot's rule); the policy must support it (supports_rtc()).
+  (LeRobot's rule); the policy must support it (supports_rtc()). A policy in the trained form
+  pins at most its rtc_prefix_steps actions (lead may not exceed them).
 
 A chunk that is not ready when it should take over (`on_late`): "continue" keeps executing the
 previous chunk (whose actions reach further than its horizon) and hands over when the new one
@@ -137,6 +138,10 @@ class AsyncPolicy:
                                  f"chunk continues {lead} actions of the previous one and must "
                                  f"reach past its own execution), got lead={lead}, "
                                  f"n_action_steps={n}, chunk={T}")
+            most = getattr(getattr(policy, "config", None), "rtc_prefix_steps", 0)
+            if most and lead > most:
+                raise ValueError(f"join='rtc': lead={lead} exceeds the {most} prefix actions this "
+                                 "policy was trained with (MoDEConfig.rtc_prefix_steps)")
         if join == "ensemble" and not (isinstance(ensemble_decay, (int, float))
                                        and math.isfinite(ensemble_decay) and ensemble_decay >= 0):
             raise ValueError(f"ensemble_decay={ensemble_decay!r}: must be a finite number >= 0")
@@ -256,6 +261,10 @@ class AsyncPolicy:
         left = live[-1].actions[..., t - live[-1].start:, :].clone()
         measured = max(self.arrival_steps, default=0)
         delay = min(max(self.lead, measured), self.n_action_steps, left.shape[-2])
+        # The trained form knows prefixes up to its training's longest: pin that many at most
+        # (the actions up to the takeover still come from the executing chunk).
+        most = getattr(getattr(self.policy, "config", None), "rtc_prefix_steps", 0)
+        delay = min(delay, most) if most else delay
         self.rtc_delays.append(delay)
         return {"inference_delay": delay, "prev_chunk_left_over": left}
 

@@ -172,11 +172,13 @@ class CachedMoDE:
         self.model.check_inputs(noise, torch.zeros(noise.shape[0]), cond)
         check_finite(cond)
         self.refresh()
+        # The trained form of real-time chunking flags its clean prefix in the action tokens.
+        prefix = inpaint.delay if inpaint is not None and inpaint.trained else 0
         with torch.inference_mode():
             cond_tokens = self.denoiser.cond_tokens(cond)
-            return check_finite_actions(ddim_steps(lambda x, i: self._step(x, cond_tokens, i),
-                                                   noise * self.sigmas[0].item(), self.sigmas,
-                                                   inpaint))
+            return check_finite_actions(ddim_steps(
+                lambda x, i: self._step(x, cond_tokens, i, prefix),
+                noise * self.sigmas[0].item(), self.sigmas, inpaint))
 
     def _certified(self, cond: dict[str, Tensor], noise: Tensor, inpaint: Inpaint | None
                    ) -> Tensor:
@@ -193,12 +195,13 @@ class CachedMoDE:
         self.certify_pending = False
         return out
 
-    def _step(self, x: Tensor, cond_tokens: Tensor, i: int) -> Tensor:
-        """D(x; sigma_i) on the governor's thread count (native) or torch's (torch backend)."""
+    def _step(self, x: Tensor, cond_tokens: Tensor, i: int, prefix: int = 0) -> Tensor:
+        """D(x; sigma_i) on the governor's thread count (native) or torch's (torch backend);
+        `prefix` flagged clean actions first (trained real-time chunking)."""
         if self.governor is None:
-            return self.denoiser(x, cond_tokens, i)
+            return self.denoiser(x, cond_tokens, i, prefix=prefix)
         with self.governor.measure() as n:
-            return self.denoiser(x, cond_tokens, i, n)
+            return self.denoiser(x, cond_tokens, i, n, prefix=prefix)
 
     def __repr__(self) -> str:
         name, steps, lo, hi = self.schedule
@@ -241,7 +244,7 @@ class CachedPolicy(ActionQueue):
         return self.policy.config
 
     def supports_rtc(self) -> bool:
-        """Real-time chunking by inpainting on the cached path (see MoDEPolicy)."""
+        """Real-time chunking on the cached path, in the policy's form (see MoDEPolicy)."""
         return True
 
     def predict_action_chunk(self, obs: dict[str, Any], noise: Tensor | None = None,

@@ -83,6 +83,8 @@ class CachedDenoiser(nn.Module):
                              cast(model.obs_proj.weight), persistent=False)
         self.register_buffer("action_w", cast(model.action_proj.weight), persistent=False)
         self.register_buffer("pos", cast(model.pos_emb[0]), persistent=False)
+        self.register_buffer("prefix_emb", None if model.prefix_emb is None else
+                             cast(model.prefix_emb), persistent=False)
         self.register_buffer("norm_gain", cast(model.norm.weight), persistent=False)
         self.register_buffer("head_w", cast(model.head.weight), persistent=False)
         self.register_buffer("head_b", cast(model.head.bias), persistent=False)
@@ -95,6 +97,19 @@ class CachedDenoiser(nn.Module):
         tokens = torch.cat(parts, dim=1)
         return tokens + self.pos[: tokens.shape[1]]
 
+    def action_pos(self, prefix: int = 0) -> Tensor:
+        """[chunk, D]: the action tokens' positions, plus the prefix flag embedding on the
+        first `prefix` of them (real-time chunking trained with prefixes)."""
+        pos = self.pos[-self.cfg.action_horizon:]
+        if not prefix:
+            return pos
+        if self.prefix_emb is None:
+            raise ValueError("a flagged prefix: this model was not trained with real-time "
+                             "chunking prefixes (MoDEConfig.rtc_prefix_steps = 0)")
+        flag = torch.zeros_like(pos)
+        flag[:prefix] = self.prefix_emb
+        return pos + flag
+
     def linear(self, x: Tensor, name: str, threads: int | None) -> Tensor:
         """x @ W^T for the action embedding ("action"), + bias for the head ("head")."""
         return F.linear(x, getattr(self, f"{name}_w"), self.head_b if name == "head" else None)
@@ -103,13 +118,14 @@ class CachedDenoiser(nn.Module):
         raise NotImplementedError
 
     def forward(self, x: Tensor, cond_tokens: Tensor, step: int,
-                threads: int | None = None) -> Tensor:
+                threads: int | None = None, prefix: int = 0) -> Tensor:
         """threads: of the native kernels (default torch.get_num_threads()); the torch blocks
-        run on torch's own threads."""
+        run on torch's own threads. prefix: the first `prefix` actions are a flagged clean
+        prefix (the trained form of real-time chunking, mode.diffusion.rtc)."""
         cfg = self.cfg
         c_skip, c_out, c_in = self.scalings[step]
         act = self.linear((c_in * x).to(self.act_dtype), "action", threads)
-        parts = [cond_tokens, act + self.pos[cond_tokens.shape[1]:]]
+        parts = [cond_tokens, act + self.action_pos(prefix)]
         if cfg.has_noise_token:
             parts.insert(0, self.noise_token[step].expand(x.shape[0], 1, -1))
         h = self.blocks(torch.cat(parts, dim=1).contiguous(), step, threads)
@@ -200,20 +216,29 @@ class NativeCachedDenoiser(CachedDenoiser):
                 prenorm=self.cfg.block_style == "prenorm", weights=weights, compute=compute))
         self.folds = []                     # baked into the native blocks; drop the copies
         cfg = self.cfg
+        self.step_kernel = self.make_step(0)
+        self.nbytes = self.step_kernel.nbytes
+        # One step per flagged prefix length (trained real-time chunking), built on first use:
+        # they share the packed blocks and differ only in the action tokens' positions.
+        self.prefix_steps: dict[int, native.DenoiserStep] = {0: self.step_kernel}
+
+    def make_step(self, prefix: int) -> native.DenoiserStep:
+        cfg = self.cfg
         scalings = torch.tensor(self.scalings, dtype=torch.float32)      # [S, (skip, out, in)]
-        self.step_kernel = native.DenoiserStep(
+        return native.DenoiserStep(
             blocks=self.native, action_w=self.action_w, head_w=self.head_w, head_b=self.head_b,
             noise_token=self.noise_token if cfg.has_noise_token else None,
-            action_pos=self.pos[-cfg.action_horizon:], norm_gain=self.norm_gain,
+            action_pos=self.action_pos(prefix).contiguous(), norm_gain=self.norm_gain,
             c_skip=scalings[:, 0], c_out=scalings[:, 1], c_in=scalings[:, 2],
             n_cond=self.pos.shape[0] - cfg.action_horizon, eps=cfg.norm_eps)
-        self.nbytes = self.step_kernel.nbytes
 
     def forward(self, x: Tensor, cond_tokens: Tensor, step: int,
-                threads: int | None = None) -> Tensor:
+                threads: int | None = None, prefix: int = 0) -> Tensor:
         if torch.compiler.is_compiling():
-            return super().forward(x, cond_tokens, step, threads)
-        return self.step_kernel(x, cond_tokens, step, threads)
+            return super().forward(x, cond_tokens, step, threads, prefix)
+        if prefix not in self.prefix_steps:
+            self.prefix_steps[prefix] = self.make_step(prefix)
+        return self.prefix_steps[prefix](x, cond_tokens, step, threads)
 
     def blocks(self, h: Tensor, step: int, threads: int | None) -> Tensor:
         for block in self.native:

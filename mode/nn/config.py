@@ -89,6 +89,11 @@ class MoDEConfig(TokenLayout):
     resid_dropout: float = 0.1
     mlp_dropout: float = 0.1
     norm_eps: float = 1e-6
+    rtc_prefix_steps: int = 0
+    """Real-time chunking trained with prefixes (0: off): training draws a clean prefix of
+    d ~ U{0..rtc_prefix_steps} actions per sample, marks its tokens with a learned flag
+    embedding and leaves them out of the loss; at inference the previous chunk's first d
+    remaining actions are that prefix (mode.diffusion.rtc). Routing stays noise-only."""
 
     def __post_init__(self) -> None:
         def fail(name: str, why: str) -> None:
@@ -97,6 +102,10 @@ class MoDEConfig(TokenLayout):
         super().__post_init__()
         check_ints(self, ("embed_dim", "n_layers", "n_heads", "n_experts", "top_k",
                           "mlp_ratio"))
+        check_ints(self, ("rtc_prefix_steps",), minimum=0)
+        if self.rtc_prefix_steps >= self.action_horizon:
+            fail("rtc_prefix_steps", f"must be < action_horizon={self.action_horizon} (a "
+                 "chunk needs actions left to predict)")
         if not isinstance(self.shared_expert, bool):
             fail("shared_expert", "must be a bool")
         for name, allowed in (("routing", ROUTINGS), ("router", ROUTER_NETS),

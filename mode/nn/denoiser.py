@@ -24,7 +24,8 @@ class DenoiserOutput(NamedTuple):
 def check_denoiser_inputs(cfg: Any, x: Tensor, c_noise: Tensor, cond: dict[str, Tensor]) -> None:
     """The input contract every denoiser shares; raises ValueError naming the offending input
     (shape, dtype, unknown key). `cfg` has action_horizon, action_dim, goal_dim, n_obs_tokens,
-    obs_dim."""
+    obs_dim. cond may carry "prefix" [B, chunk] (1 = a clean prefix action, 0 = noisy) for a
+    denoiser trained with real-time chunking prefixes (cfg.rtc_prefix_steps > 0)."""
     if not isinstance(x, Tensor) or x.dim() != 3 or x.shape[1:] != (cfg.action_horizon,
                                                                      cfg.action_dim):
         raise ValueError(f"x: expected [B, {cfg.action_horizon}, {cfg.action_dim}], got "
@@ -40,12 +41,16 @@ def check_denoiser_inputs(cfg: Any, x: Tensor, c_noise: Tensor, cond: dict[str, 
     expected = {"goal": (B, cfg.goal_dim)}
     if cfg.n_obs_tokens:
         expected["obs"] = (B, cfg.n_obs_tokens, cfg.obs_dim)
-    unknown = sorted(set(cond) - set(expected))
+    optional = {"prefix": (B, cfg.action_horizon)} if getattr(cfg, "rtc_prefix_steps", 0) else {}
+    if "prefix" in cond and not optional:
+        raise ValueError("cond['prefix']: this denoiser was not trained with real-time chunking "
+                         "prefixes (MoDEConfig.rtc_prefix_steps = 0); use inpainting instead")
+    unknown = sorted(set(cond) - set(expected) - set(optional))
     missing = sorted(set(expected) - set(cond))
     if unknown or missing:
         raise ValueError(f"cond: missing keys {missing}, unknown keys {unknown}; "
                          f"expected {sorted(expected)}")
-    for key, shape in expected.items():
+    for key, shape in {**expected, **{k: v for k, v in optional.items() if k in cond}}.items():
         t = cond[key]
         if not isinstance(t, Tensor) or tuple(t.shape) != shape:
             raise ValueError(f"cond[{key!r}]: expected shape {list(shape)}, got "

@@ -83,6 +83,8 @@ class MoDE(nn.Module):
         self.obs_proj = nn.Linear(cfg.obs_dim, D, bias=False) if cfg.n_obs_tokens else None
         self.action_proj = nn.Linear(cfg.action_dim, D, bias=False)
         self.pos_emb = nn.Parameter(torch.zeros(1, cfg.n_tokens - int(cfg.has_noise_token), D))
+        # Real-time chunking trained with prefixes: added to the action tokens of the clean prefix.
+        self.prefix_emb = nn.Parameter(torch.randn(D) * 0.02) if cfg.rtc_prefix_steps else None
         self.drop = nn.Dropout(cfg.resid_dropout)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
         self.norm = RMSNorm(D, cfg.norm_eps)
@@ -116,13 +118,17 @@ class MoDE(nn.Module):
         parts = [self.goal_proj(cond["goal"]).unsqueeze(1)]
         if self.obs_proj is not None:
             parts.append(self.obs_proj(cond["obs"]))
-        parts.append(self.action_proj(x))
+        actions = self.action_proj(x)                              # [B, chunk, D]
+        if "prefix" in cond:                                       # [B, chunk] 1 = clean prefix
+            actions = actions + cond["prefix"].to(actions).unsqueeze(-1) * self.prefix_emb
+        parts.append(actions)
         return torch.cat(parts, dim=1) + self.pos_emb
 
     def forward(self, x: Tensor, c_noise: Tensor, cond: dict[str, Tensor],
                 generator: torch.Generator | None = None) -> DenoiserOutput:
         """x [B, chunk, action_dim], c_noise [B], cond {"goal": [B, goal_dim],
-        "obs": [B, n_obs_tokens, obs_dim]} -> DenoiserOutput(out [B, chunk, action_dim], ...).
+        "obs": [B, n_obs_tokens, obs_dim], optionally "prefix": [B, chunk] (see
+        MoDEConfig.rtc_prefix_steps)} -> DenoiserOutput(out [B, chunk, action_dim], ...).
 
         `generator` seeds the training-time expert draws.
         """

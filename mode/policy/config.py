@@ -13,6 +13,7 @@ from .language import FrozenTextEncoder
 
 FORMAT_VERSION = 1
 GOALS = ("task", "state")
+RTC_FORMS = ("auto", "inpaint", "trained")
 STATE_NORMS = ("mean_std", "min_max")
 
 
@@ -52,6 +53,10 @@ class PolicyConfig(DictConfig):
     """Actions executed from each predicted chunk before replanning (the paper: the whole chunk)."""
     shift_pad: int = 4
     """DrQ random-shift padding in training (0 disables)."""
+    rtc: str = "auto"
+    """Real-time chunking's form: "inpaint" (the previous actions pinned with noise, any
+    policy), "trained" (a denoiser trained with clean prefixes, MoDEConfig.rtc_prefix_steps >
+    0) or "auto" (trained where the denoiser was, inpaint otherwise). mode.diffusion.rtc."""
     rtc_schedule: str = "hard"
     """Real-time chunking (predict_action_chunk with inference_delay and prev_chunk_left_over):
     how the previous chunk's remaining actions are pinned, "hard" (the first inference_delay
@@ -83,6 +88,13 @@ class PolicyConfig(DictConfig):
             fail("goal", f"must be one of {GOALS}")
         if self.rtc_schedule not in RTC_SCHEDULES:
             fail("rtc_schedule", f"must be one of {RTC_SCHEDULES}")
+        if self.rtc not in RTC_FORMS:
+            fail("rtc", f"must be one of {RTC_FORMS}")
+        if self.rtc == "trained" and not getattr(self.model, "rtc_prefix_steps", 0):
+            fail("rtc", "needs a denoiser trained with prefixes (model.rtc_prefix_steps > 0)")
+        if self.rtc_form == "trained" and self.rtc_schedule != "hard":
+            fail("rtc_schedule", "the trained form pins a hard prefix; use 'hard' or "
+                 "rtc='inpaint'")
         if self.state_norm not in STATE_NORMS:
             fail("state_norm", f"must be one of {STATE_NORMS}")
         if self.state_key is None and not self.cameras:
@@ -102,6 +114,18 @@ class PolicyConfig(DictConfig):
                                  f"observation spec ({value}); build it with PolicyConfig.create")
         if self.format_version != FORMAT_VERSION:
             fail("format_version", f"this mode reads version {FORMAT_VERSION}")
+
+    @property
+    def rtc_form(self) -> str:
+        """"inpaint" or "trained": the real-time chunking predict_action_chunk runs."""
+        if self.rtc != "auto":
+            return self.rtc
+        return "trained" if getattr(self.model, "rtc_prefix_steps", 0) else "inpaint"
+
+    @property
+    def rtc_prefix_steps(self) -> int:
+        """The longest prefix the trained form accepts (0 for inpainting: any)."""
+        return getattr(self.model, "rtc_prefix_steps", 0) if self.rtc_form == "trained" else 0
 
     @property
     def architecture(self) -> str:

@@ -239,7 +239,8 @@ class MoDEPolicy(ActionQueue, nn.Module):
 
     def supports_rtc(self) -> bool:
         """Real-time chunking: predict_action_chunk takes LeRobot's inference_delay and
-        prev_chunk_left_over (inpainting, any trained policy; mode.diffusion.rtc)."""
+        prev_chunk_left_over (config.rtc_form: inpainting for any trained policy, or the
+        trained form for a denoiser trained with prefixes; mode.diffusion.rtc)."""
         return True
 
     @torch.no_grad()
@@ -251,7 +252,8 @@ class MoDEPolicy(ActionQueue, nn.Module):
         Real-time chunking: with prev_chunk_left_over ([B, T_prev, action_dim] or [T_prev,
         action_dim], environment units: the previous chunk's actions from this observation's step
         on, which the robot executes while this chunk is computed) and inference_delay d, the
-        first d actions continue it (config.rtc_schedule: exactly, by default)."""
+        first d actions continue it (config.rtc_schedule: exactly, by default; config.rtc_form
+        says whether by inpainting or the trained form)."""
         cfg = self.config
         return self.predict_with(obs, noise, lambda cond, n, inpaint=None: sample(
             self.model, cond, n, steps=cfg.steps, schedule=cfg.schedule,
@@ -346,7 +348,7 @@ class MoDEPolicy(ActionQueue, nn.Module):
             prev = torch.nn.functional.pad(prev, (0, cfg.action_dim - prev.shape[-1]))
         prev = self.stats.normalize_actions(prev, self._member(obs))
         return make_inpaint(prev, delay, cfg.model.action_horizon, noise, cfg.rtc_schedule,
-                            cfg.rtc_horizon)
+                            cfg.rtc_horizon, trained_max=cfg.rtc_prefix_steps)
 
     # ---- persistence ---------------------------------------------------------------------
     def save_pretrained(self, directory: str | Path, state_dict: dict[str, Tensor] | None = None

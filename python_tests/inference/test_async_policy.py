@@ -254,6 +254,20 @@ def test_rtc_join_measures_a_late_chunk_and_raises_the_delay():
     assert max(runner.arrival_steps) >= 2
 
 
+def test_rtc_join_pins_no_more_than_a_trained_prefix():
+    # A policy in the trained form knows prefixes of up to rtc_prefix_steps actions: a late
+    # chunk's measured delay is capped there, and a lead beyond it is refused.
+    policy = RtcRecorder(delay_s=0.07)
+    policy.config.rtc_prefix_steps = 1
+    with AsyncPolicy(policy, n_action_steps=3, lead=1, join="rtc") as runner:
+        for t in range(12):
+            runner.select_action({"step": np.array([t], np.float64)})
+            time.sleep(0.02)
+    assert max(runner.arrival_steps) >= 2 and runner.rtc_delays == [1] * len(runner.rtc_delays)
+    with pytest.raises(ValueError, match="lead=2 exceeds the 1 prefix actions"):
+        AsyncPolicy(policy, n_action_steps=3, lead=2, join="rtc")
+
+
 def test_rtc_join_refuses_what_it_cannot_do():
     with pytest.raises(ValueError, match="does not support real-time chunking"):
         AsyncPolicy(Recorder(), n_action_steps=3, lead=2, join="rtc")

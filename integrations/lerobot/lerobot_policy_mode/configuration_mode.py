@@ -30,6 +30,10 @@ class ModeConfig(PreTrainedConfig):
     n_heads: int | None = None
     n_experts: int | None = None
     top_k: int | None = None
+    rtc_prefix_steps: int | None = None
+    """Real-time chunking trained with prefixes (mode's MoDEConfig.rtc_prefix_steps): training
+    draws a clean prefix of up to this many actions per sample, so that real-time chunking
+    (lerobot-rollout --inference.type=rtc) runs in the trained form; None / 0: inpainting."""
     goal_encoder: str = "task-table"
     """How the task string becomes the goal: "task-table" (a learned table over the dataset's
     tasks) or "minilm" (the frozen MiniLM sentence encoder, needs mode[lang])."""

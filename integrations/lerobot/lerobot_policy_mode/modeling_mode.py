@@ -57,7 +57,7 @@ class ModePolicy(PreTrainedPolicy):
             policy_config = mode.PolicyConfig.from_dict(json.loads(config.mode_config_json))
         else:
             overrides = {k: getattr(config, k) for k in ("embed_dim", "n_layers", "n_heads",
-                                                         "n_experts", "top_k")
+                                                         "n_experts", "top_k", "rtc_prefix_steps")
                          if getattr(config, k) is not None}
             policy_config = mode.PolicyConfig.create(
                 config.preset, state_dim=int(state.shape[0]) if state is not None else 0,
@@ -119,7 +119,8 @@ class ModePolicy(PreTrainedPolicy):
         return batch
 
     def supports_rtc(self) -> bool:
-        """Real-time chunking by inpainting (mode.diffusion.rtc), on the cached path too:
+        """Real-time chunking (mode.diffusion.rtc), on the cached path too: by inpainting, or
+        in the trained form when the policy was trained with rtc_prefix_steps > 0;
         lerobot-rollout --inference.type=rtc passes inference_delay and prev_chunk_left_over."""
         return True
 

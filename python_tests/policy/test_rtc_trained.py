@@ -1,0 +1,163 @@
+"""Real-time chunking trained with prefixes (MoDEConfig.rtc_prefix_steps, mode.diffusion.rtc): the
+loss sees a clean flagged prefix of d ~ U{0..P} actions and skips it, the policy continues a
+previous chunk exactly, the cached path equals PyTorch with the flag, routes ignore it."""
+
+import pytest
+import torch
+
+import mode
+from mode.diffusion import EDM, make_inpaint
+from mode.nn.denoiser import DenoiserOutput
+from policy_fixtures import make_file, obs_batch, tiny_policy
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = make_file(tmp_path_factory.mktemp("data") / "demos.hdf5", n_per_task=4)
+    return mode.DemoDataset(path, ["state"], chunk=5)
+
+
+def prefix_policy(dataset, prefix_steps=2, **fields):
+    policy = tiny_policy(dataset, model_overrides={"rtc_prefix_steps": prefix_steps}, **fields)
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():                   # spread the weights: inputs matter, routes differ
+        for p in policy.model.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+        policy.model.prefix_emb.mul_(20)
+        for block in policy.model.blocks:
+            block.moe.router.net[-1].weight.mul_(40)
+    return policy.eval()
+
+
+class Recorder(torch.nn.Module):
+    """A denoiser stand-in: outputs zeros and keeps what it was given."""
+
+    def __init__(self, prefix_steps):
+        super().__init__()
+        self.cfg = type("Cfg", (), {"rtc_prefix_steps": prefix_steps, "lb_weight": 0.0})()
+
+    def forward(self, x, c_noise, cond, generator=None):
+        self.seen = (x, c_noise, cond)
+        return DenoiserOutput(torch.zeros_like(x), x.new_zeros(()), [])
+
+
+def test_the_loss_sees_a_clean_flagged_prefix_and_skips_it():
+    edm, B, H, A = EDM(), 3000, 5, 2
+    actions = torch.randn(B, H, A)
+    model = Recorder(prefix_steps=2)
+    loss, info = edm.loss(model, actions, {}, generator=torch.Generator().manual_seed(0))
+    x_in, c_noise, cond = model.seen
+    prefix = cond["prefix"]
+    d = prefix.sum(1)
+    # Each sample's prefix is its first d actions, d uniform on {0, 1, 2}.
+    assert torch.equal(prefix, (torch.arange(H) < d.unsqueeze(1)).float())
+    freq = torch.bincount(d.long(), minlength=3).float() / B
+    assert freq.shape == (3,) and (freq - 1 / 3).abs().max() < 0.03
+    # The prefix enters clean (c_in * a), the rest noisy; recover x from the scalings.
+    sigma = (4 * c_noise).exp()
+    c_skip, c_out, c_in, _ = (c.view(-1, 1, 1) for c in edm.scalings(sigma))
+    x = x_in / c_in
+    flagged = prefix.bool()
+    torch.testing.assert_close(x[flagged], actions[flagged], atol=1e-4, rtol=1e-4)
+    assert (x[~flagged] - actions[~flagged]).abs().mean() > 0.1
+    # The zero output's loss is the target's square on the unflagged steps, over all steps.
+    target_sq = ((actions - c_skip * x) / c_out).pow(2).mean(-1)
+    keep = 1 - prefix
+    torch.testing.assert_close(loss, (target_sq * keep).sum() / (B * H), rtol=1e-4, atol=0)
+    torch.testing.assert_close(info["mse"], (target_sq * keep).sum() / keep.sum(), rtol=1e-4,
+                               atol=0)
+
+
+def test_training_reaches_the_flag_embedding(dataset):
+    policy = tiny_policy(dataset, model_overrides={"rtc_prefix_steps": 2}).train()
+    batch = mode.data.collate([dataset[i] for i in range(16)], policy.config)
+    loss, _ = policy(batch, generator=torch.Generator().manual_seed(0))
+    loss.backward()
+    assert policy.model.prefix_emb.grad is not None
+    assert policy.model.prefix_emb.grad.abs().max() > 0
+    plain = tiny_policy(dataset)
+    assert plain.model.prefix_emb is None and "model.prefix_emb" not in plain.state_dict()
+
+
+def test_a_prefix_trained_policy_continues_the_previous_chunk(dataset):
+    policy = prefix_policy(dataset)
+    assert policy.config.rtc_form == "trained"
+    obs = obs_batch(dataset, [0, 40])
+    left = policy.predict_action_chunk(obs, noise=torch.randn(2, 5, 3))[:, 2:]
+    noise = torch.randn(2, 5, 3)
+    nxt = policy.predict_action_chunk(obs, noise=noise, inference_delay=2,
+                                      prev_chunk_left_over=left)
+    torch.testing.assert_close(nxt[:, :2], left[:, :2], atol=1e-5, rtol=0)
+    # The same pins by inpainting (noisy prefix, no flag) give another chunk: the flag and the
+    # clean prefix reach the network.
+    policy.config.rtc = "inpaint"
+    inpainted = policy.predict_action_chunk(obs, noise=noise, inference_delay=2,
+                                            prev_chunk_left_over=left)
+    policy.config.rtc = "auto"
+    torch.testing.assert_close(inpainted[:, :2], left[:, :2], atol=1e-5, rtol=0)
+    assert (inpainted[:, 2:] - nxt[:, 2:]).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="trained with prefixes of at most 2 actions"):
+        policy.predict_action_chunk(obs, noise=noise, inference_delay=3,
+                                    prev_chunk_left_over=left)
+
+
+@pytest.mark.parametrize("backend", ["native", "torch"])
+def test_cached_path_equals_pytorch_with_a_flagged_prefix(dataset, backend):
+    policy = prefix_policy(dataset)
+    obs = obs_batch(dataset, [3, 60, 90])
+    left = torch.randn(3, 4, 3) * 0.3
+    noise = torch.randn(3, 5, 3)
+    fast = mode.compile_cached(policy, backend=backend, weights="float32")
+    for delay in (0, 1, 2):
+        ref = policy.predict_action_chunk(obs, noise=noise, inference_delay=delay,
+                                          prev_chunk_left_over=left)
+        got = fast.predict_action_chunk(obs, noise=noise, inference_delay=delay,
+                                        prev_chunk_left_over=left)
+        torch.testing.assert_close(got, ref, atol=1e-4, rtol=1e-4)
+    if backend == "native":
+        assert sorted(fast.fast.denoiser.prefix_steps) == [0, 1, 2]   # one step per length
+
+
+def test_the_flag_changes_no_route(dataset):
+    policy = prefix_policy(dataset)
+    cond = policy.encode(obs_batch(dataset, [5, 70]))
+    x = torch.randn(2, 5, 3)
+    sigma = torch.full((2,), 3.0)
+    flags = make_inpaint(torch.zeros(2, 5, 3), 2, 5, torch.zeros(2, 5, 3), trained_max=2).flags()
+    d_plain, plain = policy.edm.denoise(policy.model, x, sigma, cond)
+    d_flag, flagged = policy.edm.denoise(policy.model, x, sigma, {**cond, "prefix": flags})
+    assert (d_plain - d_flag).abs().max() > 1e-3
+    for a, b in zip(plain.routing, flagged.routing):
+        assert torch.equal(a.ids, b.ids) and torch.equal(a.weights, b.weights)
+
+
+def test_saved_and_loaded_prefix_policy_agree(dataset, tmp_path):
+    policy = prefix_policy(dataset)
+    policy.save_pretrained(tmp_path / "p")
+    loaded = mode.MoDEPolicy.from_pretrained(tmp_path / "p")
+    assert loaded.config.model.rtc_prefix_steps == 2 and loaded.config.rtc_form == "trained"
+    obs = obs_batch(dataset, [1, 2])
+    noise, left = torch.randn(2, 5, 3), torch.randn(2, 3, 3) * 0.2
+    a = policy.predict_action_chunk(obs, noise=noise, inference_delay=1, prev_chunk_left_over=left)
+    b = loaded.predict_action_chunk(obs, noise=noise, inference_delay=1, prev_chunk_left_over=left)
+    assert torch.equal(a, b)
+
+
+def test_bad_prefix_settings_are_refused(dataset):
+    with pytest.raises(ValueError, match="rtc_prefix_steps=5: must be < action_horizon=5"):
+        tiny_policy(dataset, model_overrides={"rtc_prefix_steps": 5})
+    with pytest.raises(ValueError, match="rtc_prefix_steps=-1"):
+        tiny_policy(dataset, model_overrides={"rtc_prefix_steps": -1})
+    with pytest.raises(ValueError, match="PolicyConfig.rtc='trained': needs a denoiser trained"):
+        tiny_policy(dataset, rtc="trained")
+    with pytest.raises(ValueError, match="PolicyConfig.rtc='guided'"):
+        tiny_policy(dataset, rtc="guided")
+    with pytest.raises(ValueError, match="rtc_schedule='linear': the trained form"):
+        tiny_policy(dataset, model_overrides={"rtc_prefix_steps": 2}, rtc_schedule="linear")
+    plain = tiny_policy(dataset).eval()
+    cond = plain.encode(obs_batch(dataset, [0]))
+    with pytest.raises(ValueError, match="not trained with real-time chunking prefixes"):
+        plain.model(torch.zeros(1, 5, 3), torch.zeros(1), {**cond, "prefix": torch.zeros(1, 5)})
+    model = prefix_policy(dataset).model
+    with pytest.raises(ValueError, match=r"cond\['prefix'\]: expected shape \[1, 5\]"):
+        model(torch.zeros(1, 5, 3), torch.zeros(1), {**cond, "prefix": torch.zeros(1, 4)})
