@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import NormalizationMode
 from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
@@ -53,6 +54,11 @@ class ModeConfig(PreTrainedConfig):
     scheduler_decay_steps: int = 100_000
     task_vocab: list[str] = field(default_factory=list)
     """The dataset's tasks (filled in at the first construction from the dataset, then saved)."""
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=lambda: {
+        "VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.IDENTITY,
+        "ACTION": NormalizationMode.IDENTITY})
+    """LeRobot's processor normalisation: IDENTITY for every feature, because mode normalises
+    inside the policy (state_norm, actions min-max); the steps exist for lerobot-train --resume."""
     mode_config_json: str = ""
     """mode's own PolicyConfig as JSON (filled in at construction): what makes the saved folder
     loadable by mode.MoDEPolicy.from_pretrained as well."""

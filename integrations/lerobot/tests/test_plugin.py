@@ -28,10 +28,11 @@ def train(variant: str, out: Path, *extra: str) -> Path:
            "--policy.device=cpu", f"--dataset.repo_id=local/{variant}",
            f"--dataset.root={FIXTURES / variant}", "--steps=4", "--batch_size=4",
            "--num_workers=0", "--save_freq=4", "--log_freq=1", f"--output_dir={out}",
-           "--wandb.enable=false", *extra]
+           "--wandb.enable=false", *extra]         # a later --steps / --save_freq wins
     done = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    assert "step:4" in done.stdout + done.stderr
+    steps = [a.split("=")[1] for a in cmd if a.startswith("--steps=")][-1]
+    assert f"step:{steps}" in done.stdout + done.stderr
     return out / "checkpoints" / "last" / "pretrained_model"
 
 
@@ -64,12 +65,15 @@ def test_lerobot_train_then_eval_style_loading(variant, tmp_path):
     torch.testing.assert_close(a, b)
 
 
-def test_predict_action_chunk_binds_the_way_lerobots_rtc_rollout_does(tmp_path):
+@pytest.mark.parametrize("form", ["inpaint", "trained"])
+def test_predict_action_chunk_binds_the_way_lerobots_rtc_rollout_does(form, tmp_path):
     """LeRobot's rollout checks inspect.signature(policy.predict_action_chunk).bind(policy,
     inference_delay=0, prev_chunk_left_over=None) and supports_rtc(); then a chunk computed with
-    the previous one's remainder starts with its first inference_delay actions."""
+    the previous one's remainder starts with its first inference_delay actions, by inpainting
+    or in the trained form (--policy.rtc_prefix_steps)."""
     import inspect
-    saved = train("state", tmp_path / "run")
+    extra = ["--policy.rtc_prefix_steps=2"] if form == "trained" else []
+    saved = train("state", tmp_path / "run", *extra)
     cfg = PreTrainedConfig.from_pretrained(saved)
     cfg.pretrained_path = saved
     meta = LeRobotDatasetMetadata("local/state", root=FIXTURES / "state")
@@ -78,7 +82,7 @@ def test_predict_action_chunk_binds_the_way_lerobots_rtc_rollout_does(tmp_path):
     signature = inspect.signature(type(policy).predict_action_chunk)
     signature.bind(policy, {}, inference_delay=0, prev_chunk_left_over=None)
     assert "noise" in signature.parameters          # the rollout's noise-injection probe
-    assert policy.supports_rtc()
+    assert policy.supports_rtc() and policy.mode.config.rtc_form == form
     frame = LeRobotDataset("local/state", root=FIXTURES / "state")[6]
     obs = {k: v for k, v in frame.items() if k.startswith("observation.")}
     obs["task"] = frame["task"]
@@ -90,7 +94,31 @@ def test_predict_action_chunk_binds_the_way_lerobots_rtc_rollout_does(tmp_path):
     torch.testing.assert_close(nxt[:, :2], left[:, :2], atol=1e-5, rtol=0)
 
 
-def test_training_resumes_and_refuses_a_foreign_folder(tmp_path):
+def test_training_resumes_where_it_stopped_with_the_weights_of_an_uninterrupted_run(tmp_path):
+    """lerobot-train --resume from a checkpoint continues the step count and ends with the
+    weights of a run that was never stopped. The checkpoint sits at an epoch boundary (12
+    frames, batch 4): LeRobot restores the RNG but draws a fresh shuffle when its loader
+    restarts, and at a boundary the uninterrupted run draws that same shuffle. The scheduler's
+    decay is no longer than the shorter run, or LeRobot would scale it to each run's --steps."""
+    from safetensors.torch import load_file
+    common = ("--batch_size=4", "--save_freq=3", "--policy.scheduler_warmup_steps=1",
+              "--policy.scheduler_decay_steps=3")
+    whole = train("state", tmp_path / "whole", "--steps=6", *common)
+    first = train("state", tmp_path / "split", "--steps=3", *common).resolve()  # not via last/
+    cmd = ["lerobot-train", f"--config_path={first / 'train_config.json'}", "--resume=true",
+           "--steps=6"]
+    done = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
+    log = done.stdout + done.stderr
+    assert done.returncode == 0, log[-3000:]
+    assert "step:6" in log and "step:1 " not in log and "step:2 " not in log
+    resumed = tmp_path / "split" / "checkpoints" / "000006" / "pretrained_model"
+    a, b = load_file(str(whole / "model.safetensors")), load_file(str(resumed / "model.safetensors"))
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a), "resumed weights differ from the whole run's"
+    assert not all(torch.equal(a[k], load_file(str(first / "model.safetensors"))[k]) for k in a)
+
+
+def test_a_foreign_folder_is_refused(tmp_path):
     saved = train("state", tmp_path / "run")
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "config.json").write_text('{"type": "diffusion"}')
