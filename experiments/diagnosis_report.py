@@ -1,7 +1,8 @@
 """The diagnosis table of docs/RESULTS.md (issue 29) from experiments/diagnose.py's committed
 summaries (format mode-diagnosis/1): one row per run, success at each evaluated checkpoint, the
 final fit and the routers' sharpness, and the conclusion written for it in notes.toml. A library
-of report.py, which renders it as the block diagnosis_<setup>.
+of report.py, which renders it as the block diagnosis_<setup>; expert_pairs.py's measurements
+(format mode-expert-pairs/1) become the block expert_pairs_<setup>.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from fnmatch import fnmatch
 from pathlib import Path
 
 FORMAT = "mode-diagnosis/1"
+PAIRS = "mode-expert-pairs/1"
 
 
 def diagnosis_records(results: Path) -> list[dict]:
@@ -74,4 +76,41 @@ def diagnosis_table(records: list[dict], notes: dict[str, dict]) -> str:
                          f"{note['conclusion']}")
         if note.get("note"):
             lines.append(f"- Note on {r['variant']} (seed {r['seed']}): {note['note']}")
+    return "\n".join(rows + ([""] + lines if lines else []))
+
+
+def pairs_records(results: Path) -> list[dict]:
+    out = []
+    for p in sorted(results.glob("*_pairs*.json")):
+        r = json.loads(p.read_text())
+        if isinstance(r, dict) and r.get("format") == PAIRS:
+            out.append({**r, "_stem": p.stem})
+    return out
+
+
+def pairs_table(records: list[dict], notes: dict[str, dict]) -> str:
+    """One row per measured checkpoint: the denoising error as routed and with every layer
+    pinned to its best and worst expert pair (their ratio to routed), the error at the largest
+    and smallest sigma, and the simulated success of pinned pairs where measured."""
+    rows = ["| run | step | windows | routed error | best pin (ratio) | worst pin (ratio) | "
+            "routed / best pin at sigma_max | at sigma_min | pinned success |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
+    lines = []
+    for r in records:
+        routed, pairs = r["routed"], r["pairs"]
+        best, worst = pairs[r["best"]], pairs[r["worst"]]
+        ratio = lambda v: v["mean"] / routed["mean"]  # noqa: E731
+        first = f"{routed['per_sigma'][0]:.4f} / {best['per_sigma'][0]:.4f}"
+        last = f"{routed['per_sigma'][-1]:.2e} / {best['per_sigma'][-1]:.2e}"
+        sims = r.get("simulated", {})
+        sim = ", ".join(f"{n}: {v['success_mean']:.2f} ({v['episodes_per_task']}/task)"
+                        for n, v in sorted(sims.items())) or "-"
+        rows.append(f"| {r['run']} | {r['step']} | {r['windows']} | {routed['mean']:.4f} | "
+                    f"{r['best']}: {best['mean']:.4f} ({ratio(best):.2f}x) | "
+                    f"{r['worst']}: {worst['mean']:.4f} ({ratio(worst):.2f}x) | {first} | "
+                    f"{last} | {sim} |")
+        note = {k: v for pattern, f in notes.items() if fnmatch(r["_stem"], pattern)
+                for k, v in f.items()}
+        if note.get("conclusion"):
+            lines.append(f"- {r['run']} at step {r['step']}: {note['conclusion']}")
     return "\n".join(rows + ([""] + lines if lines else []))

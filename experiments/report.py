@@ -26,7 +26,7 @@ from pathlib import Path
 
 from collect_results import read_episodes
 from diagnosis_report import FORMAT as DIAGNOSIS, diagnosis_records, diagnosis_table, \
-    outcome_mismatches
+    outcome_mismatches, pairs_records, pairs_table
 from mode.utils import doc_blocks
 from common import label
 
@@ -399,6 +399,10 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
     for setup in sorted({r["setup"] for r in diag}):
         out[f"diagnosis_{setup}"] = diagnosis_table([r for r in diag if r["setup"] == setup],
                                                     notes())
+    pinned = pairs_records(results)
+    for setup in sorted({r["setup"] for r in pinned}):
+        out[f"expert_pairs_{setup}"] = pairs_table([r for r in pinned if r["setup"] == setup],
+                                                   notes())
     return out
 
 

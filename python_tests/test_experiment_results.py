@@ -142,3 +142,26 @@ def test_diagnosis_table_renders_the_curve_and_checks_the_outcomes(tmp_path):
         ["libero_object_diag_mode_4000steps_seed0 step 4000"]
     # The comparison tables never read a diagnosis summary as a run of theirs.
     assert report.summaries(tmp_path) == []
+
+
+def test_pinned_routers_run_one_pair_at_every_noise_level(tmp_path):
+    """expert_pairs.pin_routers: the route table of the pinned policy names the pair at every
+    step and layer with equal weights, and the routed policy differed from it."""
+    import torch
+
+    import mode
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from policy_fixtures import make_file, tiny_policy
+    pairs = script(EXPERIMENTS / "expert_pairs.py", "experiments_expert_pairs")
+    dataset = mode.DemoDataset(make_file(tmp_path / "d.hdf5", n_per_task=2), ["state"], chunk=5)
+    policy = tiny_policy(dataset).eval()
+    with torch.no_grad():
+        for block in policy.model.blocks:
+            block.moe.router.net[-1].weight.normal_(0, 2.0)
+    sigmas = mode.get_sigmas("exponential", 10)
+    before = mode.RouteTable.build(policy.model, sigmas)
+    pinned = mode.RouteTable.build(pairs.pin_routers(policy, (1, 3)).model, sigmas)
+    assert torch.equal(pinned.ids.sort(-1).values,
+                       torch.tensor([1, 3]).expand_as(pinned.ids))
+    torch.testing.assert_close(pinned.weights, torch.full_like(pinned.weights, 0.5))
+    assert not torch.equal(before.ids.sort(-1).values, pinned.ids.sort(-1).values)
