@@ -40,14 +40,28 @@ def cpu_line(cpu) -> str:
 
 
 def train_tables(result: dict) -> str:
+    """bench_train.py's rows; runs since 2026-12-18 also give bf16, compile, the first step's
+    time (compilation) and the achieved GFLOP/s against the same run's fp32 GEMM rate."""
     m = result["machine"]
     out = [f"Machine: {cpu_line(m['cpu'])}, torch {m['torch']}, CUDA device "
-           f"{m['cuda'] or 'none'}.", "",
-           "| device | preset | observations | batch | DataLoader workers | steps/s | samples/s | "
-           "s/step |", "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+           f"{m['cuda'] or 'none'}.", ""]
+    if not all("flops_per_step" in r for r in result["rows"]):
+        out += ["| device | preset | observations | batch | DataLoader workers | steps/s | "
+                "samples/s | s/step |", "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+        out += [f"| {r['device']} | {r['preset']} | {r['obs']} | {r['batch_size']} | "
+                f"{r['num_workers']} | {r['steps_per_s']:.2f} | {r['samples_per_s']:.1f} | "
+                f"{r['step_s_median']:.2f} |" for r in result["rows"]]
+        return "\n".join(out)
+    out += ["| device | preset | observations | batch | workers | bf16 | compile | first step s | "
+            "s/step | samples/s | GFLOP / step | GFLOP/s | fp32 GEMM GFLOP/s | of GEMM |",
+            "| --- | --- | --- | ---: | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: "
+            "| ---: |"]
     out += [f"| {r['device']} | {r['preset']} | {r['obs']} | {r['batch_size']} | "
-            f"{r['num_workers']} | {r['steps_per_s']:.2f} | {r['samples_per_s']:.1f} | "
-            f"{r['step_s_median']:.2f} |" for r in result["rows"]]
+            f"{r['num_workers']} | {'on' if r['bf16'] else 'off'} | "
+            f"{'on' if r['compile'] else 'off'} | {r['first_step_s']:.1f} | "
+            f"{r['step_s_median']:.3f} | {r['samples_per_s']:.1f} | "
+            f"{r['flops_per_step'] / 1e9:.2f} | {r['achieved_GFLOPs']:.1f} | "
+            f"{r['gemm_fp32_GFLOPs']:.1f} | {r['fraction_of_gemm']:.2f} |" for r in result["rows"]]
     return "\n".join(out)
 
 
@@ -374,6 +388,7 @@ BLOCKS = {
     "onnx_small": lambda: inference_tables(read("isa_2026-12-16/inference_onnx_small.json"), "####"),
     "onnx_paper": lambda: inference_tables(read("isa_2026-12-16/inference_onnx_paper.json"), "####"),
     "train": lambda: train_tables(read("train.json")),
+    "train_demo_epyc": lambda: train_tables(read("train_demo_epyc.json")),
     "epyc": lambda: inference_tables(read("inference.json")),
     "before_after": lambda: before_after([("ab_2026-12-15/small_base.json",
                                            "ab_2026-12-15/small_dev.json"),

@@ -104,11 +104,15 @@ def run_demo(out: str | Path = "mode-demo", tasks: str = "mt10", demos_per_task:
     expected_min = steps / rate / 60
     run.train_config = TrainConfig(**{**run.resolved["train"], "steps": steps})
     params = run.resolved["parameters"]
+    trainer = Trainer(run.policy, run.dataset, run.train_config, run_dir)
+    # The probe steps ran eager; a compiled run (TrainConfig.compile="auto") spends about 40 s
+    # compiling, then steps faster, so the estimate stays an upper bound where compile helps.
+    how = "torch.compile'd, so it may finish sooner" if trainer.compiled else "eager"
     print(f"[2/4] training a small MoDE ({params['total'] / 1e6:.2f}M parameters, "
           f"{params['active'] / 1e6:.2f}M active) for {steps} steps, batch "
           f"{run.train_config.batch_size}: expect about {expected_min:.1f} min on this CPU "
-          f"({rate:.2f} steps/s measured) -> {run_dir}", flush=True)
-    history = Trainer(run.policy, run.dataset, run.train_config, run_dir).fit()
+          f"({rate:.2f} eager steps/s measured; {how}) -> {run_dir}", flush=True)
+    history = trainer.fit()
     timings["train_s"] = time.perf_counter() - t
     print(f"      final loss {history[-1]['loss']:.4f} (first {history[0]['loss']:.4f})")
 
@@ -148,6 +152,7 @@ def run_demo(out: str | Path = "mode-demo", tasks: str = "mt10", demos_per_task:
     summary = {"format": "mode-demo/1", "version": __version__, "commit": git_commit(),
                "cpu": cpu_info(), "collect": collected, "train_steps": steps,
                "train_steps_done": len(history), "expected_train_minutes": expected_min,
+               "train_compiled": trainer.compiled,
                "train_minutes": timings["train_s"] / 60, "final_loss": history[-1]["loss"],
                "success_mean": info["aggregate"]["success_mean"],
                "episodes": info["aggregate"]["episodes"],

@@ -43,7 +43,8 @@ class FrozenTextEncoder(nn.Module):
     def __init__(self, spec: str):
         super().__init__()
         self.spec = spec
-        self._cache: dict[str, Tensor] = {}
+        self._rows: dict[str, int] = {}            # instruction -> its row of _matrix
+        self._matrix: Tensor | None = None         # [instructions seen, dim]
         if spec == "minilm":
             os.environ.setdefault("HF_HUB_OFFLINE", "1")       # the weights ship with the package
             try:
@@ -77,8 +78,12 @@ class FrozenTextEncoder(nn.Module):
 
     @torch.no_grad()
     def forward(self, texts: list[str]) -> Tensor:
-        missing = sorted({t for t in texts if t not in self._cache})
+        # Each instruction is encoded once, into a row of one matrix: a batch is then a single
+        # index, whatever its size (a dataset has few instructions, repeated in every batch).
+        missing = sorted({t for t in texts if t not in self._rows})
         if missing:
-            for t, e in zip(missing, self._encode(missing).float()):
-                self._cache[t] = e
-        return torch.stack([self._cache[t] for t in texts])
+            new = self._encode(missing).float()
+            self._matrix = new if self._matrix is None else torch.cat([self._matrix, new])
+            for t in missing:
+                self._rows[t] = len(self._rows)
+        return self._matrix[torch.tensor([self._rows[t] for t in texts])]

@@ -8,6 +8,12 @@ from ..utils.validation import check_finite_numbers, check_ints
 from .device import check_device_name
 
 
+COMPILE_CHOICES = ("auto", "on", "off")
+COMPILE_MIN_STEPS = 1000
+"""compile="auto" compiles runs of at least this many steps: about 40 s of compilation is then
+repaid (1.32x per step measured on the 2-core EPYC) and short runs (tests, probes) stay eager."""
+
+
 @dataclass
 class TrainConfig:
     steps: int = 2000
@@ -27,6 +33,14 @@ class TrainConfig:
     grad_accum: int = 1
     bf16: bool = False
     """bf16 autocast for the forward pass (weights and optimizer stay fp32)."""
+    compile: str = "auto"
+    """torch.compile the denoiser for training: "on", "off" or "auto" (on for CPU runs of at
+    least COMPILE_MIN_STEPS steps where a C++ compiler is present, off otherwise). In place:
+    parameter names, checkpoints and EMA are unchanged. It compiles once per run (the goal
+    strings are looked up outside it; the expert draws are graph breaks) and costs about 40 s
+    before the first step. Measured on the 2-core AVX2 EPYC, `mode demo`'s configuration: 0.41
+    against 0.54 s per step (1.32x; bench/bench_train.py --compile both). Unmeasured on CUDA,
+    so "auto" leaves it off there."""
     fp16: bool = False
     """fp16 autocast with a gradient scaler, for CUDA GPUs without bf16 (not with bf16)."""
     device: str = "auto"
@@ -62,6 +76,11 @@ class TrainConfig:
         check_finite_numbers(self, ("lr", "beta1", "beta2", "weight_decay", "warmup_frac",
                                     "hold_frac", "ema_max", "grad_clip"))
         check_device_name(self.device)
+        if isinstance(self.compile, bool):           # JSON / Python booleans
+            self.compile = "on" if self.compile else "off"
+        if self.compile not in COMPILE_CHOICES:
+            raise ValueError(f"TrainConfig.compile={self.compile!r}: must be one of "
+                             f"{COMPILE_CHOICES}")
         if self.grad_clip < 0:
             raise ValueError(f"TrainConfig.grad_clip={self.grad_clip!r}: must be >= 0 (0 = off)")
         if self.bf16 and self.fp16:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import json
+import logging
 import math
 import os
 import shutil
@@ -28,11 +29,25 @@ from ..nn import MoDE
 from ..policy import MoDEPolicy
 from ..utils.atomic import atomic_write
 from ..utils.draws import BatchDraws
-from .config import TrainConfig
+from .config import COMPILE_MIN_STEPS, TrainConfig
 from .device import autocast, resolve_device
 from .distributed import DataParallel, local_rank
 from .loader import make_loader, step_indices
 from .optim import EMA, lr_factor, param_groups
+
+log = logging.getLogger(__name__)
+
+
+def compile_wanted(config: TrainConfig, device: torch.device) -> bool:
+    """TrainConfig.compile resolved: "auto" is on for CPU runs of at least COMPILE_MIN_STEPS
+    steps with a C++ compiler on the PATH (torch.compile's CPU code needs one), logged."""
+    if config.compile != "auto":
+        return config.compile == "on"
+    compiler = shutil.which(os.environ.get("CXX", "c++")) or shutil.which("g++")
+    wanted = device.type == "cpu" and config.steps >= COMPILE_MIN_STEPS and compiler is not None
+    log.info("TrainConfig.compile='auto': %s (%s, %d steps, C++ compiler %s)",
+             "on" if wanted else "off", device, config.steps, compiler or "none")
+    return wanted
 
 
 def freeze_routers(policy: MoDEPolicy) -> None:
@@ -62,6 +77,9 @@ class Trainer:
         if config.freeze_routers:
             freeze_routers(policy)
         policy.to(self.device)
+        self.compiled = compile_wanted(config, self.device)
+        if self.compiled:
+            policy.model.compile()           # in place: the state dict keeps its names
         self.opt = torch.optim.AdamW(param_groups(policy, config.weight_decay), lr=config.lr,
                                      betas=(config.beta1, config.beta2))
         self.ema = EMA(policy, config.ema_max) if config.ema else None

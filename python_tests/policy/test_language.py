@@ -28,7 +28,12 @@ def test_bundled_minilm_encoder():
     assert torch.equal(e[0], e[2])
     cos = torch.nn.functional.cosine_similarity(e[0], e[1], dim=0)
     assert 0.3 < cos < 0.999                      # related sentences, not identical
-    assert len(enc._cache) == 2
+    assert len(enc._rows) == 2 and enc._matrix.shape == (2, 384)
+    # A later batch encodes only its new instruction; the earlier rows stay as they were.
+    again = enc(["turn the faucet", "close the drawer"])
+    assert enc._matrix.shape == (3, 384) and torch.equal(again[1], e[1])
+    assert torch.equal(again[0], enc(["turn the faucet"])[0])
+    torch.testing.assert_close(again[0], torch.as_tensor(enc._st.encode(["turn the faucet"]))[0])
 
 
 def test_clip_loader_on_a_tiny_random_local_model(tmp_path):

@@ -257,3 +257,40 @@ def test_weight_decay_spares_biases_norm_gains_and_embeddings():
     assert {"blocks.0.moe.experts.w_in", "blocks.0.moe.experts.w_out", "blocks.0.attn.qkv.weight",
             "head.weight"} <= decayed
     assert decayed | exempt == set(names.values()) and not decayed & exempt
+
+
+def test_compile_auto_compiles_long_cpu_runs_only(dataset, tmp_path, monkeypatch):
+    from mode.train.config import COMPILE_MIN_STEPS
+    from mode.train.trainer import compile_wanted
+    cpu = torch.device("cpu")
+    monkeypatch.setenv("CXX", "c++")
+    monkeypatch.setattr("shutil.which", lambda name: f"/usr/bin/{name}")
+    assert not compile_wanted(quick(steps=COMPILE_MIN_STEPS - 1), cpu)
+    assert compile_wanted(quick(steps=COMPILE_MIN_STEPS), cpu)
+    assert not compile_wanted(quick(steps=COMPILE_MIN_STEPS), torch.device("cuda"))
+    assert compile_wanted(quick(steps=5, compile="on"), cpu)
+    assert not compile_wanted(quick(steps=COMPILE_MIN_STEPS, compile="off"), cpu)
+    monkeypatch.setattr("shutil.which", lambda name: None)        # no C++ compiler: eager
+    assert not compile_wanted(quick(steps=COMPILE_MIN_STEPS), cpu)
+    assert quick(compile=True).compile == "on" and quick(compile=False).compile == "off"
+    with pytest.raises(ValueError, match="TrainConfig.compile='fast'"):
+        quick(compile="fast")
+
+
+def test_compiled_training_follows_eager_training(dataset, tmp_path):
+    """compile='on': the same losses and weights as eager to float tolerance, and checkpoints
+    with the eager parameter names (a compiled run's policy loads into an eager one)."""
+    runs = {}
+    for how in ("off", "on"):
+        torch.manual_seed(0)
+        trainer = Trainer(tiny_policy(dataset), dataset, quick(steps=4, compile=how,
+                                                                ckpt_every=4), tmp_path / how)
+        runs[how] = (trainer.fit(), trainer.compiled)
+    assert runs["on"][1] and not runs["off"][1]
+    for a, b in zip(runs["off"][0], runs["on"][0]):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-4, abs=1e-6)
+    eager = mode.MoDEPolicy.from_pretrained(tmp_path / "off" / "policy").state_dict()
+    compiled = mode.MoDEPolicy.from_pretrained(tmp_path / "on" / "policy").state_dict()
+    assert eager.keys() == compiled.keys()
+    for k in eager:
+        torch.testing.assert_close(compiled[k], eager[k], atol=1e-4, rtol=1e-4)
