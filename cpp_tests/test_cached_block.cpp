@@ -29,6 +29,9 @@ namespace {
 
 using Vec = std::vector<float>;
 int failures = 0;
+// bf16 / int8 compute: rows the rounding of a boundary value may move, and by how much at most.
+constexpr int64_t kFlipRows = 2;
+constexpr double kFlipBound = 5e-2;
 
 Vec randn(size_t n, float scale, std::mt19937& rng) {
   std::normal_distribution<float> d(0.0f, 1.0f);
@@ -74,13 +77,26 @@ struct Weights {
   Vec qkv, proj, w_in, b_in, w_out, s_in, s_b, s_out;   // s_*: shared expert (may be empty)
 };
 
-// One block step in double precision: the formula of cached_block.h.
+// An activation row as a compute precision feeds it to the weights: fp32 as is, bf16 rounded,
+// int8 quantised per row (the rule of the weights, kernels/int8.h), as prepare_rows does.
+std::vector<double> as_fed(const std::vector<double>& x, mode::Compute compute) {
+  if (compute == mode::Compute::kF32) return x;
+  Vec row(x.begin(), x.end());
+  row = stored(row, 1, int64_t(row.size()), compute == mode::Compute::kBF16
+                                                ? mode::WeightType::kBF16 : mode::WeightType::kI8);
+  return std::vector<double>(row.begin(), row.end());
+}
+
+// One block step in double precision: the formula of cached_block.h, with every GEMM's input
+// row fed at the compute precision (the normed rows, the attention output, each expert's
+// weighted hidden slice).
 void naive_block(std::vector<double>& h, int64_t B, int64_t T, const Weights& w,
-                 const mode::BlockConstants& c, int64_t s) {
+                 const mode::BlockConstants& c, int64_t s,
+                 mode::Compute compute = mode::Compute::kF32) {
   const int64_t D = w.D, hd = D / w.heads, M = B * T;
   std::vector<double> qkv(M * 3 * D), y(M * D, 0.0);
   for (int64_t m = 0; m < M; ++m) {
-    auto a = rms(&h[m * D], D, &c.attn_gain[s * D], nullptr, c.eps);
+    auto a = as_fed(rms(&h[m * D], D, &c.attn_gain[s * D], nullptr, c.eps), compute);
     for (int64_t o = 0; o < 3 * D; ++o) {
       double acc = c.qkv_bias[s * 3 * D + o];
       for (int64_t d = 0; d < D; ++d) acc += a[d] * w.qkv[o * D + d];
@@ -106,27 +122,32 @@ void naive_block(std::vector<double>& h, int64_t B, int64_t T, const Weights& w,
           for (int64_t d = 0; d < hd; ++d)
             y[(b * T + i) * D + hh * hd + d] += p[j] / sum * qkv[(b * T + j) * 3 * D + 2 * D + hh * hd + d];
       }
-  for (int64_t m = 0; m < M; ++m)
+  for (int64_t m = 0; m < M; ++m) {
+    const auto ym = as_fed(std::vector<double>(&y[m * D], &y[m * D] + D), compute);
     for (int64_t o = 0; o < D; ++o) {
       double acc = 0;
-      for (int64_t d = 0; d < D; ++d) acc += y[m * D + d] * w.proj[o * D + d];
+      for (int64_t d = 0; d < D; ++d) acc += ym[d] * w.proj[o * D + d];
       h[m * D + o] += acc;
     }
+  }
   auto expert = [&](const Vec& wi, const Vec& bi, const Vec& wo, int64_t e, double weight,
                     const std::vector<double>& x, std::vector<double>& out) {
+    std::vector<double> hidden(w.H);           // weighted, as the up-projection's epilogue writes it
     for (int64_t u = 0; u < w.H; ++u) {
       double v = bi[e * 2 * w.H + u], g = bi[e * 2 * w.H + w.H + u];
       for (int64_t d = 0; d < D; ++d) {
         v += x[d] * wi[(e * 2 * w.H + u) * D + d];
         g += x[d] * wi[(e * 2 * w.H + w.H + u) * D + d];
       }
-      const double a = weight * v * g / (1 + std::exp(-g));
-      for (int64_t d = 0; d < D; ++d) out[d] += a * wo[(e * D + d) * w.H + u];
+      hidden[u] = weight * v * g / (1 + std::exp(-g));
     }
+    hidden = as_fed(hidden, compute);
+    for (int64_t u = 0; u < w.H; ++u)
+      for (int64_t d = 0; d < D; ++d) out[d] += hidden[u] * wo[(e * D + d) * w.H + u];
   };
   for (int64_t m = 0; m < M; ++m) {
     const float* shift = c.mlp_shift.empty() ? nullptr : &c.mlp_shift[s * D];
-    auto x = rms(&h[m * D], D, &c.mlp_gain[s * D], shift, c.eps);
+    auto x = as_fed(rms(&h[m * D], D, &c.mlp_gain[s * D], shift, c.eps), compute);
     std::vector<double> out(D, 0.0);
     for (int64_t j = 0; j < c.k; ++j)
       expert(w.w_in, w.b_in, w.w_out, c.ids[s * c.k + j], c.weights[s * c.k + j], x, out);
@@ -170,10 +191,10 @@ void run_block_case(mode::WeightType type, bool shared, bool prenorm, std::mt199
                                        compute)
                                  : nullptr);
   };
-  // bf16 / int8 compute also round or quantise the activations: checked against the fp32
-  // reference at those precisions' accuracy.
-  const double tol = compute == mode::Compute::kF32 ? 1e-4 : compute == mode::Compute::kBF16
-                                                                 ? 2e-2 : 5e-2;
+  // bf16 / int8 compute also round or quantise the activations; the reference feeds its rows
+  // the same way (as_fed), so what is left is float against double, plus the rare row value
+  // whose rounding the two orders of summation put on different sides of a boundary.
+  const double tol = 1e-4;
   Weights r = w;                    // the reference reads the weights as stored
   r.qkv = stored(w.qkv, 3 * D, D, type);
   r.proj = stored(w.proj, D, D, type);
@@ -191,17 +212,26 @@ void run_block_case(mode::WeightType type, bool shared, bool prenorm, std::mt199
       Vec got = h0;
       block.forward(got.data(), B, T, s, 2);
       std::vector<double> ref(h0.begin(), h0.end());
-      naive_block(ref, B, T, r, c, s);
+      naive_block(ref, B, T, r, c, s, compute);
       double err = 0, mag = 0;
-      for (size_t i = 0; i < ref.size(); ++i) {
-        err = std::fmax(err, std::fabs(got[i] - ref[i]));
-        mag = std::fmax(mag, std::fabs(ref[i]));
+      for (size_t i = 0; i < ref.size(); ++i) mag = std::fmax(mag, std::fabs(ref[i]));
+      // Token rows off by more than tol: a rounding flip moves one row (and what attends to
+      // it) by about one quantisation step; a wrong rounding rule moves every row.
+      int64_t off_rows = 0;
+      for (int64_t m = 0; m < B * T; ++m) {
+        double row = 0;
+        for (int64_t d = 0; d < D; ++d)
+          row = std::fmax(row, std::fabs(got[m * D + d] - ref[m * D + d]));
+        err = std::fmax(err, row);
+        off_rows += row > tol * (1 + mag);
       }
-      const bool ok = err <= tol * (1 + mag);
-      std::printf("%s block %s/%s %s shared=%d prenorm=%d step=%lld max_err=%.3g\n",
+      const bool ok = compute == mode::Compute::kF32
+                          ? off_rows == 0
+                          : off_rows <= kFlipRows && err <= kFlipBound * (1 + mag);
+      std::printf("%s block %s/%s %s shared=%d prenorm=%d step=%lld max_err=%.3g rows off=%lld\n",
                   ok ? "ok  " : "FAIL", mode::weight_type_name(type).c_str(),
                   mode::compute_name(compute).c_str(), mode::kernel_isa().c_str(), shared,
-                  prenorm, (long long)s, err);
+                  prenorm, (long long)s, err, (long long)off_rows);
       if (!ok) ++failures;
     }
     // The per-thread scratch: a warm call allocates nothing, and what a larger call left in the
