@@ -19,7 +19,10 @@ steps (AsyncPolicy lead = d, on_late="wait", so each chunk takes exactly d steps
 admissible execution horizon s (max(1, d) <= s <= chunk - d; --horizons restricts them), joined by
 switch, ensemble, blend (overlap 1) and rtc (the chunk continues the d actions executed while it
 was computed), beside the synchronous policy at horizon s (the robot waits: the delay costs time,
-not actions). Same layouts and noise for every runner. -> <run>/rtc_eval.json
+not actions). Same layouts and noise for every runner. Each row also gives the action jump at
+chunk seams against within chunks (mean |a_t - a_{t-1}|, the harness's seam_jump / inner_jump).
+A run trained with prefixes (rtc_prefix_steps=P, e.g. common.RUNS' mode_rtc) joins by rtc in
+the trained form (rtc_form in the file), delays up to P. -> <run>/rtc_eval.json
 
 latency: paced rollouts (control_hz) of the trained run's size and of the paper preset (weights
 of the same architecture untrained: the cost of a chunk does not depend on what was learnt), in
@@ -98,7 +101,8 @@ def delay(runs: list[str], workers: int, delays: list[int], horizons: list[int] 
         run_dir = Path(run)
         result = json.loads((run_dir / "result.json").read_text())
         n = result["episodes"] // len(result["per_task"])
-        chunk = mode.MoDEPolicy.from_pretrained(run_dir / "policy").config.model.action_horizon
+        config = mode.MoDEPolicy.from_pretrained(run_dir / "policy").config
+        chunk = config.model.action_horizon
         target = run_dir / "rtc_eval.json"
         rows = json.loads(target.read_text())["rows"] if target.is_file() else []
         done = {(r["join"], r["delay"], r["horizon"]) for r in rows}
@@ -113,10 +117,14 @@ def delay(runs: list[str], workers: int, delays: list[int], horizons: list[int] 
             rows.append({"join": name, "delay": d, "horizon": s, "settings": asynchronous,
                          "success_mean": info["aggregate"]["success_mean"],
                          "episodes": info["aggregate"]["episodes"],
+                         "seam_jump": info["aggregate"]["seam_jump"],
+                         "inner_jump": info["aggregate"]["inner_jump"],
                          "per_task": {t: v["success_mean"] for t, v in info["per_task"].items()}})
             print(f"{run_dir.name} {name:8s} d={d} s={s} success "
                   f"{rows[-1]['success_mean']:.3f}", flush=True)
             target.write_text(json.dumps({"run": result["run"], "seed": result["seed"],
+                                          "rtc_form": config.rtc_form,
+                                          "rtc_prefix_steps": config.rtc_prefix_steps,
                                           "git": git_commit(), "rows": rows}, indent=1) + "\n")
 
 

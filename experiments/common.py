@@ -33,6 +33,9 @@ RUNS: dict[str, tuple[str, dict]] = {
     "lb_0.1": ("mode", {**MODEL, "lb_weight": 0.1}),
     "lb_0.001": ("mode", {**MODEL, "lb_weight": 0.001}),
     "film": ("mode", {**MODEL, "noise_conditioning": "film"}),
+    # Real-time chunking trained with clean prefixes of up to 4 actions (issue 31's "trained"
+    # runner in async_eval.py delay).
+    "mode_rtc": ("mode", {**MODEL, "rtc_prefix_steps": 4}),
     "no_noise_token": ("mode", {**MODEL, "noise_conditioning": "attention"}),
     "no_noise_attention": ("mode", {**MODEL, "noise_conditioning": "token"}),
     "dp_t": ("dp-t", {"embed_dim": 128, "n_layers": 4, "n_heads": 4, "dropout": 0.0}),

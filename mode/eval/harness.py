@@ -11,12 +11,15 @@ eval_info.json (format "mode-eval/1"):
    "seeds", "episodes_per_task",
    "episodes": [{"task", "seed", "episode", "layout_seed", "success", "length", "wall_s",
                  "step_ms_mean", "replans", "replan_ms_median", "sum_reward", "max_reward",
+                 "seam_jump", "inner_jump" (mean |a_t - a_{t-1}| over action dimensions where a
+                 new chunk takes over, agent.seam, and between actions of one chunk),
                  "error", "video"}],
    "per_task": {task: {"success_mean", "success_std", "per_seed", "mean_length", "episodes"}},
    "per_seed": {seed: success over tasks},
    "aggregate": {"success_mean", "success_std", "episodes", "failed_with_error", "wall_s",
                  "step_ms_mean", "replan_ms_median", "replan_ms_p95",
                  "step_ms_p50", "step_ms_p99" (over every control step of every episode),
+                 "seam_jump", "inner_jump" (means over the episodes that have them),
                  "step_ms_p99_steady", "step_ms_max_steady" (without each episode's first
                  step, which waits for the first chunk)},
    "overall", "per_group": lerobot-eval's fields (mode.eval.lerobot_info), "machine": {...}}
@@ -60,6 +63,9 @@ def rollout(env: Any, agent: Any, layout_seed: int, video: str | None = None,
     step_s: list[float] = []
     replan_s: list[float] = []
     rewards: list[float] = []
+    seam_jumps: list[float] = []        # mean |a_t - a_{t-1}| where a new chunk takes over
+    inner_jumps: list[float] = []       # ... and between actions of one chunk
+    previous = None
     success = done = False
     t0 = time.perf_counter()
     tick = t0
@@ -72,7 +78,12 @@ def rollout(env: Any, agent: Any, layout_seed: int, video: str | None = None,
         step_s.append(dt)
         if replans:
             replan_s.append(dt)
-        obs, success, done = env.step(np.asarray(action, dtype=np.float64).reshape(-1))
+        current = np.asarray(action, dtype=np.float64).reshape(-1)
+        if previous is not None:
+            jump = float(np.abs(current - previous).mean())
+            (seam_jumps if getattr(agent, "seam", False) else inner_jumps).append(jump)
+        previous = current
+        obs, success, done = env.step(current)
         if getattr(env, "reward", None) is not None:
             rewards.append(env.reward)
         if video:
@@ -87,6 +98,8 @@ def rollout(env: Any, agent: Any, layout_seed: int, video: str | None = None,
            "replan_ms_median": 1e3 * float(np.median(replan_s)) if replan_s else None,
            "sum_reward": float(np.sum(rewards)) if rewards else None,
            "max_reward": float(np.max(rewards)) if rewards else None,
+           "seam_jump": float(np.mean(seam_jumps)) if seam_jumps else None,
+           "inner_jump": float(np.mean(inner_jumps)) if inner_jumps else None,
            "video": None}
     if video:
         out["video"] = write_video(video, frames)
@@ -141,6 +154,12 @@ def machine_info() -> dict[str, Any]:
             "python": platform.python_version(), "mode_commit": build_info().get("commit")}
 
 
+def mean_of(episodes: list[dict], key: str) -> float | None:
+    """The mean over episodes of a per-episode figure, leaving out those without it."""
+    values = [e[key] for e in episodes if e.get(key) is not None]
+    return float(np.mean(values)) if values else None
+
+
 def summarize(episodes: list[dict], tasks: list[str], seeds: list[int]) -> dict[str, Any]:
     per_task: dict[str, Any] = {}
     by_seed = {s: [] for s in seeds}
@@ -172,6 +191,8 @@ def summarize(episodes: list[dict], tasks: list[str], seeds: list[int]) -> dict[
         "step_ms_p99": float(np.percentile(every_step, 99)) if every_step else None,
         "step_ms_p99_steady": float(np.percentile(steady, 99)) if steady else None,
         "step_ms_max_steady": float(np.max(steady)) if steady else None,
+        "seam_jump": mean_of(episodes, "seam_jump"),
+        "inner_jump": mean_of(episodes, "inner_jump"),
     }
     return {"per_task": per_task, "per_seed": per_seed, "aggregate": aggregate}
 
@@ -209,7 +230,8 @@ def run_evaluation(factory: str, factory_args: dict[str, Any], jobs: list[dict],
             if result is None:
                 record.update(success=False, length=0, wall_s=None, step_ms_mean=None,
                               replans=0, replan_ms=[], step_ms=[], replan_ms_median=None,
-                              sum_reward=None, max_reward=None, video=None)
+                              sum_reward=None, max_reward=None, seam_jump=None,
+                              inner_jump=None, video=None)
             else:
                 record.update(result)
             record["error"] = error

@@ -176,6 +176,8 @@ class AsyncPolicy:
             self.stall_s = 0.0
             self.arrival_steps: list[int] = []   # control steps each chunk took to arrive
             self.rtc_delays: list[int] = []      # the inference_delay each rtc request passed
+            self.seam = False        # the last action came from a newer chunk than the one before
+            self._last_chunk: "_Chunk | None" = None
 
     def close(self) -> None:
         """Stop the background thread; the runner cannot be used afterwards."""
@@ -220,6 +222,9 @@ class AsyncPolicy:
                 self._next_takeover = takeover + self.n_action_steps
             self._collect(t)
             action = self._action(t)
+            newest = [c for c in self._chunks if c.covers(t)][-1]
+            self.seam = self._last_chunk is not None and newest is not self._last_chunk
+            self._last_chunk = newest
             self._chunks = [c for c in self._chunks if c.start + self.chunk > t + 1]
             self._t = t + 1
             return action

@@ -183,3 +183,39 @@ def test_cli_rejects_bad_arguments(argv, message, capsys, tmp_path, monkeypatch)
         main(argv)
     text = str(exit_info.value.code) + capsys.readouterr().err
     assert exit_info.value.code != 0 and message in text
+
+
+def test_rollout_measures_the_action_jump_at_seams_and_within_chunks():
+    """harness.rollout: mean |a_t - a_{t-1}| over action dimensions, split by agent.seam, by
+    hand on a fixed action sequence."""
+    from mode.eval.harness import rollout
+
+    class Env:
+        t = 0
+
+        def reset(self, seed):
+            self.t = 0
+            return None
+
+        def policy_obs(self, obs):
+            return {}
+
+        def step(self, action):
+            self.t += 1
+            return None, False, self.t == 6
+
+    actions = [[0, 0], [1, 1], [2, 0], [5, 4], [5, 5], [1, 1]]   # chunks of 3: seam at t = 3
+
+    class Agent:
+        def reset(self):
+            self.t = 0
+
+        def select_action(self, obs):
+            self.seam = self.t == 3
+            self.t += 1
+            return np.array(actions[self.t - 1], np.float32)
+
+    out = rollout(Env(), Agent(), layout_seed=0)
+    # Within chunks: |[1,1]-[0,0]| = 1, |[2,0]-[1,1]| = 1, |[5,5]-[5,4]| = 0.5, |[1,1]-[5,5]| = 4.
+    assert out["inner_jump"] == pytest.approx((1 + 1 + 0.5 + 4) / 4)
+    assert out["seam_jump"] == pytest.approx((3 + 4) / 2)                  # [5,4] - [2,0]

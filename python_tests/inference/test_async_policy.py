@@ -55,6 +55,29 @@ def test_switch_timeline_by_hand():
     assert all(name.startswith("mode-async") for name in runner.policy.threads)
 
 
+def test_seam_marks_each_takeover_for_the_runner_and_the_action_queue():
+    # Switch, n = 3, lead = 2: chunks take over at steps 3 and 6 (the timeline above).
+    with AsyncPolicy(Recorder(), n_action_steps=3, lead=2, on_late="wait") as runner:
+        seams = []
+        for t in range(9):
+            runner.select_action({"step": np.array([t], np.float64)})
+            seams.append(runner.seam)
+    assert seams == [False, False, False, True, False, False, True, False, False]
+    # The synchronous queue with 4 actions per chunk: new chunks at 4 and 8, not at 0.
+    queue = mode.inference.ActionQueue()
+    queue.n_action_steps = 4
+    queue.predict_action_chunk = lambda obs, noise=None: torch.zeros(T, 1)
+    queue.reset()
+    marks = []
+    for t in range(9):
+        queue.select_action({})
+        marks.append(queue.seam)
+    assert marks == [t in (4, 8) for t in range(9)]
+    queue.reset()
+    queue.select_action({})
+    assert not queue.seam                      # a new episode starts without a seam
+
+
 def test_lead_zero_switch_equals_the_action_queue():
     policy = Recorder(n_action_steps=4)
     with AsyncPolicy(policy, lead=0, on_late="wait") as runner:
