@@ -215,7 +215,6 @@ class NativeCachedDenoiser(CachedDenoiser):
                 n_heads=self.cfg.n_heads, eps=self.cfg.norm_eps,
                 prenorm=self.cfg.block_style == "prenorm", weights=weights, compute=compute))
         self.folds = []                     # baked into the native blocks; drop the copies
-        cfg = self.cfg
         self.step_kernel = self.make_step(0)
         self.nbytes = self.step_kernel.nbytes
         # One step per flagged prefix length (trained real-time chunking), built on first use:
