@@ -50,6 +50,10 @@ VARIANTS: dict[str, tuple[str, dict, int]] = {
     "dense_active_d256": ("dense_active", {"embed_dim": 256}, 50),
     "mode_lr1e-4": ("mode", {"lr": 1e-4}, 50),
     "mode_warmup0.02": ("mode", {"warmup_frac": 0.02, "hold_frac": 0.08}, 50),
+    # Quaternion handling: LIBERO-Object's resting objects have state dimensions of std 1e-5 to
+    # 6e-4 (their orientations), which reach 38-185 std in the demonstrations themselves.
+    "mode_state_floor": ("mode", {"state_min_scale": 0.01}, 50),
+    "dense_active_state_floor": ("dense_active", {"state_min_scale": 0.01}, 50),
 }
 TRAIN = {"batch_size": 128, "lr": 3e-4, "warmup_frac": 0.05, "hold_frac": 0.15, "ema_max": 0.999,
          "log_every": 50, "keep_last": 0}

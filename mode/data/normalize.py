@@ -154,14 +154,19 @@ class NormStats:
         lo, hi = self._row(self.action_min, member, a), self._row(self.action_max, member, a)
         return (a + 1) / 2 * (hi - lo).clamp_min(MIN_RANGE) + lo
 
-    def state_affine(self, key: str, norm: str = "mean_std") -> tuple[Tensor, Tensor]:
+    def state_affine(self, key: str, norm: str = "mean_std", min_scale: float | None = None
+                     ) -> tuple[Tensor, Tensor]:
         """(shift, scale) with normalised = (x - shift) / scale: (mean, std) for "mean_std";
-        the range's centre and half-width for "min_max" (to [-1, 1], as the actions)."""
+        the range's centre and half-width for "min_max" (to [-1, 1], as the actions). A scale
+        below `min_scale` is raised to it (a dimension that barely moves in the data, such as a
+        resting object's orientation, would otherwise turn a small push into a huge input);
+        None keeps the defaults, MIN_STD for "mean_std" and MIN_RANGE / 2 for "min_max"."""
         if key not in self.state_mean:
             raise KeyError(f"no normalisation statistics for state {key!r}; have "
                            f"{sorted(self.state_mean)}")
         if norm == "mean_std":
-            return self.state_mean[key], self.state_std[key].clamp_min(MIN_STD)
+            return self.state_mean[key], self.state_std[key].clamp_min(
+                MIN_STD if min_scale is None else min_scale)
         if norm != "min_max":
             raise ValueError(f"state normalisation {norm!r}: 'mean_std' or 'min_max'")
         if key not in self.state_min:
@@ -169,11 +174,12 @@ class NormStats:
                              f"statistics lack (computed before mode kept them); recompute them "
                              f"with NormStats.compute")
         lo, hi = self.state_min[key], self.state_max[key]
-        return (hi + lo) / 2, ((hi - lo) / 2).clamp_min(MIN_RANGE / 2)
+        return (hi + lo) / 2, ((hi - lo) / 2).clamp_min(
+            MIN_RANGE / 2 if min_scale is None else min_scale)
 
     def normalize_state(self, key: str, x: Tensor, member: Member = None,
-                        norm: str = "mean_std") -> Tensor:
-        shift, scale = self.state_affine(key, norm)
+                        norm: str = "mean_std", min_scale: float | None = None) -> Tensor:
+        shift, scale = self.state_affine(key, norm, min_scale)
         return (x - self._row(shift, member, x)) / self._row(scale, member, x)
 
     def to_tensors(self) -> dict[str, Tensor]:

@@ -67,6 +67,11 @@ class PolicyConfig(DictConfig):
     state_norm: str = "mean_std"
     """How states (and goal states) are normalised: "mean_std" (mode's default) or "min_max"
     to [-1, 1] (LeRobot's diffusion-policy default for states). Actions are always min-max."""
+    state_min_scale: float | None = None
+    """The smallest normalisation scale of a state dimension (std for "mean_std", half-range
+    for "min_max"); None keeps mode's floors (1e-4 and 5e-5). A larger floor, e.g. 0.01, keeps
+    a dimension that barely moves in the demonstrations (a resting object's quaternion) from
+    turning a small push at evaluation time into an input hundreds of std out."""
     format_version: int = FORMAT_VERSION
 
     def __post_init__(self) -> None:
@@ -97,6 +102,10 @@ class PolicyConfig(DictConfig):
                  "rtc='inpaint'")
         if self.state_norm not in STATE_NORMS:
             fail("state_norm", f"must be one of {STATE_NORMS}")
+        if self.state_min_scale is not None:
+            check_finite_numbers(self, ("state_min_scale",))
+            if self.state_min_scale <= 0:
+                fail("state_min_scale", "must be > 0 (or None for the defaults)")
         if self.state_key is None and not self.cameras:
             fail("cameras", "a policy needs a state or at least one camera")
         if self.resnet_depth not in (18, 50):

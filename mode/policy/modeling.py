@@ -182,7 +182,7 @@ class MoDEPolicy(ActionQueue, nn.Module):
         if x.shape[-1] < self.config.state_dim:
             x = torch.nn.functional.pad(x, (0, self.config.state_dim - x.shape[-1]))
         return self.stats.normalize_state(self.config.state_key, x, self._member(obs),
-                                          self.config.state_norm)
+                                          self.config.state_norm, self.config.state_min_scale)
 
     def goal_embedding(self, obs: dict[str, Any]) -> Tensor:
         cfg = self.config
@@ -302,7 +302,7 @@ class MoDEPolicy(ActionQueue, nn.Module):
             obs["dataset_id"] = member
 
         def draw(key: str) -> Tensor:
-            shift, scale = self.stats.state_affine(key, cfg.state_norm)
+            shift, scale = self.stats.state_affine(key, cfg.state_norm, cfg.state_min_scale)
             z = torch.randn(batch, cfg.state_dim, generator=g)
             rows = [t if t.dim() == 1 else t[member] for t in (shift, scale)]
             return (rows[0] + rows[1] * z[..., : rows[0].shape[-1]]).float()

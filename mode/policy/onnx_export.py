@@ -29,7 +29,7 @@ def policy_description(policy: MoDEPolicy, tasks: list[str] | None) -> dict[str,
         raise ValueError("export_onnx: mixture policies (several datasets' statistics) are not "
                          "exported; export policy.model and pass its conditioning")
     # Either state normalisation is an affine map: the graph's loop applies (x - mean) / std.
-    shift, scale = stats.state_affine(cfg.state_key, cfg.state_norm)
+    shift, scale = stats.state_affine(cfg.state_key, cfg.state_norm, cfg.state_min_scale)
     out: dict[str, Any] = {
         "state_key": cfg.state_key, "state_dim": cfg.state_dim, "goal": cfg.goal,
         "state_mean": shift.tolist(), "state_std": scale.tolist(),

@@ -222,3 +222,30 @@ def test_inference_takes_numpy_float64_and_unbatched_observations(dataset, compi
     agent.reset()
     torch.manual_seed(3)
     assert torch.equal(agent.select_action(obs)[0], a)
+
+
+@pytest.mark.parametrize("state_norm", ["mean_std", "min_max"])
+def test_state_min_scale_floors_a_dimension_that_barely_moves(dataset, state_norm):
+    """A state dimension with std (half-range) 1e-5 in the data: with the default floors a push
+    of 1e-3 is 10 (20) units, with state_min_scale=0.01 it is 0.1 (the floor), and the other
+    dimensions are untouched."""
+    stats = mode.NormStats.compute(dataset, ["state"])
+    stats.state_std["state"][0] = 1e-5
+    stats.state_min["state"][0] = stats.state_mean["state"][0] - 1e-5
+    stats.state_max["state"][0] = stats.state_mean["state"][0] + 1e-5
+    x = stats.state_mean["state"].clone().unsqueeze(0)
+    x[0, 0] += 1e-3
+    centre = stats.state_affine("state", state_norm)[0][0]
+    default = float(stats.normalize_state("state", x, norm=state_norm)[0, 0])
+    floored = stats.normalize_state("state", x, norm=state_norm, min_scale=0.01)
+    base = float(x[0, 0] - centre)
+    assert default == pytest.approx(base / (1e-4 if state_norm == "mean_std" else 5e-5), rel=1e-3)
+    assert float(floored[0, 0]) == pytest.approx(base / 0.01, rel=1e-3)
+    rest = stats.normalize_state("state", x, norm=state_norm)[0, 1:]
+    assert torch.equal(floored[0, 1:], rest)
+    policy = tiny_policy(dataset, state_norm=state_norm, state_min_scale=0.01)
+    policy.stats = stats
+    got = policy._state({"observation.state": x}, "observation.state")
+    assert torch.equal(got, floored)
+    with pytest.raises(ValueError, match="state_min_scale=0.0: must be > 0"):
+        tiny_policy(dataset, state_min_scale=0.0)
