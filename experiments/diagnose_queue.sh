@@ -13,11 +13,13 @@ cd "$(dirname "$0")"
 py=${1:-python}
 out=runs/libero_object
 mkdir -p "$out"
-LANE_A=${LANE_A:-"4000:mode_task_table 4000:mode_topk_routing 15000:mode"}
-LANE_B=${LANE_B:-"4000:dense_active_task_table 4000:mode_lb0 15000:dense_active"}
+LANE_A=${LANE_A:-"4000:mode_task_table 4000:mode_topk_routing 4000:mode_state_floor 15000:mode"}
+LANE_B=${LANE_B:-"4000:dense_active_task_table 4000:dense_active_state_floor 4000:mode_lb0 15000:dense_active"}
 
 lane() {
-  local log=$1; shift
+  local log=$1 wait_for=$2; shift 2
+  # A lane may start behind a run still going (a queue re-planned mid-run): WAIT_A / WAIT_B.
+  while [ -n "$wait_for" ] && kill -0 "$wait_for" 2> /dev/null; do sleep 30; done
   for item in "$@"; do
     local steps=${item%%:*} variant=${item#*:}
     local evals=(--eval-steps "$steps" --eval-episodes 10 --final-episodes 10)
@@ -31,8 +33,10 @@ lane() {
 }
 
 # shellcheck disable=SC2086  # the lane lists split on spaces on purpose
-nohup bash -c "$(declare -f lane); py=$py; lane $out/lane_a.log $LANE_A" > /dev/null 2>&1 &
+nohup bash -c "$(declare -f lane); py=$py; lane $out/lane_a.log '${WAIT_A:-}' $LANE_A" \
+  > /dev/null 2>&1 &
 echo "lane a: pid $! ($LANE_A)"
 # shellcheck disable=SC2086
-nohup bash -c "$(declare -f lane); py=$py; lane $out/lane_b.log $LANE_B" > /dev/null 2>&1 &
+nohup bash -c "$(declare -f lane); py=$py; lane $out/lane_b.log '${WAIT_B:-}' $LANE_B" \
+  > /dev/null 2>&1 &
 echo "lane b: pid $! ($LANE_B)"
