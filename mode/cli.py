@@ -176,6 +176,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from mode.eval import evaluate, format_table
 
     out = args.out or str(Path(args.policy) / "eval")
+    if args.precision is not None:
+        if not args.compiled or (args.weights, args.compute) != ("float32", "float32"):
+            raise SystemExit("mode eval: --precision auto needs --compiled and replaces "
+                             "--weights / --compute")
+        args.weights = args.compute = args.precision
     if args.benchmark.startswith("libero"):
         from mode.eval.libero import evaluate_libero
         if args.async_join is not None or args.control_hz is not None:
@@ -328,8 +333,12 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--compute", default="float32", choices=["float32", "bfloat16", "int8"],
                     help="with --compiled: the compute precision (bfloat16 / int8 round the "
                          "activations too and need --weights of the same name)")
+    ev.add_argument("--precision", default=None, choices=["auto"],
+                    help="with --compiled: compile_cached's precision='auto' (the fastest compute "
+                         "this CPU has whose actions stay within its tolerance of float32; "
+                         "instead of --weights / --compute; each episode records its choice)")
     ev.add_argument("--async", dest="async_join", default=None,
-                    choices=["switch", "ensemble", "blend"],
+                    choices=["switch", "ensemble", "blend", "rtc"],
                     help="Meta-World: run the policy through mode.AsyncPolicy (next chunk on a "
                          "background thread) with this joining mode")
     ev.add_argument("--async-lead", type=int, default=1,

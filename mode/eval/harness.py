@@ -11,6 +11,8 @@ eval_info.json (format "mode-eval/1"):
    "seeds", "episodes_per_task",
    "episodes": [{"task", "seed", "episode", "layout_seed", "success", "length", "wall_s",
                  "step_ms_mean", "replans", "replan_ms_median", "sum_reward", "max_reward",
+                 "precision" (the compute a compiled agent ran at: with weights = compute =
+                 "auto", compile_cached's choice in that worker),
                  "seam_jump", "inner_jump" (mean |a_t - a_{t-1}| over action dimensions where a
                  new chunk takes over, agent.seam, and between actions of one chunk),
                  "error", "video"}],
@@ -119,14 +121,30 @@ def write_video(path: str, frames: list[np.ndarray], fps: int = 30) -> str | Non
 def load_agent(policy: str, compiled: bool, weights: str, compute: str = "float32",
                asynchronous: dict[str, Any] | None = None) -> Any:
     """A saved instruction-conditioned policy, optionally through compile_cached in the weight
-    format `weights` at compute precision `compute`, and through an AsyncPolicy with the
-    settings `asynchronous` (lead, join, ...) when given."""
+    format `weights` at compute precision `compute` (both "auto": compile_cached's
+    precision="auto"), and through an AsyncPolicy with the settings `asynchronous` (lead, join,
+    ...) when given."""
     agent = MoDEPolicy.from_pretrained(policy)
     if agent.config.goal != "task":
         raise ValueError(f"{policy}: a goal-state policy needs goal states; simulation "
                          "evaluation runs instruction-conditioned policies (goal='task')")
-    agent = compile_cached(agent, weights=weights, compute=compute) if compiled else agent
+    if compiled and "auto" in (weights, compute):
+        if (weights, compute) != ("auto", "auto"):
+            raise ValueError(f"weights={weights!r}, compute={compute!r}: 'auto' (compile_cached's "
+                             "precision='auto') sets both; give both as 'auto'")
+        agent = compile_cached(agent, precision="auto")
+    elif compiled:
+        agent = compile_cached(agent, weights=weights, compute=compute)
     return agent if asynchronous is None else AsyncPolicy(agent, **asynchronous)
+
+
+def precision_of(agent: Any) -> str | None:
+    """The compute a compiled agent runs at (its precision='auto' choice included); None for
+    an uncompiled one."""
+    if isinstance(agent, AsyncPolicy):
+        agent = agent.policy
+    fast = getattr(agent, "fast", None)                 # a CachedPolicy's CachedMoDE
+    return None if fast is None else fast.compute
 
 
 def memory_mb() -> tuple[float, float] | tuple[None, None]:

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..envs.libero import LiberoTask, suite_tasks
 from ..envs.libero_expert import PickPlaceExpert, goal_of
-from .harness import check_seeds, load_agent, rollout, run_evaluation
+from .harness import check_seeds, load_agent, precision_of, rollout, run_evaluation
 
 
 class ExpertAgent:
@@ -55,7 +55,8 @@ def make_libero_episode(policy: str | None, suite: str, compiled: bool = False,
                                       max_steps), agent)
         env, actor = envs[i]
         size = 128 if agent is None else agent.config.image_size
-        return rollout(env, actor, job["layout_seed"], job.get("video"), "agentview", size)
+        out = rollout(env, actor, job["layout_seed"], job.get("video"), "agentview", size)
+        return {**out, "precision": precision_of(agent)}
 
     return episode
 

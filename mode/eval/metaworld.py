@@ -13,7 +13,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ..envs.metaworld import MT50, MetaWorldTask, ScriptedExpert, resolve_tasks
-from .harness import check_seeds, load_agent, memory_mb, rollout, run_evaluation
+from .harness import (check_seeds, load_agent, memory_mb, precision_of, rollout,
+                      run_evaluation)
 
 EVAL_SEED_BASE = 1_000_000_000
 MAX_EPISODES_PER_TASK = 1000
@@ -51,7 +52,8 @@ def make_agent_episode(policy: str | None, compiled: bool = False, weights: str 
         out = rollout(envs[task], agent if agent is not None else ScriptedExpert(task),
                       job["layout_seed"], job.get("video"), video_camera, video_size,
                       control_hz)
-        return {**out, "worker_pid": os.getpid(), "worker_rss_mb": memory_mb()[0]}
+        return {**out, "worker_pid": os.getpid(), "worker_rss_mb": memory_mb()[0],
+                "precision": precision_of(agent)}
 
     return episode
 

@@ -107,6 +107,22 @@ def test_async_rollouts_equal_synchronous_ones_when_nothing_overlaps(reach_data,
         evaluate(None, "reach", 1, asynchronous={"lead": 1}, progress=False)
 
 
+def test_precision_auto_runs_and_records_the_choice_of_compile_cached(reach_data, tmp_path):
+    """weights = compute = "auto": each episode runs compile_cached(precision="auto") and
+    records the compute it chose, the one the same call makes in this process; an
+    uncompiled episode records none, and a half-auto pair is refused."""
+    policy = save_policy(reach_data, tmp_path / "policy")
+    info = evaluate(str(policy), "reach", 1, out=tmp_path / "auto", workers=0, compiled=True,
+                    weights="auto", compute="auto", progress=False)
+    expected = mode.compile_cached(mode.MoDEPolicy.from_pretrained(policy)).fast.compute
+    assert [e["precision"] for e in info["episodes"]] == [expected]
+    plain = evaluate(str(policy), "reach", 1, out=tmp_path / "plain", workers=0, progress=False)
+    assert plain["episodes"][0]["precision"] is None
+    with pytest.raises(ValueError, match="give both as 'auto'"):
+        evaluate(str(policy), "reach", 1, workers=0, compiled=True, weights="auto",
+                 progress=False)
+
+
 def test_image_only_policy_evaluates_through_both_paths(tmp_path):
     # Its observation must carry the camera images and no state: the policy refuses unknown keys.
     data = tmp_path / "reach_img.hdf5"
@@ -176,6 +192,7 @@ def test_cli_collect_and_eval(tmp_path, capsys):
     (["eval", "--policy", "expert", "--episodes-per-task", "many"], "is not an integer"),
     (["eval", "--policy", "expert", "--seeds", "1", "1"], "distinct"),
     (["eval", "--policy", "/no/such/dir"], "no such directory"),
+    (["eval", "--policy", "expert", "--precision", "auto"], "--precision auto needs --compiled"),
 ])
 def test_cli_rejects_bad_arguments(argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
