@@ -16,13 +16,18 @@ FORMAT = "mode-diagnosis/1"
 PAIRS = "mode-expert-pairs/1"
 
 
-def diagnosis_records(results: Path) -> list[dict]:
+def records_of(results: Path, fmt: str, pattern: str = "*.json") -> list[dict]:
+    """The committed files of one format, each with its file stem (what notes.toml names)."""
     out = []
-    for p in sorted(results.glob("*.json")):
+    for p in sorted(results.glob(pattern)):
         r = json.loads(p.read_text())
-        if isinstance(r, dict) and r.get("format") == FORMAT:
+        if isinstance(r, dict) and r.get("format") == fmt:
             out.append({**r, "_stem": p.stem})
     return out
+
+
+def diagnosis_records(results: Path) -> list[dict]:
+    return records_of(results, FORMAT)
 
 
 def outcome_mismatches(records: list[dict]) -> list[str]:
@@ -80,12 +85,7 @@ def diagnosis_table(records: list[dict], notes: dict[str, dict]) -> str:
 
 
 def pairs_records(results: Path) -> list[dict]:
-    out = []
-    for p in sorted(results.glob("*_pairs*.json")):
-        r = json.loads(p.read_text())
-        if isinstance(r, dict) and r.get("format") == PAIRS:
-            out.append({**r, "_stem": p.stem})
-    return out
+    return records_of(results, PAIRS, "*_pairs*.json")
 
 
 def pairs_table(records: list[dict], notes: dict[str, dict]) -> str:
