@@ -28,6 +28,7 @@ from collect_results import read_episodes
 from diagnosis_report import FORMAT as DIAGNOSIS, diagnosis_records, diagnosis_table, \
     outcome_mismatches, pairs_records, pairs_table
 from mode.utils import doc_blocks
+from rtc_report import rtc_plot, rtc_records, rtc_table
 from common import label
 
 HERE = Path(__file__).parent
@@ -403,6 +404,9 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
     for setup in sorted({r["setup"] for r in pinned}):
         out[f"expert_pairs_{setup}"] = pairs_table([r for r in pinned if r["setup"] == setup],
                                                    notes())
+    rtc = rtc_records(results)
+    if rtc:
+        out["rtc_delay"] = rtc_table(rtc)
     return out
 
 
@@ -584,6 +588,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"## {key}\n\n{text}\n")
         return 0
     doc.write_text(replace_blocks(doc.read_text(), texts, doc))
+    if "rtc_delay" in texts:             # the figure beside its table
+        rtc_plot(rtc_records(RESULTS), DOCS / "rtc_delay.png")
     print(f"updated {doc}: {', '.join(texts)}")
     return 0
 

@@ -165,3 +165,31 @@ def test_pinned_routers_run_one_pair_at_every_noise_level(tmp_path):
                        torch.tensor([1, 3]).expand_as(pinned.ids))
     torch.testing.assert_close(pinned.weights, torch.full_like(pinned.weights, 0.5))
     assert not torch.equal(before.ids.sort(-1).values, pinned.ids.sort(-1).values)
+
+
+def test_rtc_delay_table_and_plot_from_delay_files(tmp_path):
+    """rtc_report: success per runner and delay at each horizon, averaged over seeds; a
+    prefix-trained run's rows are labelled as such; the plot is written."""
+    rtc = script(EXPERIMENTS / "rtc_report.py", "experiments_rtc_report")
+
+    def row(join, d, s, success, seam=0.1, inner=0.05):
+        return {"join": join, "delay": d, "horizon": s, "success_mean": success,
+                "seam_jump": seam, "inner_jump": inner}
+
+    for seed, base in ((0, 0.8), (1, 0.6)):
+        rows = [row("sync", 0, 4, base), row("switch", 2, 4, base - 0.2),
+                row("rtc", 2, 4, base - 0.1, seam=0.02)]
+        (tmp_path / f"mode_seed{seed}_rtc_eval.json").write_text(json.dumps(
+            {"run": "mode", "seed": seed, "rtc_form": "inpaint", "git": "abc1234", "rows": rows}))
+    (tmp_path / "mode_rtc_seed0_rtc_eval.json").write_text(json.dumps(
+        {"run": "mode_rtc", "seed": 0, "rtc_form": "trained", "git": "abc1234",
+         "rows": [row("rtc", 2, 4, 0.75)]}))
+    records = rtc.rtc_records(tmp_path)
+    text = rtc.rtc_table(records)
+    lines = {l.split(" | ")[0].lstrip("| "): l for l in text.splitlines() if l.startswith("| ")}
+    assert "| 0.700 |  | 0.1000 | 0.0500 |" in lines["sync"]          # (0.8 + 0.6) / 2 at d=0
+    assert lines["switch"].startswith("| switch |  | 0.500 |")
+    assert "| 0.600 | 0.0200 | 0.0500 |" in lines["rtc"]
+    assert "0.750 (1)" in lines["rtc, prefix-trained"]                 # one seed of two
+    png = rtc.rtc_plot(records, tmp_path / "rtc.png")
+    assert png.stat().st_size > 1000

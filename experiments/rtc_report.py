@@ -1,0 +1,114 @@
+"""The real-time chunking tables and plot of docs/RESULTS.md (issue 31) from async_eval.py delay's
+committed files (<prefix>_rtc_eval.json): success against the simulated inference delay d for
+each way chunks meet, at every execution horizon s measured, averaged over the seeds; the action
+jump at chunk seams against within chunks; and docs/rtc_delay.png. A library of report.py, which
+renders the block rtc_delay.
+
+A run trained with prefixes (rtc_form "trained") is its own model: its rows are labelled
+"<join>, prefix-trained", so "rtc, prefix-trained" is the trained form of real-time chunking and
+"rtc" the inpainting form on the ordinary model.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from collections import defaultdict
+from pathlib import Path
+
+
+def rtc_records(results: Path) -> list[dict]:
+    return [{**json.loads(p.read_text()), "_stem": p.stem}
+            for p in sorted(results.glob("*_rtc_eval.json"))]
+
+
+def runner(record: dict, row: dict) -> str:
+    return row["join"] + (", prefix-trained" if record.get("rtc_form") == "trained" else "")
+
+
+def cells(records: list[dict]) -> dict[tuple[str, int, int], dict[str, list]]:
+    """(runner, delay, horizon) -> lists over seeds of success, seam jump and inner jump."""
+    out: dict = defaultdict(lambda: {"success": [], "seam": [], "inner": [], "seeds": []})
+    for r in records:
+        for row in r["rows"]:
+            c = out[(runner(r, row), row["delay"], row["horizon"])]
+            c["success"].append(row["success_mean"])
+            c["seam"].append(row.get("seam_jump"))
+            c["inner"].append(row.get("inner_jump"))
+            c["seeds"].append(r["seed"])
+    return out
+
+
+def mean(values: list) -> float | None:
+    known = [v for v in values if v is not None]
+    return statistics.mean(known) if known else None
+
+
+def rtc_table(records: list[dict]) -> str:
+    """One table per horizon s: a row per runner, a column per delay (mean success over the
+    seeds, the seed count in brackets where it differs from the most), then the seam and
+    within-chunk jumps at the largest delay."""
+    data = cells(records)
+    runners = sorted({k[0] for k in data}, key=lambda n: (n != "sync", n))
+    delays = sorted({k[1] for k in data})
+    out = []
+    for s in sorted({k[2] for k in data}):
+        n_most = max(len(c["seeds"]) for k, c in data.items() if k[2] == s)
+        out += [f"Execution horizon s = {s} (success, mean over {n_most} seeds; sync: the robot "
+                "waits, no delay)", "",
+                "| runner | " + " | ".join(f"d={d}" for d in delays) +
+                " | seam jump | within-chunk jump |",
+                "| --- |" + " ---: |" * (len(delays) + 2)]
+        for name in runners:
+            row, last = [], None
+            for d in delays:
+                c = data.get((name, d, s))
+                if c is None:
+                    row.append("")
+                    continue
+                last = c
+                n = len(c["seeds"])
+                row.append(f"{statistics.mean(c['success']):.3f}" +
+                           (f" ({n})" if n != n_most else ""))
+            if last is None:
+                continue
+            seam, inner = mean(last["seam"]), mean(last["inner"])
+            jumps = [f"{v:.4f}" if v is not None else "" for v in (seam, inner)]
+            out.append(f"| {name} | " + " | ".join(row) + f" | {jumps[0]} | {jumps[1]} |")
+        out.append("")
+    commits = sorted({r.get("git", "")[:7] for r in records})
+    out.append(f"Runs: {', '.join(sorted({r['_stem'] for r in records}))}; commits "
+               f"{', '.join(commits)}. Jumps: mean |a_t - a_(t-1)| over action dimensions at the "
+               "steps where a new chunk takes over, and between actions of one chunk, at the "
+               "row's largest delay.")
+    return "\n".join(out).rstrip()
+
+
+def rtc_plot(records: list[dict], out: Path) -> Path:
+    """Success against delay, one line per runner, at the largest horizon every delay admits."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    data = cells(records)
+    delays = sorted({k[1] for k in data})
+    shared = [s for s in {k[2] for k in data}
+              if all(any(k[1] == d and k[2] == s for k in data) for d in delays)]
+    s = max(shared) if shared else max(k[2] for k in data)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name in sorted({k[0] for k in data}):
+        points = [(d, statistics.mean(data[(name, d, s)]["success"])) for d in delays
+                  if (name, d, s) in data]
+        if name == "sync" and points:                  # no delay: a reference level
+            ax.axhline(points[0][1], color="grey", linestyle="--", label="sync (robot waits)")
+            continue
+        if points:
+            ax.plot(*zip(*points), marker="o", label=name)
+    ax.set_xlabel("inference delay d (control steps)")
+    ax.set_ylabel("success")
+    ax.set_title(f"success against delay, execution horizon s = {s}")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
