@@ -5,6 +5,7 @@
 # run resumes from its last checkpoint and skips the evaluations it has, so rerunning this after
 # an interruption loses at most ckpt-every steps per lane.
 #   experiments/diagnose_queue.sh [python]     # logs: experiments/runs/libero_object/lane_*.log
+#   COMMIT=1 WAIT_A=<pid> WAIT_B=<pid> experiments/diagnose_queue.sh /path/to/venv/bin/python
 # Short runs (4000 steps) are evaluated once, on the same 10 official initial states per task as
 # the landed 4000-step pair; the 15000-step curves at 1k/2k/4k/8k and on all 50 at the end.
 set -euo pipefail
@@ -29,14 +30,20 @@ lane() {
     echo "== $(date -u +%FT%TZ) $variant $steps steps" >> "$log"
     "$py" diagnose.py --setup libero_object --seed 0 --steps "$steps" --ckpt-every 1000 \
       --threads 1 --workers 1 "${evals[@]}" --variants "$variant" >> "$log" 2>&1 || return 1
+    # The run's summary, curve and outcomes land in experiments/results/ and, with COMMIT=1,
+    # in a commit of this checkout (a worktree on its own HEAD), as each run finishes.
+    "$py" collect_results.py --runs runs >> "$log" 2>&1 || return 1
+    if [ "${COMMIT:-0}" = 1 ]; then
+      git add results && git commit -q -m "Diagnosis run landed: $variant, $steps steps (seed 0; experiments/diagnose_queue.sh)" results >> "$log" 2>&1 || true
+    fi
   done
 }
 
 # shellcheck disable=SC2086  # the lane lists split on spaces on purpose
-nohup bash -c "$(declare -f lane); py=$py; lane $out/lane_a.log '${WAIT_A:-}' $LANE_A" \
+nohup bash -c "$(declare -f lane); py=$py; COMMIT=${COMMIT:-0}; lane $out/lane_a.log '${WAIT_A:-}' $LANE_A" \
   > /dev/null 2>&1 &
 echo "lane a: pid $! ($LANE_A)"
 # shellcheck disable=SC2086
-nohup bash -c "$(declare -f lane); py=$py; lane $out/lane_b.log '${WAIT_B:-}' $LANE_B" \
+nohup bash -c "$(declare -f lane); py=$py; COMMIT=${COMMIT:-0}; lane $out/lane_b.log '${WAIT_B:-}' $LANE_B" \
   > /dev/null 2>&1 &
 echo "lane b: pid $! ($LANE_B)"
