@@ -181,25 +181,25 @@ def cmd_eval(args: argparse.Namespace) -> int:
             raise SystemExit("mode eval: --precision auto needs --compiled and replaces "
                              "--weights / --compute")
         args.weights = args.compute = args.precision
+    asynchronous = None if args.async_join is None else {
+        "join": args.async_join, "lead": args.async_lead, "n_action_steps": args.n_action_steps,
+        "on_late": args.on_late}
     if args.benchmark.startswith("libero"):
         from mode.eval.libero import evaluate_libero
-        if args.async_join is not None or args.control_hz is not None:
-            raise SystemExit("mode eval: --async and --control-hz run on Meta-World only")
+        if args.control_hz is not None:
+            raise SystemExit("mode eval: --control-hz runs on Meta-World only")
         try:
             # "expert": the scripted pick-and-place expert (mode.envs.libero_expert).
             info = evaluate_libero(None if args.policy == "expert" else args.policy,
                                    args.benchmark, args.episodes_per_task,
                                    args.seeds, out=out, workers=args.workers,
                                    compiled=args.compiled, weights=args.weights,
-                                   compute=args.compute,
+                                   compute=args.compute, asynchronous=asynchronous,
                                    timeout_s=args.episode_timeout)
         except (ValueError, ImportError) as err:
             raise SystemExit(f"mode eval: {err}") from None
         print(format_table(info))
         return 0
-    asynchronous = None if args.async_join is None else {
-        "join": args.async_join, "lead": args.async_lead, "n_action_steps": args.n_action_steps,
-        "on_late": args.on_late}
     try:
         info = evaluate(None if args.policy == "expert" else args.policy, args.benchmark,
                         args.episodes_per_task, args.seeds, out=out, workers=args.workers,
@@ -339,8 +339,8 @@ def main(argv: list[str] | None = None) -> int:
                          "instead of --weights / --compute; each episode records its choice)")
     ev.add_argument("--async", dest="async_join", default=None,
                     choices=["switch", "ensemble", "blend", "rtc"],
-                    help="Meta-World: run the policy through mode.AsyncPolicy (next chunk on a "
-                         "background thread) with this joining mode")
+                    help="run the policy through mode.AsyncPolicy (next chunk on a background "
+                         "thread) with this joining mode (Meta-World and LIBERO)")
     ev.add_argument("--async-lead", type=int, default=1,
                     help="with --async: steps before a takeover the next chunk is requested")
     ev.add_argument("--n-action-steps", type=positive(int), default=None,

@@ -37,10 +37,13 @@ class ExpertAgent:
 
 def make_libero_episode(policy: str | None, suite: str, compiled: bool = False,
                         weights: str = "float32", compute: str = "float32",
-                        max_steps: int | None = None) -> Callable[[dict], dict]:
+                        max_steps: int | None = None,
+                        asynchronous: dict[str, Any] | None = None) -> Callable[[dict], dict]:
     """Episode factory for EpisodePool: job {"task_index", "layout_seed", ...} -> rollout.
-    policy=None drives the scripted expert (state only, no renderer)."""
-    agent = None if policy is None else load_agent(policy, compiled, weights, compute)
+    policy=None drives the scripted expert (state only, no renderer); `asynchronous`: the
+    AsyncPolicy settings the policy runs through (as for Meta-World)."""
+    agent = None if policy is None else load_agent(policy, compiled, weights, compute,
+                                                   asynchronous)
     envs: dict[int, tuple[LiberoTask, Any]] = {}
 
     def episode(job: dict) -> dict:
@@ -66,9 +69,13 @@ def evaluate_libero(policy: str | None, suite: str = "libero_spatial", episodes_
                     workers: int = 1, compiled: bool = False, weights: str = "float32",
                     compute: str = "float32",
                     task_indices: list[int] | None = None, max_steps: int | None = None,
-                    timeout_s: float = 1800.0, progress: bool = True) -> dict[str, Any]:
+                    timeout_s: float = 1800.0, progress: bool = True,
+                    asynchronous: dict[str, Any] | None = None) -> dict[str, Any]:
     """Evaluate a saved policy (None: the scripted expert) on a LIBERO suite; the same
-    eval_info.json as Meta-World."""
+    eval_info.json as Meta-World. `asynchronous`: AsyncPolicy settings (lead, join,
+    n_action_steps, ...), as mode.eval.evaluate takes them."""
+    if asynchronous is not None and policy is None:
+        raise ValueError("asynchronous: the scripted expert has no chunks to compute ahead")
     names = suite_tasks(suite)
     seeds = check_seeds(seeds, episodes_per_task, policy)
     indices = list(range(len(names))) if task_indices is None else list(task_indices)
@@ -79,7 +86,8 @@ def evaluate_libero(policy: str | None, suite: str = "libero_spatial", episodes_
     return run_evaluation("mode.eval.libero:make_libero_episode",
                           {"policy": None if policy is None else str(policy), "suite": suite,
                            "compiled": compiled,
-                           "weights": weights, "compute": compute, "max_steps": max_steps},
+                           "weights": weights, "compute": compute, "max_steps": max_steps,
+                           "asynchronous": asynchronous},
                           jobs, tasks, seeds, Path(out) if out else None, workers, timeout_s,
                           progress, {"benchmark": suite,
                                      "policy": None if policy is None else str(policy),
@@ -87,4 +95,5 @@ def evaluate_libero(policy: str | None, suite: str = "libero_spatial", episodes_
                                      "compiled": compiled,
                                      "dtype": weights if compiled else "float32",
                                      "compute": compute if compiled else "float32",
+                                     "async": asynchronous,
                                      "episodes_per_task": episodes_per_task})

@@ -186,3 +186,14 @@ def test_libero_expert_collection_training_and_evaluation_when_installed(tmp_pat
                            max_steps=8, workers=0, progress=False, compiled=True)
     (episode,) = info["episodes"]
     assert episode["error"] is None and episode["length"] == 8
+    # Through AsyncPolicy with real-time chunking (chunk 4: lead 1, 2 actions per chunk): the
+    # same episode runs, its seams are measured, and the settings are recorded.
+    settings = {"lead": 1, "n_action_steps": 2, "join": "rtc", "on_late": "wait"}
+    info = evaluate_libero(str(tmp_path / "policy"), "libero_object", 1, task_indices=[0],
+                           max_steps=8, workers=0, progress=False, compiled=True,
+                           asynchronous=settings)
+    (episode,) = info["episodes"]
+    assert episode["error"] is None and episode["length"] == 8 and info["async"] == settings
+    assert episode["seam_jump"] is not None and episode["inner_jump"] is not None
+    with pytest.raises(ValueError, match="scripted expert has no chunks"):
+        evaluate_libero(None, "libero_object", 1, asynchronous=settings, progress=False)
