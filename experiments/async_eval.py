@@ -3,6 +3,7 @@ meet, and the control-step latency with and without the background thread at a r
 
   python experiments/async_eval.py success --runs experiments/runs/mode_seed{0,1,2}
   python experiments/async_eval.py delay --runs experiments/runs/mode_seed0 --horizons 4 6
+  python experiments/async_eval.py delay --runs experiments/runs/libero_object/diag_mode_4000steps_seed0
   python experiments/async_eval.py latency --runs experiments/runs/mode_seed0 --out \
       experiments/results/async_latency.json
   python experiments/report.py --only async    # -> the asynchronous-inference table of RESULTS.md
@@ -14,7 +15,8 @@ observation it was computed from, on_late="wait" so the figures do not depend on
 speed) joined by switch, ensemble and blend (overlap 2), plus lead 0 at horizon 6 (synchronous
 at the same horizon: the control for the effect of the 2-step delay). -> <run>/async_eval.json
 
-delay: real-time chunking (issue 31): success against a simulated inference delay of d control
+delay: real-time chunking (issue 31), on a comparison run (MT10) or a LIBERO diagnosis run
+(diagnose.py, its episode set): success against a simulated inference delay of d control
 steps (AsyncPolicy lead = d, on_late="wait", so each chunk takes exactly d steps) for every
 admissible execution horizon s (max(1, d) <= s <= chunk - d; --horizons restricts them), joined by
 switch, ensemble, blend (overlap 1) and rtc (the chunk continues the d actions executed while it
@@ -95,13 +97,28 @@ def delay_grid(chunk: int, delays: list[int], horizons: list[int] | None) -> lis
     return out
 
 
+def delay_evaluator(run_dir: Path, result: dict, workers: int):
+    """evaluate(out, asynchronous) on the run's own episode set: a comparison run's MT10
+    held-out layouts, or a LIBERO diagnosis run's (experiments/diagnose.py) initial states."""
+    if result.get("format") == "mode-diagnosis/1":
+        from common import evaluate_setup
+        n = result["curve"][-1]["episodes_per_task"]
+        return lambda out, asynchronous: evaluate_setup(
+            result["setup"], run_dir / "policy", "all", n, result["seed"], out, workers, True,
+            asynchronous=asynchronous)
+    n = result["episodes"] // len(result["per_task"])
+    return lambda out, asynchronous: evaluate(
+        run_dir / "policy", sorted(result["per_task"]), n, seeds=[result["seed"]], out=out,
+        workers=workers, compiled=True, asynchronous=asynchronous, progress=False)
+
+
 def delay(runs: list[str], workers: int, delays: list[int], horizons: list[int] | None) -> None:
     import mode
     for run in runs:
         run_dir = Path(run)
         result = json.loads((run_dir / "result.json").read_text())
-        n = result["episodes"] // len(result["per_task"])
         config = mode.MoDEPolicy.from_pretrained(run_dir / "policy").config
+        run_eval = delay_evaluator(run_dir, result, workers)
         chunk = config.model.action_horizon
         target = run_dir / "rtc_eval.json"
         rows = json.loads(target.read_text())["rows"] if target.is_file() else []
@@ -109,10 +126,7 @@ def delay(runs: list[str], workers: int, delays: list[int], horizons: list[int] 
         for name, d, s, asynchronous in delay_grid(chunk, delays, horizons):
             if (name, d, s) in done:
                 continue
-            info = evaluate(run_dir / "policy", sorted(result["per_task"]), n,
-                            seeds=[result["seed"]], out=run_dir / f"eval_rtc_{name}_d{d}_s{s}",
-                            workers=workers, compiled=True, asynchronous=asynchronous,
-                            progress=False)
+            info = run_eval(run_dir / f"eval_rtc_{name}_d{d}_s{s}", asynchronous)
             check_episodes(info, f"{run_dir} {name} d={d} s={s}")
             rows.append({"join": name, "delay": d, "horizon": s, "settings": asynchronous,
                          "success_mean": info["aggregate"]["success_mean"],
