@@ -54,6 +54,9 @@ VARIANTS: dict[str, tuple[str, dict, int]] = {
     # 6e-4 (their orientations), which reach 38-185 std in the demonstrations themselves.
     "mode_state_floor": ("mode", {"state_min_scale": 0.01}, 50),
     "dense_active_state_floor": ("dense_active", {"state_min_scale": 0.01}, 50),
+    # Real-time chunking trained with clean prefixes of up to 4 actions: issue 31's trained
+    # runner for async_eval.py delay on LIBERO-Object.
+    "mode_rtc4": ("mode", {"rtc_prefix_steps": 4}, 50),
 }
 TRAIN = {"batch_size": 128, "lr": 3e-4, "warmup_frac": 0.05, "hold_frac": 0.15, "ema_max": 0.999,
          "log_every": 50, "keep_last": 0}
