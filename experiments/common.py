@@ -77,21 +77,23 @@ def collect_setup(setup: str, demos: int, data: Path, workers: int) -> None:
 
 def evaluate_setup(setup: str, policy: Path, tasks: str | list[str], episodes: int, seed: int,
                    out: Path, workers: int, compiled: bool,
-                   asynchronous: dict | None = None) -> dict:
+                   asynchronous: dict | None = None, precision: str = "float32") -> dict:
     """eval_info of a saved policy on the setup's simulator: `episodes` per task on evaluation
     seed `seed` (Meta-World: held-out layouts; LIBERO: the first `episodes` official initial
-    states, which every seed shares), through an AsyncPolicy with `asynchronous` if given."""
+    states, which every seed shares), through an AsyncPolicy with `asynchronous` if given;
+    `precision`: compile_cached's weights and compute ("auto": its precision="auto")."""
     s = SETUPS[setup]
+    how = {"weights": precision, "compute": precision}
     if s.benchmark == "metaworld":
         return evaluate(policy, tasks, episodes, seeds=[seed], out=out, workers=workers,
-                        compiled=compiled, progress=False, asynchronous=asynchronous)
+                        compiled=compiled, progress=False, asynchronous=asynchronous, **how)
     from mode.envs.libero import suite_tasks
     from mode.eval.libero import evaluate_libero
     names = suite_tasks(s.benchmark)
     indices = None if tasks == "all" else [names.index(t) for t in tasks]
     return evaluate_libero(policy, s.benchmark, episodes, seeds=[seed], out=out, workers=workers,
                            compiled=compiled, task_indices=indices, progress=False,
-                           asynchronous=asynchronous)
+                           asynchronous=asynchronous, **how)
 
 
 def setup_dir(setup: str, out: str | None) -> Path:

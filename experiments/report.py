@@ -28,6 +28,7 @@ from collect_results import read_episodes
 from diagnosis_report import FORMAT as DIAGNOSIS, diagnosis_records, diagnosis_table, \
     outcome_mismatches, pairs_records, pairs_table
 from mode.utils import doc_blocks
+from precision_eval import FORMAT as PRECISION_AUTO, precision_table
 from rtc_report import rtc_plot, rtc_records, rtc_table
 from common import label
 
@@ -407,6 +408,10 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
     rtc = rtc_records(results)
     if rtc:
         out["rtc_delay"] = rtc_table(rtc)
+    checked = [r for r in load(results, "*_precision_auto.json")
+               if r.get("format") == PRECISION_AUTO]
+    if checked:
+        out["precision_auto"] = precision_table(checked)
     return out
 
 

@@ -193,3 +193,13 @@ def test_rtc_delay_table_and_plot_from_delay_files(tmp_path):
     assert "0.750 (1)" in lines["rtc, prefix-trained"]                 # one seed of two
     png = rtc.rtc_plot(records, tmp_path / "rtc.png")
     assert png.stat().st_size > 1000
+
+
+def test_precision_auto_table_from_a_paired_file():
+    precision = script(EXPERIMENTS / "precision_eval.py", "experiments_precision_eval")
+    record = {"format": precision.FORMAT, "run": "diag_mode_4000steps_seed0", "episodes": 4,
+              "precision": ["int8"], "fp32_success": 0.5, "auto_success": 0.75,
+              "same_outcome": 3, "machine": {"cpu": "AMD EPYC"}}
+    (row,) = [l for l in precision.precision_table([record]).splitlines()[2:]]
+    assert row == ("| diag_mode_4000steps_seed0 | 4 | int8 | 0.500 | 0.750 | +0.250 | 3 / 4 "
+                   "| AMD EPYC |")
