@@ -22,13 +22,23 @@ from common import check_episodes, evaluate_setup, git_commit
 FORMAT = "mode-precision-auto/1"
 
 
+def probe_deviations(policy_dir: Path) -> dict[str, float]:
+    """What precision="auto" measured on its probe of the policy: the largest deviation from
+    float32 of each compute it tried (fastest first, up to the one it took)."""
+    import mode
+    fast = mode.compile_cached(mode.MoDEPolicy.from_pretrained(policy_dir))
+    return {k: float(v) for k, v in fast.fast.choice.tried.items()}
+
+
 def precision_table(records: list[dict]) -> str:
     """One row per checked run: the compute "auto" chose, success through float32 and through
     it on the same episodes, and in how many episodes the outcome is the same."""
-    rows = ["| run | episodes | auto chose | success float32 | success auto | difference | "
-            "same outcome | CPU |", "| --- | ---: | --- | ---: | ---: | ---: | ---: | --- |"]
+    rows = ["| run | episodes | auto chose | probe deviation of each tried | success float32 | "
+            "success auto | difference | same outcome | CPU |",
+            "| --- | ---: | --- | --- | ---: | ---: | ---: | ---: | --- |"]
     for r in records:
-        rows.append(f"| {r['run']} | {r['episodes']} | {', '.join(r['precision'])} | "
+        tried = ", ".join(f"{k} {v:.2g}" for k, v in r.get("deviations", {}).items()) or "-"
+        rows.append(f"| {r['run']} | {r['episodes']} | {', '.join(r['precision'])} | {tried} | "
                     f"{r['fp32_success']:.3f} | {r['auto_success']:.3f} | "
                     f"{r['auto_success'] - r['fp32_success']:+.3f} | "
                     f"{r['same_outcome']} / {r['episodes']} | {r['machine']['cpu']} |")
@@ -39,8 +49,17 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run", type=Path, help="a diagnose.py run directory with result.json")
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--deviations-only", action="store_true",
+                   help="recompute only what 'auto' measured on its probe, in an existing file")
     args = p.parse_args(argv)
     run = args.run
+    target = run / "precision_auto.json"
+    if args.deviations_only:
+        record = json.loads(target.read_text())
+        record["deviations"] = probe_deviations(run / "policy")
+        target.write_text(json.dumps(record, indent=1) + "\n")
+        print(f"{run.name}: {record['deviations']}")
+        return 0
     result = json.loads((run / "result.json").read_text())
     step = result["steps"]
     fp32 = {(t, e): ok for t, e, ok in result["outcomes"][str(step)]}
@@ -58,9 +77,10 @@ def main(argv: list[str] | None = None) -> int:
               "precision": chosen, "fp32_success": sum(fp32.values()) / len(fp32),
               "auto_success": sum(auto.values()) / len(auto),
               "same_outcome": sum(auto[k] == fp32[k] for k in auto),
+              "deviations": probe_deviations(run / "policy"),
               "outcomes": [[t, e, fp32[(t, e)], auto[(t, e)]] for t, e in sorted(auto)],
               "machine": info["machine"], "git": git_commit()}
-    (run / "precision_auto.json").write_text(json.dumps(record, indent=1) + "\n")
+    target.write_text(json.dumps(record, indent=1) + "\n")
     print(f"{run.name}: float32 {record['fp32_success']:.3f}, auto ({', '.join(chosen)}) "
           f"{record['auto_success']:.3f}, same outcome in {record['same_outcome']} of "
           f"{record['episodes']}")

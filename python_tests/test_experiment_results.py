@@ -201,5 +201,7 @@ def test_precision_auto_table_from_a_paired_file():
               "precision": ["int8"], "fp32_success": 0.5, "auto_success": 0.75,
               "same_outcome": 3, "machine": {"cpu": "AMD EPYC"}}
     (row,) = [l for l in precision.precision_table([record]).splitlines()[2:]]
-    assert row == ("| diag_mode_4000steps_seed0 | 4 | int8 | 0.500 | 0.750 | +0.250 | 3 / 4 "
-                   "| AMD EPYC |")
+    assert row == ("| diag_mode_4000steps_seed0 | 4 | int8 | - | 0.500 | 0.750 | +0.250 | "
+                   "3 / 4 | AMD EPYC |")
+    record["deviations"] = {"int8": 0.0123, "bfloat16": 0.004}
+    assert "| int8 0.012, bfloat16 0.004 |" in precision.precision_table([record])
