@@ -30,9 +30,10 @@ def probe_deviations(policy_dir: Path) -> dict[str, float]:
     return {k: float(v) for k, v in fast.fast.choice.tried.items()}
 
 
-def precision_table(records: list[dict]) -> str:
+def precision_table(records: list[dict], notes: dict[str, dict] | None = None) -> str:
     """One row per checked run: the compute "auto" chose, success through float32 and through
     it on the same episodes, and in how many episodes the outcome is the same."""
+    notes, lines = notes or {}, []
     rows = ["| run | episodes | auto chose | probe deviation of each tried | success float32 | "
             "success auto | difference | same outcome | CPU |",
             "| --- | ---: | --- | --- | ---: | ---: | ---: | ---: | --- |"]
@@ -42,7 +43,9 @@ def precision_table(records: list[dict]) -> str:
                     f"{r['fp32_success']:.3f} | {r['auto_success']:.3f} | "
                     f"{r['auto_success'] - r['fp32_success']:+.3f} | "
                     f"{r['same_outcome']} / {r['episodes']} | {r['machine']['cpu']} |")
-    return "\n".join(rows)
+        if notes.get(r["_stem"], {}).get("conclusion"):
+            lines.append(f"- {r['run']}: {notes[r['_stem']]['conclusion']}")
+    return "\n".join(rows + ([""] + lines if lines else []))
 
 
 def main(argv: list[str] | None = None) -> int:

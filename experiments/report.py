@@ -411,7 +411,7 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
     checked = [r for r in load(results, "*_precision_auto.json")
                if r.get("format") == PRECISION_AUTO]
     if checked:
-        out["precision_auto"] = precision_table(checked)
+        out["precision_auto"] = precision_table(checked, notes())
     return out
 
 

@@ -200,8 +200,10 @@ def test_precision_auto_table_from_a_paired_file():
     record = {"format": precision.FORMAT, "run": "diag_mode_4000steps_seed0", "episodes": 4,
               "precision": ["int8"], "fp32_success": 0.5, "auto_success": 0.75,
               "same_outcome": 3, "machine": {"cpu": "AMD EPYC"}}
-    (row,) = [l for l in precision.precision_table([record]).splitlines()[2:]]
+    (row,) = [l for l in precision.precision_table([{**record, "_stem": "x"}]).splitlines()[2:]]
     assert row == ("| diag_mode_4000steps_seed0 | 4 | int8 | - | 0.500 | 0.750 | +0.250 | "
                    "3 / 4 | AMD EPYC |")
     record["deviations"] = {"int8": 0.0123, "bfloat16": 0.004}
-    assert "| int8 0.012, bfloat16 0.004 |" in precision.precision_table([record])
+    record["_stem"] = "x"
+    text = precision.precision_table([record], {"x": {"conclusion": "same"}})
+    assert "| int8 0.012, bfloat16 0.004 |" in text and text.endswith("- diag_mode_4000steps_seed0: same")
