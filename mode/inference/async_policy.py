@@ -138,7 +138,7 @@ class AsyncPolicy:
                                  f"chunk continues {lead} actions of the previous one and must "
                                  f"reach past its own execution), got lead={lead}, "
                                  f"n_action_steps={n}, chunk={T}")
-            most = getattr(getattr(policy, "config", None), "rtc_prefix_steps", 0)
+            most = getattr(cfg, "rtc_prefix_steps", 0)     # the trained form's longest prefix
             if most and lead > most:
                 raise ValueError(f"join='rtc': lead={lead} exceeds the {most} prefix actions this "
                                  "policy was trained with (MoDEConfig.rtc_prefix_steps)")
@@ -221,10 +221,10 @@ class AsyncPolicy:
                 self._pending = (future, t, takeover)
                 self._next_takeover = takeover + self.n_action_steps
             self._collect(t)
-            action = self._action(t)
-            newest = [c for c in self._chunks if c.covers(t)][-1]
-            self.seam = self._last_chunk is not None and newest is not self._last_chunk
-            self._last_chunk = newest
+            live = [c for c in self._chunks if c.covers(t)]     # oldest first
+            action = self._action(t, live)
+            self.seam = self._last_chunk is not None and live[-1] is not self._last_chunk
+            self._last_chunk = live[-1]
             self._chunks = [c for c in self._chunks if c.start + self.chunk > t + 1]
             self._t = t + 1
             return action
@@ -268,13 +268,13 @@ class AsyncPolicy:
         delay = min(max(self.lead, measured), self.n_action_steps, left.shape[-2])
         # The trained form knows prefixes up to its training's longest: pin that many at most
         # (the actions up to the takeover still come from the executing chunk).
-        most = getattr(getattr(self.policy, "config", None), "rtc_prefix_steps", 0)
+        most = getattr(self.policy.config, "rtc_prefix_steps", 0)
         delay = min(delay, most) if most else delay
         self.rtc_delays.append(delay)
         return {"inference_delay": delay, "prev_chunk_left_over": left}
 
-    def _action(self, t: int) -> Tensor:
-        live = [c for c in self._chunks if c.covers(t)]     # oldest first
+    def _action(self, t: int, live: list[_Chunk]) -> Tensor:
+        """The action of step t from the chunks that cover it (`live`, oldest first)."""
         newest = live[-1]
         if self.join in ("switch", "rtc") or len(live) == 1:
             return newest.at(t).clone()
