@@ -132,16 +132,15 @@ class EDM:
         if mask is not None and mask.shape != err.shape:
             raise ValueError(f"mask: expected shape {list(err.shape)}, got {list(mask.shape)}")
         m = torch.ones_like(err) if mask is None else mask.to(err.dtype)
-        if mask is None:
-            total = m.sum()
-            mse = err.mean()
+        total = m.sum() if mask is None or mask_total is None else \
+            torch.as_tensor(mask_total).to(err)
+        if keep is None:
+            mse = err.mean() if mask is None else (err * m).sum() / total.clamp_min(1.0)
+            logged = mse
         else:
-            total = m.sum() if mask_total is None else torch.as_tensor(mask_total).to(err)
-            mse = (err * m).sum() / total.clamp_min(1.0)
-        logged = mse
-        if keep is not None:
-            mse = (err * m * keep).sum() / total.clamp_min(1.0)
-            logged = (err * m * keep).sum() / (m * keep).sum().clamp_min(1.0)
+            kept = m * keep
+            mse = (err * kept).sum() / total.clamp_min(1.0)
+            logged = (err * kept).sum() / kept.sum().clamp_min(1.0)
         lb_weight = getattr(getattr(model, "cfg", None), "lb_weight", 0.0)
         loss = mse + lb_weight * out.lb_loss
         return loss, {"mse": logged.detach(), "lb_loss": out.lb_loss.detach(), "sigma": sigma}
