@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 import mode
-from mode.bench import cpu_info
+from mode.bench import cpu_info, timed
 from mode.train import Trainer, prepare_run
 
 BATCH = {("small", "cpu"): 32, ("paper", "cpu"): 8, ("small", "cuda"): 128,
@@ -57,16 +57,9 @@ def gemm_gflops(m: int, d: int, device: str, repeats: int = 20) -> float:
     """Median fp32 GFLOP/s of torch.mm [m, d] x [d, 4d] on this process's threads."""
     a = torch.randn(m, d, device=device)
     b = torch.randn(d, 4 * d, device=device)
-    times = []
-    for _ in range(repeats + 3):
-        if device == "cuda":
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        torch.mm(a, b)
-        if device == "cuda":
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - t0)
-    return 2 * m * d * 4 * d / statistics.median(times[3:]) / 1e9
+    done = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    median = timed(lambda: (torch.mm(a, b), done()), repeats, budget_s=10)["median_s"]
+    return 2 * m * d * 4 * d / median / 1e9
 
 
 def write_data(path: Path, cameras: list[str], episodes: int = 12, length: int = 60) -> str:
