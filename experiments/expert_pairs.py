@@ -16,6 +16,8 @@ Writes <run>/evals/pairs_step_<n>.json; resumable (a finished simulation is not 
 from __future__ import annotations
 
 import argparse
+import copy
+import functools
 import itertools
 import json
 import sys
@@ -29,36 +31,40 @@ from common import SETUPS, check_episodes, evaluate_setup, git_commit
 from diagnose import checkpoint_policy
 from mode.data import collate, open_dataset
 from mode.diffusion import get_sigmas
+from mode.utils.atomic import atomic_write
 
 
-def pin_routers(policy: mode.MoDEPolicy, pair: tuple[int, ...]) -> mode.MoDEPolicy:
-    """`policy` with every router's output fixed: probability 1/k on `pair`, ~0 elsewhere, at
+def pin_routers(model: mode.MoDE, pair: tuple[int, ...]) -> mode.MoDE:
+    """`model` with every router's output fixed: probability 1/k on `pair`, ~0 elsewhere, at
     every noise level (the last Linear's weight zeroed, its bias 0 on the pair, -1e4 off it)."""
     with torch.no_grad():
-        for block in policy.model.blocks:
+        for block in model.blocks:
             last = block.moe.router.net[-1]
             last.weight.zero_()
             last.bias.fill_(-1e4)
             last.bias[list(pair)] = 0.0
-    return policy
+    return model
 
 
 @torch.no_grad()
-def denoising_error(policy: mode.MoDEPolicy, batch: dict, noise: torch.Tensor,
-                    sigmas: torch.Tensor) -> list[float]:
-    """Per sigma: the mean over windows, steps and action dimensions of (D(a + sigma n) - a)^2 in
-    the normalised action space, with padded steps left out."""
-    policy.eval()
-    cond = policy.encode(batch)
-    actions = policy.stats.normalize_actions(batch["action"], None)
-    mask = batch["action_mask"].unsqueeze(-1)
+def denoising_error(edm: mode.EDM, model: mode.MoDE, cond: dict, actions: torch.Tensor,
+                    mask: torch.Tensor, noise: torch.Tensor, sigmas: torch.Tensor) -> list[float]:
+    """Per sigma: the mean over windows, steps and action dimensions of (D(a + sigma n) - a)^2
+    for normalised actions a [B, chunk, A], with the padded steps (mask [B, chunk, 1] 0) left
+    out. The conditioning `cond` is the policy's, encoded once: pinning changes no encoder."""
+    model.eval()
     out = []
     for s in sigmas.tolist():
         sigma = torch.full((actions.shape[0],), s)
-        d, _ = policy.edm.denoise(policy.model, actions + s * noise, sigma, cond)
+        d, _ = edm.denoise(model, actions + s * noise, sigma, cond)
         err = ((d - actions) ** 2 * mask).sum() / (mask.sum() * actions.shape[-1])
         out.append(float(err))
     return out
+
+
+def write(target: Path, record: dict) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(target, lambda p: p.write_text(json.dumps(record, indent=1) + "\n"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,12 +96,17 @@ def main(argv: list[str] | None = None) -> int:
     noise = torch.randn(batch["action"].shape, generator=g)
     sigmas = get_sigmas(cfg.schedule, cfg.steps, cfg.sigma_min, cfg.sigma_max)[:-1].float()
     t0 = time.perf_counter()
-    routed = denoising_error(policy, batch, noise, sigmas)
+    policy.eval()
+    with torch.no_grad():
+        cond = policy.encode(batch)
+    measure = functools.partial(denoising_error, policy.edm, cond=cond,
+                                actions=policy.stats.normalize_actions(batch["action"], None),
+                                mask=batch["action_mask"].unsqueeze(-1), noise=noise,
+                                sigmas=sigmas)
+    routed = measure(policy.model)
     E, k = policy.model.cfg.n_routed_experts, policy.model.cfg.routed_top_k
-    pairs = {}
-    for pair in itertools.combinations(range(E), k):
-        pinned = pin_routers(mode.MoDEPolicy.from_pretrained(folder), pair)
-        pairs["-".join(map(str, pair))] = denoising_error(pinned, batch, noise, sigmas)
+    pairs = {"-".join(map(str, pair)): measure(pin_routers(copy.deepcopy(policy.model), pair))
+             for pair in itertools.combinations(range(E), k)}
     mean = lambda v: sum(v) / len(v)  # noqa: E731
     record = {"format": "mode-expert-pairs/1", "run": run.name, "setup": setup,
               "step": args.step, "windows": len(idx), "sigmas": sigmas.tolist(),
@@ -116,8 +127,9 @@ def main(argv: list[str] | None = None) -> int:
             pair = tuple(int(i) for i in name.split("-"))
             pinned_dir = run / "eval_out" / f"pairs_{args.step:08d}_{name}" / "policy"
             if not (pinned_dir / "config.json").is_file():
-                pin_routers(mode.MoDEPolicy.from_pretrained(folder), pair).save_pretrained(
-                    pinned_dir)
+                pinned = mode.MoDEPolicy.from_pretrained(folder)
+                pin_routers(pinned.model, pair)
+                pinned.save_pretrained(pinned_dir)
             info = evaluate_setup(setup, pinned_dir, SETUPS[setup].tasks, args.eval_episodes,
                                   0, pinned_dir.parent, args.workers, True)
             check_episodes(info, f"{run} pair {name}")
@@ -126,14 +138,10 @@ def main(argv: list[str] | None = None) -> int:
                           "outcomes": [[e["task"], e["episode"], bool(e["success"])]
                                        for e in info["episodes"]],
                           "machine": info["machine"]}
-            target.parent.mkdir(parents=True, exist_ok=True)
-            target.write_text(json.dumps(record, indent=1) + "\n")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record, indent=1) + "\n")
-    tmp.replace(target)
+            write(target, record)               # each simulation kept as it finishes
+    write(target, record)
     print(f"{run.name} step {args.step}: routed {record['routed']['mean']:.4f}; pinned pairs "
-          + ", ".join(f"{n} {pairs[n] and mean(pairs[n]):.4f}" for n in ranked))
+          + ", ".join(f"{n} {mean(pairs[n]):.4f}" for n in ranked))
     return 0
 
 

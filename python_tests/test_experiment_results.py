@@ -160,7 +160,7 @@ def test_pinned_routers_run_one_pair_at_every_noise_level(tmp_path):
             block.moe.router.net[-1].weight.normal_(0, 2.0)
     sigmas = mode.get_sigmas("exponential", 10)
     before = mode.RouteTable.build(policy.model, sigmas)
-    pinned = mode.RouteTable.build(pairs.pin_routers(policy, (1, 3)).model, sigmas)
+    pinned = mode.RouteTable.build(pairs.pin_routers(policy.model, (1, 3)), sigmas)
     assert torch.equal(pinned.ids.sort(-1).values,
                        torch.tensor([1, 3]).expand_as(pinned.ids))
     torch.testing.assert_close(pinned.weights, torch.full_like(pinned.weights, 0.5))
@@ -184,7 +184,7 @@ def test_rtc_delay_table_and_plot_from_delay_files(tmp_path):
     (tmp_path / "mode_rtc_seed0_rtc_eval.json").write_text(json.dumps(
         {"run": "mode_rtc", "seed": 0, "rtc_form": "trained", "git": "abc1234",
          "rows": [row("rtc", 2, 4, 0.75)]}))
-    records = rtc.rtc_records(tmp_path)
+    records = report.load(tmp_path, report.RTC_FILES)
     text = rtc.rtc_table(records)
     lines = {l.split(" | ")[0].lstrip("| "): l for l in text.splitlines() if l.startswith("| ")}
     assert "| 0.700 |  | 0.1000 | 0.0500 |" in lines["sync"]          # (0.8 + 0.6) / 2 at d=0
