@@ -26,14 +26,15 @@ from pathlib import Path
 
 from collect_results import read_episodes
 from diagnosis_report import FORMAT as DIAGNOSIS, diagnosis_records, diagnosis_table, \
-    outcome_mismatches, pairs_records, pairs_table
+    outcome_mismatches, pairs_records, pairs_table, records_of
 from mode.utils import doc_blocks
 from precision_eval import FORMAT as PRECISION_AUTO, precision_table
-from rtc_report import rtc_plot, rtc_records, rtc_table
+from rtc_report import rtc_plot, rtc_table
 from common import label
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results"
+RTC_FILES = "*_rtc_eval.json"          # async_eval.py delay's files, as collected
 DOCS = HERE.parent / "docs"
 
 
@@ -405,11 +406,10 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
     for setup in sorted({r["setup"] for r in pinned}):
         out[f"expert_pairs_{setup}"] = pairs_table([r for r in pinned if r["setup"] == setup],
                                                    notes())
-    rtc = rtc_records(results)
+    rtc = load(results, RTC_FILES)
     if rtc:
         out["rtc_delay"] = rtc_table(rtc)
-    checked = [r for r in load(results, "*_precision_auto.json")
-               if r.get("format") == PRECISION_AUTO]
+    checked = records_of(results, PRECISION_AUTO, "*_precision_auto.json")
     if checked:
         out["precision_auto"] = precision_table(checked, notes())
     return out
@@ -594,7 +594,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     doc.write_text(replace_blocks(doc.read_text(), texts, doc))
     if "rtc_delay" in texts:             # the figure beside its table
-        rtc_plot(rtc_records(RESULTS), DOCS / "rtc_delay.png")
+        rtc_plot(load(RESULTS, RTC_FILES), DOCS / "rtc_delay.png")
     print(f"updated {doc}: {', '.join(texts)}")
     return 0
 

@@ -1,5 +1,5 @@
 """The real-time chunking tables and plot of docs/RESULTS.md (issue 31) from async_eval.py delay's
-committed files (<prefix>_rtc_eval.json): success against the simulated inference delay d for
+committed files (<prefix>_rtc_eval.json, read by report.py): success against the simulated inference delay d for
 each way chunks meet, at every execution horizon s measured, averaged over the seeds; the action
 jump at chunk seams against within chunks; and docs/rtc_delay.png. A library of report.py, which
 renders the block rtc_delay.
@@ -11,15 +11,9 @@ A run trained with prefixes (rtc_form "trained") is its own model: its rows are 
 
 from __future__ import annotations
 
-import json
 import statistics
 from collections import defaultdict
 from pathlib import Path
-
-
-def rtc_records(results: Path) -> list[dict]:
-    return [{**json.loads(p.read_text()), "_stem": p.stem}
-            for p in sorted(results.glob("*_rtc_eval.json"))]
 
 
 def runner(record: dict, row: dict) -> str:
