@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 import mode
 
@@ -61,3 +62,15 @@ def obs_batch(dataset, idx):
     config = mode.PolicyConfig.create("small", state_dim=6, action_dim=3, chunk=5)
     batch = collate([dataset[i] for i in idx], config)
     return {k: v for k, v in batch.items() if not k.startswith("action")}
+
+
+def spread(policy, seed=0):
+    """Spread the weights (routes that differ between steps, actions that depend on the input)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in policy.model.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+        for block in policy.model.blocks:
+            if block.moe.router is not None:
+                block.moe.router.net[-1].weight.mul_(40)
+    return policy.eval()

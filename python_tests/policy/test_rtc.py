@@ -9,25 +9,13 @@ import torch
 
 import mode
 from mode.diffusion import make_inpaint, prefix_weights
-from policy_fixtures import make_file, obs_batch, tiny_policy
+from policy_fixtures import make_file, obs_batch, spread, tiny_policy
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     path = make_file(tmp_path_factory.mktemp("data") / "demos.hdf5", n_per_task=4)
     return mode.DemoDataset(path, ["state"], chunk=5)
-
-
-def spread(policy, seed=0):
-    """Spread the weights (routes that differ between steps, actions that depend on the input)."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in policy.model.parameters():
-            p.add_(0.05 * torch.randn(p.shape, generator=g))
-        for block in policy.model.blocks:
-            if block.moe.router is not None:
-                block.moe.router.net[-1].weight.mul_(40)
-    return policy.eval()
 
 
 def test_prefix_weights_by_hand():

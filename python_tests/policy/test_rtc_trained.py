@@ -8,7 +8,7 @@ import torch
 import mode
 from mode.diffusion import EDM, make_inpaint
 from mode.nn.denoiser import DenoiserOutput
-from policy_fixtures import make_file, obs_batch, tiny_policy
+from policy_fixtures import make_file, obs_batch, spread, tiny_policy
 
 
 @pytest.fixture(scope="module")
@@ -18,15 +18,11 @@ def dataset(tmp_path_factory):
 
 
 def prefix_policy(dataset, prefix_steps=2, **fields):
-    policy = tiny_policy(dataset, model_overrides={"rtc_prefix_steps": prefix_steps}, **fields)
-    g = torch.Generator().manual_seed(1)
-    with torch.no_grad():                   # spread the weights: inputs matter, routes differ
-        for p in policy.model.parameters():
-            p.add_(0.05 * torch.randn(p.shape, generator=g))
-        policy.model.prefix_emb.mul_(20)
-        for block in policy.model.blocks:
-            block.moe.router.net[-1].weight.mul_(40)
-    return policy.eval()
+    policy = spread(tiny_policy(dataset, model_overrides={"rtc_prefix_steps": prefix_steps},
+                                **fields), seed=1)
+    with torch.no_grad():
+        policy.model.prefix_emb.mul_(20)    # a flag that moves the actions visibly
+    return policy
 
 
 class Recorder(torch.nn.Module):
