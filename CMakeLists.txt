@@ -50,6 +50,7 @@ add_library(mode_kernels STATIC
   csrc/kernels/microkernel_avx512.cpp
   csrc/kernels/microkernel_avx512_dot.cpp
   csrc/kernels/microkernel_amx.cpp
+  csrc/kernels/peak.cpp
   csrc/kernels/kernel_set.cpp
   csrc/kernels/pack.cpp
   csrc/kernels/prepare.cpp

@@ -1,13 +1,16 @@
 """The paper chunk at batch 1, native fp32 against W8A8, beside the two floors measured on the same
-machine in the same runs: weight bytes over the read bandwidth, and multiply-adds over the rate
-the active dot kernel reaches on cache-resident weights. Says which floor binds and how close
-each path gets to it (issue 30: W8A8 >= 2.0x fp32 on AVX2-only CPUs, 70% of the binding floor).
+machine in the same runs: weight bytes over the read bandwidth, and multiply-adds over the peak
+rate of the path's instruction mix on registers (native.peak_rate: no loads, every chain
+independent, all threads). Says which floor binds and how close each path gets to it (issue 30:
+W8A8 >= 2.0x fp32 on AVX2-only CPUs, 70% of the binding floor).
 
   python bench/bench_floors.py [--runs 3] [--chunks 5] [--out bench/results/floors_<cpu>.json]
 
-Each run is a fresh process (a run's medians over --chunks chunks); the summary takes the median
-over runs. Probes: torch.sum over 1 GiB (read GB/s, torch's threads); packed_linear at 14 rows on
-a weight that fits the L2 caches (int8 W8A8 and fp32), multiply-adds per second.
+Each run is a fresh process that builds both paths and alternates their chunks (--chunks of each);
+the summary takes the median over runs, and the median of the fp32 / int8 ratios of chunk pairs. Probes: torch.sum over 1 GiB (read GB/s, torch's threads); the peak of each path's
+mix (the median of 7 runs of 2^22 iterations); and, beside them, what the kernel itself reaches
+through packed_linear at 14 rows on a weight that fits the L2 caches (how much of its peak the
+kernel's loop keeps, before the rest of the chunk).
 """
 
 from __future__ import annotations
@@ -48,25 +51,51 @@ def dot_rate(compute: str, n: int, k: int) -> float:
     return TOKENS * n * k * reps / (time.perf_counter() - t0)
 
 
+# The instruction mix of each (compute, kernel) whose peak native.peak_rate measures.
+PEAK_MIX = {("int8", "avx2"): "quads_avx2", ("float32", "avx2"): "rows_fma_avx2"}
+
+
+def peak(compute: str, threads: int) -> dict | None:
+    """The peak multiply-add rate of the kernel a `compute` weight packs for here, or None where
+    no mix of that kernel is built (the floor is then not measured)."""
+    kernel = native.dot_kernel(compute)
+    mix = PEAK_MIX.get((compute, kernel))
+    if mix is None or mix not in native.peak_mixes():
+        return {"kernel": kernel, "mix": None, "macs_per_s": None}
+    rates = [native.peak_rate(mix, 1 << 22, threads) for _ in range(7)]
+    bad = [r for r in rates if r["checksum"] != native.peak_checksum(mix, 1 << 22, r["threads"])]
+    if bad:
+        raise RuntimeError(f"peak_rate({mix}) returned a wrong checksum: {bad[0]}")
+    return {"kernel": kernel, "mix": mix, "threads": rates[0]["threads"],
+            "macs_per_s": statistics.median(r["macs_per_s"] for r in rates)}
+
+
 def one_run(chunks: int, preset: str = "paper") -> dict:
     cfg, model, cond, noise = bench_model(preset, 1)
     active = mode.count_parameters(model)["active"]
+    threads = torch.get_num_threads()
     out = {"active_params": active, "probes": {
         "read_gbs": read_bandwidth(),
         "int8_macs": dot_rate("int8", 512, 2048),
-        "fp32_macs": dot_rate("float32", 512, 1024)}, "paths": {}}
-    for precision in ("float32", "int8"):
-        fast = mode.compile_cached(model, precision=precision, threads=torch.get_num_threads())
-        fast.sample(cond, noise)
-        times = []
-        for _ in range(chunks):
+        "fp32_macs": dot_rate("float32", 512, 1024)},
+        "peaks": {c: peak(c, threads) for c in ("int8", "float32")}, "paths": {}}
+    # Both paths built, their chunks alternated (fp32, int8, fp32, ...): a slow spell of this
+    # shared machine lands on both, and each pair gives a ratio of chunks timed side by side.
+    fast = {p: mode.compile_cached(model, precision=p, threads=threads)
+            for p in ("float32", "int8")}
+    times: dict[str, list[float]] = {p: [] for p in fast}
+    for p in fast:
+        fast[p].sample(cond, noise)
+    for _ in range(chunks):
+        for p, f in fast.items():
             t0 = time.perf_counter()
-            fast.sample(cond, noise)
-            times.append(time.perf_counter() - t0)
-        out["paths"][precision] = {"chunk_ms": 1e3 * statistics.median(times),
-                                   "chunks_ms": [1e3 * t for t in times],
-                                   "kernel": getattr(fast.layers[0], "kernel", None) if fast.layers else None}
-        del fast
+            f.sample(cond, noise)
+            times[p].append(time.perf_counter() - t0)
+    for p, f in fast.items():
+        out["paths"][p] = {"chunk_ms": 1e3 * statistics.median(times[p]),
+                           "chunks_ms": [1e3 * t for t in times[p]],
+                           "kernel": getattr(f.layers[0], "kernel", None) if f.layers else None}
+    out["pair_ratios"] = [a / b for a, b in zip(times["float32"], times["int8"])]
     return out
 
 
@@ -79,16 +108,24 @@ def summarize(runs: list[dict]) -> dict:
     for p, bytes_per in (("float32", 4), ("int8", 1)):
         ms = med([r["paths"][p]["chunk_ms"] for r in runs])
         memory = 1e3 * active * bytes_per * steps / (probes["read_gbs"] * 1e9)
-        compute = 1e3 * macs / probes["int8_macs" if p == "int8" else "fp32_macs"]
-        binding = "memory" if memory >= compute else "compute"
-        floor = max(memory, compute)
+        rates = [r["peaks"][p]["macs_per_s"] for r in runs]
+        peak_rate = med(rates) if all(rates) else None
+        compute = 1e3 * macs / peak_rate if peak_rate else None
+        binding = "memory" if compute is None or memory >= compute else "compute"
+        floor = memory if compute is None else max(memory, compute)
+        kernel_rate = probes["int8_macs" if p == "int8" else "fp32_macs"]
         paths[p] = {"chunk_ms_median": ms, "chunk_ms_runs": [r["paths"][p]["chunk_ms"] for r in runs],
                     "kernel": runs[0]["paths"][p]["kernel"], "memory_floor_ms": memory,
+                    "peak_mix": runs[0]["peaks"][p]["mix"], "peak_macs_per_s": peak_rate,
                     "compute_floor_ms": compute, "binding_floor": binding,
-                    "fraction_of_floor": floor / ms}
+                    "fraction_of_floor": floor / ms,
+                    "kernel_fraction_of_peak": kernel_rate / peak_rate if peak_rate else None}
+    pairs = [x for r in runs for x in r.get("pair_ratios", [])]
     return {"probes": probes, "macs_per_chunk": macs, "paths": paths,
             "int8_speedup_vs_fp32": paths["float32"]["chunk_ms_median"] /
             paths["int8"]["chunk_ms_median"],
+            # The median over every run's fp32 / int8 pairs of chunks timed side by side.
+            "int8_speedup_paired": med(pairs) if pairs else None,
             "targets": {"int8 >= 2.0x fp32": None, "int8 >= 70% of its binding floor": None}}
 
 
@@ -114,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarize(runs)
     summary["targets"] = {
         "int8 >= 2.0x fp32": summary["int8_speedup_vs_fp32"] >= 2.0,
+        "int8 >= 2.0x fp32, paired chunks": summary["int8_speedup_paired"] >= 2.0,
         "int8 >= 70% of its binding floor": summary["paths"]["int8"]["fraction_of_floor"] >= 0.7}
     # The checkout the script ran from, and the commit the extension was configured at (an
     # editable build keeps the commit of its last CMake configure).
@@ -125,10 +163,13 @@ def main(argv: list[str] | None = None) -> int:
               "commit": head + ("-dirty" if dirty.strip() else ""),
               "extension_configured_at": native.build_info().get("commit")}
     for name, path in summary["paths"].items():
+        compute = ("not measured (no peak mix of this kernel)" if path["compute_floor_ms"] is None
+                   else f"{path['compute_floor_ms']:.0f} ms")
         print(f"{name:8s} {path['chunk_ms_median']:7.1f} ms/chunk ({path['kernel']}); floors: "
-              f"memory {path['memory_floor_ms']:.0f} ms, compute {path['compute_floor_ms']:.0f} ms "
+              f"memory {path['memory_floor_ms']:.0f} ms, compute {compute} "
               f"({path['binding_floor']} binds, {100 * path['fraction_of_floor']:.0f}% of it)")
-    print(f"int8 {summary['int8_speedup_vs_fp32']:.2f}x fp32; probes {summary['probes']}")
+    print(f"int8 {summary['int8_speedup_vs_fp32']:.2f}x fp32 (medians), "
+          f"{summary['int8_speedup_paired']:.2f}x (paired chunks); probes {summary['probes']}")
     out = Path(args.out or Path(__file__).parent / "results" / "floors.json")
     out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {out}")

@@ -338,30 +338,46 @@ def isa_targets(paper: dict, small: dict, avx2_forced: dict | None = None) -> st
     return "\n".join(out)
 
 
-# The README's blocks: key -> how to make it from the committed result files.
 def floors_table(result: dict) -> str:
     """bench_floors.py: the paper chunk at batch 1, fp32 and W8A8, beside the memory floor (weight
-    bytes over the read probe) and the compute floor (multiply-adds over the probe rate)."""
+    bytes over the read probe) and the compute floor (multiply-adds over the peak rate of the
+    path's instruction mix on registers; files before the peak probe used the kernel's own rate
+    at 14 rows, which is not a floor: their compute column says so)."""
     p = result["probes"]
     lines = [f"{cpu_line(result['cpu'])}; paper preset, batch 1; {len(result['runs'])} runs "
              f"(fresh processes) of {len(result['runs'][0]['paths']['int8']['chunks_ms'])} "
              f"chunks each, medians; commit {str(result.get('commit'))[:7]}. Probes (medians over "
-             f"runs): read {p['read_gbs']:.1f} GB/s, int8 dot {p['int8_macs'] / 1e9:.1f} G "
-             f"multiply-adds/s, fp32 {p['fp32_macs'] / 1e9:.1f} G/s.", "",
-             "| path | kernel | ms / chunk (runs) | memory floor ms | compute floor ms | binds | "
-             "of the binding floor |", "| --- | --- | --- | ---: | ---: | --- | ---: |"]
+             f"runs): read {p['read_gbs']:.1f} GB/s; the kernels at 14 rows on cache-resident "
+             f"weights: int8 {p['int8_macs'] / 1e9:.1f} G multiply-adds/s, fp32 "
+             f"{p['fp32_macs'] / 1e9:.1f} G/s.", "",
+             "| path | kernel | ms / chunk (runs) | memory floor ms | peak mix (G multiply-adds/s) "
+             "| compute floor ms | binds | of the binding floor | packed_linear probe of the peak |",
+             "| --- | --- | --- | ---: | --- | ---: | --- | ---: | ---: |"]
     for name, r in result["paths"].items():
         runs = ", ".join(f"{x:.0f}" for x in r["chunk_ms_runs"])
+        if "peak_mix" not in r:
+            mix, compute = "none (an older file: its floor is the kernel probe)", "-"
+        elif r["peak_mix"] is None:
+            mix, compute = "not measured (no peak mix of this kernel)", "-"
+        else:
+            mix = f"{r['peak_mix']} ({r['peak_macs_per_s'] / 1e9:.1f})"
+            compute = f"{r['compute_floor_ms']:.0f}"
+        loop = (f"{100 * r['kernel_fraction_of_peak']:.0f}%"
+                if r.get("kernel_fraction_of_peak") else "-")
         lines.append(f"| {name} | {r['kernel']} | {r['chunk_ms_median']:.0f} ({runs}) | "
-                     f"{r['memory_floor_ms']:.0f} | {r['compute_floor_ms']:.0f} | "
-                     f"{r['binding_floor']} | {100 * r['fraction_of_floor']:.0f}% |")
-    lines += ["", f"W8A8 {result['int8_speedup_vs_fp32']:.2f}x fp32. Targets: " + "; ".join(
+                     f"{r['memory_floor_ms']:.0f} | {mix} | {compute} | "
+                     f"{r['binding_floor']} | {100 * r['fraction_of_floor']:.0f}% | {loop} |")
+    paired = result.get("int8_speedup_paired")
+    lines += ["", f"W8A8 {result['int8_speedup_vs_fp32']:.2f}x fp32 (medians over runs)" +
+              (f", {paired:.2f}x over the pairs of chunks timed side by side" if paired else "") +
+              ". Targets: " + "; ".join(
         f"{k}: {'met' if v else 'not met'}" for k, v in result["targets"].items()) + "."]
     return "\n".join(lines)
 
 
+# The README's blocks: key -> how to make it from the committed result files.
 BLOCKS = {
-    "floors_epyc": lambda: floors_table(read("floors_epyc_2026-12-18.json")),
+    "floors_epyc": lambda: floors_table(read("floors_epyc_2026-12-18b.json")),
     "isa_targets": lambda: isa_targets(read("isa_2026-12-16c/inference_paper.json"),
                                        read("isa_2026-12-16c/inference_small.json"),
                                        read("avx2_2026-12-16b/levels_paper_b1.json")),

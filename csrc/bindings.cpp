@@ -16,6 +16,7 @@
 #include "kernels/denoiser_step.h"
 #include "kernels/isa.h"
 #include "kernels/packed.h"
+#include "kernels/peak.h"
 #include "kernels/swiglu_ref.h"
 
 namespace py = pybind11;
@@ -424,6 +425,26 @@ PYBIND11_MODULE(_C, m) {
       }, py::arg("compute"), py::arg("name"),
         "Force the kernel of 'bfloat16' or 'int8' compute ('auto': the active level's choice); "
         "an unknown name or one this CPU cannot run raises ValueError.");
+
+  m.def("peak_rate", [](const std::string& mix, int64_t iterations, int num_threads) {
+        mode::PeakRate r;
+        {
+          py::gil_scoped_release release;
+          r = mode::peak_rate(mix, iterations, num_threads);
+        }
+        py::dict out;
+        out["macs_per_s"] = r.macs_per_s;
+        out["seconds"] = r.seconds;
+        out["threads"] = r.threads;
+        out["macs_per_iteration"] = r.macs_per_iteration;
+        out["checksum"] = r.checksum;
+        return out;
+      }, py::arg("mix"), py::arg("iterations"), py::arg("num_threads") = 0,
+        "Multiply-adds per second of a dot kernel's instruction mix on registers only (the "
+        "compute floor of bench/bench_floors.py), summed over num_threads (0: OpenMP's default).");
+  m.def("peak_checksum", &mode::peak_checksum, py::arg("mix"), py::arg("iterations"),
+        py::arg("threads"), "The checksum peak_rate must return for these arguments.");
+  m.def("peak_mixes", &mode::peak_mixes, "The peak_rate mixes this CPU runs.");
 
   py::class_<PackedLinear>(m, "PackedLinear")
       .def(py::init<const py::array&, const std::string&, const std::string&>(),

@@ -14,8 +14,8 @@ cd "$(dirname "$0")"
 py=${1:-python}
 out=runs/libero_object
 mkdir -p "$out"
-LANE_A=${LANE_A:-"4000:mode_task_table 4000:mode_topk_routing 4000:mode_state_floor 15000:mode"}
-LANE_B=${LANE_B:-"4000:dense_active_task_table 4000:dense_active_state_floor 4000:mode_lb0 15000:dense_active"}
+LANE_A=${LANE_A-"4000:mode_task_table 4000:mode_topk_routing 4000:mode_state_floor 15000:mode"}
+LANE_B=${LANE_B-"4000:dense_active_task_table 4000:dense_active_state_floor 4000:mode_lb0 15000:dense_active"}
 
 lane() {
   local log=$1 wait_for=$2; shift 2
@@ -39,11 +39,12 @@ lane() {
   done
 }
 
-# shellcheck disable=SC2086  # the lane lists split on spaces on purpose
-nohup bash -c "$(declare -f lane); py=$py; COMMIT=${COMMIT:-0}; lane $out/lane_a.log '${WAIT_A:-}' $LANE_A" \
-  > /dev/null 2>&1 &
-echo "lane a: pid $! ($LANE_A)"
-# shellcheck disable=SC2086
-nohup bash -c "$(declare -f lane); py=$py; COMMIT=${COMMIT:-0}; lane $out/lane_b.log '${WAIT_B:-}' $LANE_B" \
-  > /dev/null 2>&1 &
-echo "lane b: pid $! ($LANE_B)"
+# An empty lane (LANE_B= ...) is not started: its core is left to other work.
+for name in a b; do
+  var=LANE_${name^^}; wait_var=WAIT_${name^^}
+  [ -n "${!var}" ] || continue
+  # shellcheck disable=SC2086  # the lane lists split on spaces on purpose
+  nohup bash -c "$(declare -f lane); py=$py; COMMIT=${COMMIT:-0}; lane $out/lane_$name.log '${!wait_var:-}' ${!var}" \
+    > /dev/null 2>&1 &
+  echo "lane $name: pid $! (${!var})"
+done

@@ -96,7 +96,7 @@ void pairs_panel(const PreparedRows& x, int64_t r0, int64_t m, const PackedMatri
      accumulate);
 }
 
-// s8 activations (generic, AVX2's VPMADDUBSW, AMX's TDPBSSD).
+// s8 activations (generic, AMX's TDPBSSD).
 using QuadsFn = void (*)(const int8_t*, int64_t, int64_t, const float*, const int8_t*, int64_t,
                          const float*, float*, bool);
 template <QuadsFn Fn>
@@ -105,6 +105,16 @@ void quads_panel(const PreparedRows& x, int64_t r0, int64_t m, const PackedMatri
   const int64_t kp = w.cols_padded();
   Fn(x.q.data() + r0 * kp, m, kp, x.scale.data() + r0, static_cast<const int8_t*>(w.panel(p)),
      kp, w.scales(p), acc, accumulate);
+}
+
+// s8 activations interleaved with their magnitudes, 2 kp bytes a row (AVX2's VPMADDUBSW with
+// the sign trick).
+template <QuadsFn Fn>
+void quads_abs_panel(const PreparedRows& x, int64_t r0, int64_t m, const PackedMatrix& w,
+                     int64_t p, float* acc, bool accumulate) {
+  const int64_t kp = w.cols_padded();
+  Fn(x.qa.data() + r0 * 2 * kp, m, 2 * kp, x.scale.data() + r0,
+     static_cast<const int8_t*>(w.panel(p)), kp, w.scales(p), acc, accumulate);
 }
 
 // u8 = q + 128 activations and the column sums that undo the offset (VPDPBUSD).
@@ -198,7 +208,8 @@ void fill_dot(KernelSet& ks, Layout layout, DotKernel k) {
       ks.unsigned_q = true;
       break;
     case DotKernel::kAvx2:
-      ks.dot = pairs ? pairs_panel<pairs_avx2> : quads_panel<quads_avx2>;
+      ks.dot = pairs ? pairs_panel<pairs_avx2> : quads_abs_panel<quads_avx2>;
+      ks.abs_q = !pairs;
       break;
     case DotKernel::kGeneric: break;
   }

@@ -157,5 +157,26 @@ void panel_avx2(const float* x, int64_t m, int64_t ldx, const int8_t* w, int64_t
   panel_avx2_t(x, m, ldx, w, K, acc, accumulate, scale);
 }
 
+// peak_rate's loop of the fp32 kernel's FMA (kernels/peak.h): 12 chains cover the 4-cycle
+// latency at 2 per cycle with room.
+__attribute__((target("avx2,fma"))) double peak_rows_fma_avx2(int64_t n) {
+  __m256 a = _mm256_set1_ps(1.0f);
+  const __m256 w = _mm256_set1_ps(0.5f);
+  __m256 c[kPeakFmaChains];
+  for (auto& v : c) v = _mm256_setzero_ps();
+  for (int64_t i = 0; i < n; ++i) {
+#pragma GCC unroll 12
+    for (auto& v : c) v = _mm256_fmadd_ps(a, w, v);
+    __asm__ volatile("" : "+x"(a));
+  }
+  double sum = 0;
+  for (const auto& v : c) {
+    alignas(32) float lanes[8];
+    _mm256_store_ps(lanes, v);
+    for (float l : lanes) sum += l;
+  }
+  return sum;
+}
+
 }  // namespace mode
 #endif  // MODE_X86

@@ -7,7 +7,10 @@
 // quads_avx2: VPMADDUBSW multiplies u8 by s8 and adds pairs into s16 with saturation. With
 // |x| as the u8 operand and the weight given x's sign (VPSIGNB) every pair sum is at most
 // 2 * 127 * 127 = 32258 < 32767: exact, no offset and no column sums (the trick of llama.cpp's
-// AVX2 path). VPMADDWD by ones then sums the pairs into the int32 lane of each column.
+// AVX2 path). VPMADDWD by ones then sums the pairs into the int32 lane of each column. |x| comes
+// prepared (prepare_rows, KernelSet::abs_q: each group of 4 q then its 4 |q|, one stream per
+// row, so rows 4 KB apart do not alias in L1 twice over) rather than from a VPABSB per row and
+// step: one vector op of nine fewer in the loop.
 // quads_avxvnni: VPDPBUSD on ymm, the u8 = q + 128 form and the column sums that undo the
 // offset, as the AVX512-VNNI kernel. Both give exact int32 sums, so every ISA gives the same bits.
 // Own target attributes (no global -m flags); dispatched only when the CPU has AVX2 + FMA
@@ -91,7 +94,7 @@ MODE_AVX2 void pairs_tile(bool prefetch, const uint16_t* x, int64_t ldx, const u
 }
 
 template <int MR>
-MODE_AVX2 void quads_tile(bool prefetch, const int8_t* x, int64_t ldx, const float* xscale,
+MODE_AVX2 void quads_tile(bool prefetch, const int8_t* xqa, int64_t ldx, const float* xscale,
                           const int8_t* w, int64_t kp, const float* wscale, float* acc,
                           bool accumulate) {
   __m256i c0[MR], c1[MR];
@@ -106,8 +109,8 @@ MODE_AVX2 void quads_tile(bool prefetch, const int8_t* x, int64_t ldx, const flo
     const __m256i w1 = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(wk + 32));
 #pragma GCC unroll 4
     for (int r = 0; r < MR; ++r) {
-      const __m256i a = _mm256_set1_epi32(load32(x + r * ldx + 4 * kq));
-      const __m256i u = _mm256_abs_epi8(a);              // |q| <= 127 as u8
+      const __m256i a = _mm256_set1_epi32(load32(xqa + r * ldx + 8 * kq));       // q, 4 k
+      const __m256i u = _mm256_set1_epi32(load32(xqa + r * ldx + 8 * kq + 4));   // |q| <= 127
       const __m256i p0 = _mm256_maddubs_epi16(u, _mm256_sign_epi8(w0, a));
       const __m256i p1 = _mm256_maddubs_epi16(u, _mm256_sign_epi8(w1, a));
       c0[r] = _mm256_add_epi32(c0[r], _mm256_madd_epi16(p0, ones));
@@ -177,11 +180,11 @@ MODE_AVX2 void pairs_avx2(const uint16_t* x, int64_t m, int64_t ldx, const uint1
   });
 }
 
-MODE_AVX2 void quads_avx2(const int8_t* x, int64_t m, int64_t ldx, const float* xscale,
+MODE_AVX2 void quads_avx2(const int8_t* xqa, int64_t m, int64_t ldx, const float* xscale,
                           const int8_t* w, int64_t kp, const float* wscale, float* acc,
                           bool accumulate) {
   by_rows<4>(m, [&](auto mr, int64_t r) {
-    quads_tile<decltype(mr)::value>(r == 0, x + r * ldx, ldx, xscale + r, w, kp, wscale,
+    quads_tile<decltype(mr)::value>(r == 0, xqa + r * ldx, ldx, xscale + r, w, kp, wscale,
                                     acc + r * kPanel, accumulate);
   });
 }
@@ -193,6 +196,37 @@ MODE_AVXVNNI void quads_avxvnni(const uint8_t* x, int64_t m, int64_t ldx, const 
     quads_vnni_tile<decltype(mr)::value>(r == 0, x + r * ldx, ldx, xscale + r, w, kp, col_sums,
                                          wscale, acc + r * kPanel, accumulate);
   });
+}
+
+// peak_rate's loop of this kernel's mix (kernels/peak.h): 2 rows (q, |q|, the weights and 4
+// accumulators fit in registers; with 3 or 4 rows GCC spills and the loop measures the stack).
+MODE_AVX2 double peak_quads_avx2(int64_t n) {
+  const __m256i w0 = _mm256_set1_epi8(kPeakQuadsW0), w1 = _mm256_set1_epi8(kPeakQuadsW1);
+  const __m256i ones = _mm256_set1_epi16(1);
+  __m256i a[kPeakQuadsRows], u[kPeakQuadsRows], c[2 * kPeakQuadsRows];
+  for (int r = 0; r < kPeakQuadsRows; ++r) {
+    a[r] = _mm256_set1_epi8(peak_quads_a(r));
+    u[r] = _mm256_abs_epi8(a[r]);
+  }
+  for (auto& v : c) v = _mm256_setzero_si256();
+  for (int64_t i = 0; i < n; ++i) {
+#pragma GCC unroll 2
+    for (int r = 0; r < kPeakQuadsRows; ++r) {
+      const __m256i p0 = _mm256_maddubs_epi16(u[r], _mm256_sign_epi8(w0, a[r]));
+      const __m256i p1 = _mm256_maddubs_epi16(u[r], _mm256_sign_epi8(w1, a[r]));
+      c[2 * r] = _mm256_add_epi32(c[2 * r], _mm256_madd_epi16(p0, ones));
+      c[2 * r + 1] = _mm256_add_epi32(c[2 * r + 1], _mm256_madd_epi16(p1, ones));
+    }
+    // The activations become opaque each iteration, so no product is hoisted out of the loop.
+    __asm__ volatile("" : "+x"(a[0]), "+x"(a[1]), "+x"(u[0]), "+x"(u[1]));
+  }
+  double sum = 0;
+  for (const auto& v : c) {
+    alignas(32) int32_t lanes[8];
+    _mm256_store_si256(reinterpret_cast<__m256i*>(lanes), v);
+    for (int32_t l : lanes) sum += l;
+  }
+  return sum;
 }
 
 }  // namespace mode

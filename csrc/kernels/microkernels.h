@@ -46,7 +46,19 @@ void quads_scale(const int32_t* s, int64_t m, const float* xscale, const float* 
 float quantize_row_generic(const float* x, int64_t k, bool unsigned_q, int8_t* q, bool* finite);
 void bf16_row_generic(const float* x, int64_t k, uint16_t* out);
 
+// The peak loops (kernels/peak.h): a kernel's instruction mix on registers only, returning the
+// sum of every accumulator lane. quads: kPeakQuadsRows rows of activation bytes peak_quads_a(r)
+// (|q| and the sign prepared, as the kernel reads them) against weight bytes kPeakQuadsW0 and
+// kPeakQuadsW1, so every int32 lane gains 4 * a_r * w an iteration; rows: kPeakFmaChains FMA
+// chains of 1 * 0.5 (exact in fp32 to 2^24 iterations).
+constexpr int kPeakQuadsRows = 2;
+constexpr int8_t kPeakQuadsW0 = 3, kPeakQuadsW1 = -5;
+constexpr int8_t peak_quads_a(int r) { return static_cast<int8_t>(r % 2 ? -(r + 1) : r + 1); }
+constexpr int kPeakFmaChains = 12;
+
 #ifdef MODE_X86
+double peak_quads_avx2(int64_t n);
+double peak_rows_fma_avx2(int64_t n);
 void panel_avx2(const float* x, int64_t m, int64_t ldx, const float* w, int64_t K, float* acc,
                 bool accumulate, const float* scale);
 void panel_avx2(const float* x, int64_t m, int64_t ldx, const uint16_t* w, int64_t K, float* acc,
@@ -58,10 +70,12 @@ void swiglu_epilogue_avx2(const float* acc, int64_t m, const float* bias, float 
 float quantize_row_avx2(const float* x, int64_t k, bool unsigned_q, int8_t* q, bool* finite);
 void bf16_row_avx2(const float* x, int64_t k, uint16_t* out);
 // AVX2 dot kernels (microkernel_avx2_dot.cpp): pairs with FMA; quads with VPMADDUBSW on s8
-// activations (no offset), or with AVX-VNNI's ymm VPDPBUSD on u8 = q + 128 and the column sums.
+// activations interleaved with their magnitudes (xqa row: q[4j:4j+4], |q|[4j:4j+4], ...; ldx in
+// bytes of xqa, 2 kp per row; no offset), or with AVX-VNNI's ymm VPDPBUSD on u8 = q + 128 and
+// the column sums.
 void pairs_avx2(const uint16_t* x, int64_t m, int64_t ldx, const uint16_t* w, int64_t kp,
                 float* acc, bool accumulate);
-void quads_avx2(const int8_t* x, int64_t m, int64_t ldx, const float* xscale, const int8_t* w,
+void quads_avx2(const int8_t* xqa, int64_t m, int64_t ldx, const float* xscale, const int8_t* w,
                 int64_t kp, const float* wscale, float* acc, bool accumulate);
 void quads_avxvnni(const uint8_t* x, int64_t m, int64_t ldx, const float* xscale,
                    const int8_t* w, int64_t kp, const int32_t* col_sums, const float* wscale,

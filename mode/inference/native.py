@@ -240,6 +240,25 @@ def set_dot_kernel(compute: str, name: str) -> None:
     _C.set_dot_kernel(compute, name)
 
 
+def peak_rate(mix: str, iterations: int = 1 << 22, threads: int | None = None) -> dict:
+    """Multiply-adds per second of a dot kernel's instruction mix on registers only, summed over
+    the threads: the compute floor a chunk is set beside (bench/bench_floors.py). `mix` is one
+    of peak_mixes() ("quads_avx2": the AVX2 int8 kernel's VPMADDUBSW sequence; "rows_fma_avx2":
+    the fp32 kernel's FMA). Returns macs_per_s, seconds, threads, macs_per_iteration and the
+    checksum of the lanes (peak_checksum gives the value it must have)."""
+    return dict(_C.peak_rate(mix, iterations, _threads(threads)))
+
+
+def peak_checksum(mix: str, iterations: int, threads: int) -> float:
+    """The sum of every accumulator lane peak_rate(mix, iterations) ends with on `threads`."""
+    return _C.peak_checksum(mix, iterations, threads)
+
+
+def peak_mixes() -> list[str]:
+    """The instruction mixes peak_rate runs on this CPU."""
+    return list(_C.peak_mixes())
+
+
 def compiled_isas() -> list[str]:
     """The kernel levels compiled into this build, lowest first."""
     return list(_C.compiled_isas())
