@@ -20,7 +20,7 @@ delay: real-time chunking (issue 31), on a comparison run (MT10) or a LIBERO dia
 steps (AsyncPolicy lead = d, on_late="wait", so each chunk takes exactly d steps) for every
 admissible execution horizon s (max(1, d) <= s <= chunk - d; --horizons restricts them), joined by
 switch, ensemble, blend (overlap 1) and rtc (the chunk continues the d actions executed while it
-was computed), beside the synchronous policy at horizon s (the robot waits: the delay costs time,
+was computed; --joins restricts them), beside the synchronous policy at horizon s (the robot waits: the delay costs time,
 not actions). Same layouts and noise for every runner. Each row also gives the action jump at
 chunk seams against within chunks (mean |a_t - a_{t-1}|, the harness's seam_jump / inner_jump).
 A run trained with prefixes (rtc_prefix_steps=P, e.g. common.RUNS' mode_rtc) joins by rtc in
@@ -75,8 +75,13 @@ def success(runs: list[str], workers: int) -> None:
         (run_dir / "async_eval.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
-def delay_grid(chunk: int, delays: list[int], horizons: list[int] | None) -> list[tuple]:
-    """(name, d, s, AsyncPolicy settings or None) for every admissible (d, s) and join."""
+JOINS = ("switch", "ensemble", "rtc", "blend")
+
+
+def delay_grid(chunk: int, delays: list[int], horizons: list[int] | None,
+               joins: tuple[str, ...] = JOINS) -> list[tuple]:
+    """(name, d, s, AsyncPolicy settings or None) for every admissible (d, s) and join in
+    `joins` (the synchronous row of each horizon always)."""
     out, synced = [], set()
     for d in delays:
         for s in range(max(1, d), chunk - d + 1):
@@ -89,11 +94,12 @@ def delay_grid(chunk: int, delays: list[int], horizons: list[int] | None) -> lis
             if d == 0:
                 continue
             base = {"lead": d, "n_action_steps": s, "on_late": "wait"}
-            out += [("switch", d, s, {**base, "join": "switch"}),
+            rows = [("switch", d, s, {**base, "join": "switch"}),
                     ("ensemble", d, s, {**base, "join": "ensemble", "ensemble_decay": 0.01}),
                     ("rtc", d, s, {**base, "join": "rtc"})]
             if d + s + 1 <= chunk:
-                out.append(("blend", d, s, {**base, "join": "blend", "overlap": 1}))
+                rows.append(("blend", d, s, {**base, "join": "blend", "overlap": 1}))
+            out += [r for r in rows if r[0] in joins]
     return out
 
 
@@ -112,7 +118,8 @@ def delay_evaluator(run_dir: Path, result: dict, workers: int):
         workers=workers, compiled=True, asynchronous=asynchronous, progress=False)
 
 
-def delay(runs: list[str], workers: int, delays: list[int], horizons: list[int] | None) -> None:
+def delay(runs: list[str], workers: int, delays: list[int], horizons: list[int] | None,
+          joins: tuple[str, ...] = JOINS) -> None:
     import mode
     for run in runs:
         run_dir = Path(run)
@@ -123,7 +130,7 @@ def delay(runs: list[str], workers: int, delays: list[int], horizons: list[int] 
         target = run_dir / "rtc_eval.json"
         rows = json.loads(target.read_text())["rows"] if target.is_file() else []
         done = {(r["join"], r["delay"], r["horizon"]) for r in rows}
-        for name, d, s, asynchronous in delay_grid(chunk, delays, horizons):
+        for name, d, s, asynchronous in delay_grid(chunk, delays, horizons, joins):
             if (name, d, s) in done:
                 continue
             info = run_eval(run_dir / f"eval_rtc_{name}_d{d}_s{s}", asynchronous)
@@ -226,6 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("what", choices=["success", "delay", "latency"])
     p.add_argument("--delays", type=int, nargs="+", default=[0, 1, 2, 3, 4],
                    help="delay: simulated inference delays in control steps")
+    p.add_argument("--joins", nargs="+", default=list(JOINS),
+                   help=f"delay: the joins to run beside the synchronous rows, from {list(JOINS)}")
     p.add_argument("--horizons", type=int, nargs="*", default=None,
                    help="delay: only these execution horizons (default: every admissible one)")
     p.add_argument("--runs", nargs="+", required=True, help="run directories (compare.py)")
@@ -247,7 +256,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.what == "success":
         success(args.runs, args.workers)
     elif args.what == "delay":
-        delay(args.runs, args.workers, args.delays, args.horizons)
+        unknown = sorted(set(args.joins) - set(JOINS))
+        if unknown:
+            p.error(f"--joins: unknown {unknown}; choose from {list(JOINS)}")
+        delay(args.runs, args.workers, args.delays, args.horizons, tuple(args.joins))
     else:
         latency(args.runs, args.out, args.control_hz, args.episodes, args.lead, args.compute,
                 args.policies.split(","), args.append)
