@@ -154,6 +154,19 @@ class NormStats:
         lo, hi = self._row(self.action_min, member, a), self._row(self.action_max, member, a)
         return (a + 1) / 2 * (hi - lo).clamp_min(MIN_RANGE) + lo
 
+    def snap_actions(self, a: Tensor, dims: list[int], member: Member = None) -> Tensor:
+        """Un-normalised actions with each dimension in `dims` set to the nearer end of its
+        range (a gripper that the demonstrations only open or close: a diffusion sample near a
+        switch lands in between, a half-closed grip)."""
+        if not dims:
+            return a
+        lo, hi = self._row(self.action_min, member, a), self._row(self.action_max, member, a)
+        out = a.clone()
+        for d in dims:
+            out[..., d] = torch.where(a[..., d] >= (lo[..., d] + hi[..., d]) / 2, hi[..., d],
+                                      lo[..., d])
+        return out
+
     def state_affine(self, key: str, norm: str = "mean_std", min_scale: float | None = None
                      ) -> tuple[Tensor, Tensor]:
         """(shift, scale) with normalised = (x - shift) / scale: (mean, std) for "mean_std";

@@ -51,6 +51,10 @@ class PolicyConfig(DictConfig):
     sigma_max: float = 80.0
     n_action_steps: int = 10
     """Actions executed from each predicted chunk before replanning (the paper: the whole chunk)."""
+    binary_actions: list[int] = field(default_factory=list)
+    """Action dimensions the demonstrations only ever set to their minimum or maximum (a
+    gripper's open / close): predictions are snapped to the nearer of the two, after
+    un-normalising (NormStats.snap_actions). Empty: every dimension as sampled."""
     shift_pad: int = 4
     """DrQ random-shift padding in training (0 disables)."""
     rtc: str = "auto"
@@ -112,6 +116,12 @@ class PolicyConfig(DictConfig):
             fail("resnet_depth", "must be 18 or 50")
         if self.goal == "state" and self.state_key is None:
             fail("goal", "goal='state' needs a state_key")
+        dims = self.binary_actions
+        if (not isinstance(dims, list) or any(isinstance(d, bool) or not isinstance(d, int)
+                                              for d in dims)
+                or len(set(dims)) != len(dims) or any(not 0 <= d < self.action_dim for d in dims)):
+            fail("binary_actions", f"must be a list of distinct action dimensions in "
+                 f"[0, action_dim={self.action_dim})")
         if not 1 <= self.n_action_steps <= self.model.action_horizon:
             fail("n_action_steps", f"must be in [1, action_horizon={self.model.action_horizon}]")
         m = self.model

@@ -282,7 +282,8 @@ class MoDEPolicy(ActionQueue, nn.Module):
         finally:
             self.train(was_training)
         member = self._member(obs)
-        actions = self.stats.unnormalize_actions(out, member)
+        actions = self.stats.snap_actions(self.stats.unnormalize_actions(out, member),
+                                          cfg.binary_actions, member)
         if member is not None and bool((member == member.reshape(-1)[0]).all()):
             actions = actions[..., : int(self.stats.action_dims[member.reshape(-1)[0]])]
         return actions if batched else actions[0]

@@ -249,3 +249,34 @@ def test_state_min_scale_floors_a_dimension_that_barely_moves(dataset, state_nor
     assert torch.equal(got, floored)
     with pytest.raises(ValueError, match="state_min_scale=0.0: must be > 0"):
         tiny_policy(dataset, state_min_scale=0.0)
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_binary_actions_snap_to_the_nearer_end_and_leave_the_rest(dataset, compiled):
+    torch.manual_seed(0)
+    plain = tiny_policy(dataset).eval()
+    snapped = tiny_policy(dataset, binary_actions=[2]).eval()
+    snapped.load_state_dict(plain.state_dict())
+    if compiled:
+        plain, snapped = (mode.compile_cached(p, precision="float32") for p in (plain, snapped))
+    obs = obs_batch(dataset, list(range(0, 120, 8)))
+    noise = torch.randn(15, 5, 3)
+    a, b = plain.predict_action_chunk(obs, noise), snapped.predict_action_chunk(obs, noise)
+    stats = snapped.policy.stats if compiled else snapped.stats
+    lo, hi = float(stats.action_min[2]), float(stats.action_max[2])
+    expected = torch.where(a[..., 2] >= (lo + hi) / 2, torch.tensor(hi), torch.tensor(lo))
+    assert torch.equal(b[..., 2], expected)
+    assert {lo, hi} == set(b[..., 2].unique().tolist())    # both ends occur in these samples
+    torch.testing.assert_close(b[..., :2], a[..., :2], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("dims", [[3], [-1], [0, 0], [True], "2", [1.0]])
+def test_binary_actions_are_validated(dataset, dims):
+    with pytest.raises(ValueError, match=r"PolicyConfig.binary_actions=.*distinct action dim"):
+        tiny_policy(dataset, binary_actions=dims)
+
+
+def test_binary_actions_survive_save_and_load(dataset, tmp_path):
+    policy = tiny_policy(dataset, binary_actions=[0, 2])
+    policy.save_pretrained(tmp_path / "p")
+    assert mode.MoDEPolicy.from_pretrained(tmp_path / "p").config.binary_actions == [0, 2]

@@ -1,0 +1,156 @@
+"""Issue 29's inference-setting rows: a diagnosis run's policy evaluated again with settings of its
+config.json changed (the weights and statistics untouched) on the same episode set, episode by
+episode against the run's committed outcomes: fewer of each chunk's actions executed before it
+replans (n_action_steps; the paper executes all 10), the gripper snapped to open / close
+(binary_actions), or both.
+
+  python experiments/inference_eval.py runs/libero_object/diag_mode_4000steps_seed0 \
+      --variant n5:n_action_steps=5 --variant grip:binary_actions=[6]
+
+Writes <run>/inference_eval.json, one row per variant, resumable: a variant already in the file
+is kept (rows of <run>/horizon.json, this script's first form, come along as n<k>). collect_results.py
+copies it as <prefix>_inference_eval.json; report.py renders the block inference_settings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from common import check_episodes, evaluate_setup, git_commit
+
+FORMAT = "mode-inference-eval/1"
+
+
+def parse_variant(text: str) -> tuple[str, dict]:
+    """'name:key=json[,key=json]' -> (name, {key: value}); values are JSON (5, [6], "x")."""
+    name, sep, rest = text.partition(":")
+    if not sep or not name or not rest:
+        raise ValueError(f"--variant {text!r}: expected name:key=value[,key=value]")
+    overrides = {}
+    for item in _split(rest):
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise ValueError(f"--variant {text!r}: {item!r} is not key=value")
+        overrides[key] = json.loads(value)
+    return name, overrides
+
+
+def _split(text: str) -> list[str]:
+    """Split on commas outside brackets ("a=[1,2],b=3" -> ["a=[1,2]", "b=3"])."""
+    out, depth, start = [], 0, 0
+    for i, ch in enumerate(text):
+        if ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            out.append(text[start:i])
+            start = i + 1
+    return out + [text[start:]]
+
+
+def variant_policy(policy: Path, name: str, overrides: dict, root: Path) -> Path:
+    """A copy of a saved policy with `overrides` in its config.json (validated on load)."""
+    folder = root / f"policy_{name}"
+    if (folder / "config.json").is_file():
+        return folder
+    tmp = folder.with_name(folder.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(policy, tmp)
+    config = json.loads((tmp / "config.json").read_text())
+    unknown = sorted(set(overrides) - set(config))
+    if unknown:
+        raise SystemExit(f"--variant {name}: {unknown} are not policy settings; have "
+                         f"{sorted(config)}")
+    config.update(overrides)
+    (tmp / "config.json").write_text(json.dumps(config, indent=1) + "\n")
+    tmp.replace(folder)
+    return folder
+
+
+def legacy_rows(run: Path) -> list[dict]:
+    """The rows of <run>/horizon.json (this script's first form: n_action_steps only)."""
+    old = run / "horizon.json"
+    if not old.is_file():
+        return []
+    record = json.loads(old.read_text())
+    return [{"name": f"n{h['n_action_steps']}", "overrides": {
+             "n_action_steps": h["n_action_steps"]}, "git": record["git"],
+             **{k: v for k, v in h.items() if k != "n_action_steps"}}
+            for h in record["horizons"]]
+
+
+def inference_table(records: list[dict], notes: dict[str, dict] | None = None) -> str:
+    """One row per run and variant: success with the run's own settings and with the variant's
+    on the same episodes, and in how many episodes the outcome changed each way."""
+    notes, lines = notes or {}, []
+    rows = ["| run | episodes | settings changed | success (own) | success | difference | lost | "
+            "gained | CPU |", "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | --- |"]
+    for r in records:
+        for v in r["variants"]:
+            lost = sum(a and not b for _, _, a, b in v["outcomes"])
+            gained = sum(b and not a for _, _, a, b in v["outcomes"])
+            changed = ", ".join(f"{k} {json.dumps(x)}" for k, x in v["overrides"].items())
+            rows.append(f"| {r['run']} | {v['episodes']} | {changed} | {v['own_success']:.3f} | "
+                        f"{v['success']:.3f} | {v['success'] - v['own_success']:+.3f} | {lost} | "
+                        f"{gained} | {r['machine']['cpu']} |")
+        if notes.get(r["_stem"], {}).get("conclusion"):
+            lines.append(f"- {r['run']}: {notes[r['_stem']]['conclusion']}")
+    return "\n".join(rows + ([""] + lines if lines else []))
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", type=Path, help="a diagnose.py run directory with result.json")
+    p.add_argument("--variant", action="append", default=[], required=True,
+                   help="name:key=value[,key=value] (values in JSON)")
+    p.add_argument("--workers", type=int, default=1)
+    args = p.parse_args(argv)
+    try:
+        variants = [parse_variant(v) for v in args.variant]
+    except ValueError as e:
+        p.error(str(e))
+    run = args.run
+    result = json.loads((run / "result.json").read_text())
+    step = result["steps"]
+    own = {(t, e): ok for t, e, ok in result["outcomes"][str(step)]}
+    episodes = result["curve"][-1]["episodes_per_task"]
+    target = run / "inference_eval.json"
+    record = (json.loads(target.read_text()) if target.is_file() else
+              {"format": FORMAT, "run": run.name, "setup": result["setup"],
+               "seed": result["seed"], "step": step, "variants": legacy_rows(run)})
+    done = {v["name"] for v in record["variants"]}
+    for name, overrides in variants:
+        if name in done:
+            continue
+        folder = variant_policy(run / "policy", name, overrides, run / "inference_eval")
+        t0 = time.perf_counter()
+        info = evaluate_setup(result["setup"], folder, "all", episodes, result["seed"],
+                              run / "inference_eval" / f"eval_{name}", args.workers,
+                              result["compiled_eval"])
+        check_episodes(info, f"{run} {name}")
+        got = {(e["task"], e["episode"]): bool(e["success"]) for e in info["episodes"]}
+        if set(got) != set(own):
+            raise SystemExit(f"{run}: the {name} evaluation's episodes differ from the run's")
+        record["variants"].append({
+            "name": name, "overrides": overrides, "episodes": len(got),
+            "own_success": sum(own.values()) / len(own), "success": sum(got.values()) / len(got),
+            "per_task": {t: v["success_mean"] for t, v in info["per_task"].items()},
+            "eval_wall_s": time.perf_counter() - t0, "git": git_commit(),
+            "outcomes": [[t, e, own[(t, e)], got[(t, e)]] for t, e in sorted(got)]})
+        record.update(machine=info["machine"], git=git_commit())
+        tmp = target.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record, indent=1) + "\n")
+        tmp.replace(target)
+        v = record["variants"][-1]
+        print(f"{run.name}: own {v['own_success']:.3f}, {name} {v['success']:.3f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
