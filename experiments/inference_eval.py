@@ -62,11 +62,15 @@ def variant_policy(policy: Path, name: str, overrides: dict, root: Path) -> Path
     tmp = folder.with_name(folder.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(policy, tmp)
+    import dataclasses
+
+    import mode
     config = json.loads((tmp / "config.json").read_text())
-    unknown = sorted(set(overrides) - set(config))
-    if unknown:
+    settings = {f.name for f in dataclasses.fields(mode.PolicyConfig)}
+    unknown = sorted(set(overrides) - settings)
+    if unknown:      # a policy saved before a setting existed loads it with its default
         raise SystemExit(f"--variant {name}: {unknown} are not policy settings; have "
-                         f"{sorted(config)}")
+                         f"{sorted(settings)}")
     config.update(overrides)
     (tmp / "config.json").write_text(json.dumps(config, indent=1) + "\n")
     tmp.replace(folder)

@@ -27,6 +27,7 @@ from pathlib import Path
 from collect_results import read_episodes
 from diagnosis_report import FORMAT as DIAGNOSIS, diagnosis_records, diagnosis_table, \
     outcome_mismatches, pairs_records, pairs_table, records_of
+from inference_eval import FORMAT as INFERENCE_EVAL, inference_table
 from mode.utils import doc_blocks
 from precision_eval import FORMAT as PRECISION_AUTO, precision_table
 from rtc_report import rtc_plot, rtc_table
@@ -409,6 +410,9 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
     rtc = load(results, RTC_FILES)
     if rtc:
         out["rtc_delay"] = rtc_table(rtc)
+    changed = records_of(results, INFERENCE_EVAL, "*_inference_eval.json")
+    if changed:
+        out["inference_settings"] = inference_table(changed, notes())
     checked = records_of(results, PRECISION_AUTO, "*_precision_auto.json")
     if checked:
         out["precision_auto"] = precision_table(checked, notes())
