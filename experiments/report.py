@@ -37,6 +37,7 @@ HERE = Path(__file__).parent
 RESULTS = HERE / "results"
 RTC_FILES = "*_rtc_eval.json"          # async_eval.py delay's files, as collected
 DOCS = HERE.parent / "docs"
+CHECKPOINTS = HERE.parent / "checkpoints"     # the committed policies (publish_checkpoint.py)
 
 
 def load(results: Path, pattern: str) -> list[dict]:
@@ -410,6 +411,9 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
     rtc = load(results, RTC_FILES)
     if rtc:
         out["rtc_delay"] = rtc_table(rtc)
+    cards = [json.loads(c.read_text()) for c in sorted(CHECKPOINTS.glob("*/card.json"))]
+    if cards:
+        out["checkpoints"] = checkpoints_table(cards)
     changed = records_of(results, INFERENCE_EVAL, "*_inference_eval.json")
     if changed:
         out["inference_settings"] = inference_table(changed, notes())
@@ -417,6 +421,19 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
     if checked:
         out["precision_auto"] = precision_table(checked, notes())
     return out
+
+
+def checkpoints_table(cards: list[dict]) -> str:
+    """The committed checkpoints (checkpoints/*/card.json): what each scored and how to
+    evaluate it."""
+    rows = ["| checkpoint | setup | variant | demos / task | steps | success (episodes) | "
+            "parameters (active) | evaluate |", "| --- | --- | --- | ---: | ---: | ---: | ---: | --- |"]
+    for c in cards:
+        rows.append(f"| `checkpoints/{c['name']}` | {c['setup']} | {c['variant']} (seed "
+                    f"{c['seed']}) | {c['demos_per_task']} | {c['steps']} | "
+                    f"{c['success_mean']:.3f} ({c['episodes']}) | "
+                    f"{c['parameters']['active'] / 1e6:.2f} M | `{c['eval_command']}` |")
+    return "\n".join(rows)
 
 
 def episode_mismatches(results: Path = RESULTS) -> list[str]:

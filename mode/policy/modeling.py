@@ -288,12 +288,10 @@ class MoDEPolicy(ActionQueue, nn.Module):
             actions = actions[..., : int(self.stats.action_dims[member.reshape(-1)[0]])]
         return actions if batched else actions[0]
 
-    @torch.no_grad()
-    def probe_conditioning(self, batch: int = 8, seed: int = 0) -> dict[str, Tensor]:
-        """The denoiser conditioning of `batch` observations drawn from the policy's own
-        statistics: states (and goal states) shift + scale * N(0, 1) per dimension, its tasks in
-        turn, random camera images, the mixture's members in turn. compile_cached's
-        precision="auto" measures each precision on it."""
+    def probe_observation(self, batch: int = 8, seed: int = 0) -> dict[str, Any]:
+        """`batch` observations drawn from the policy's own statistics: states (and goal
+        states) shift + scale * N(0, 1) per dimension, its tasks in turn, random camera images,
+        the mixture's members in turn; the same for the same policy and seed."""
         cfg = self.config
         g = torch.Generator().manual_seed(seed)
         obs: dict[str, Any] = {}
@@ -318,6 +316,13 @@ class MoDEPolicy(ActionQueue, nn.Module):
         else:
             tasks = cfg.task_vocab or cfg.task_names or ["pick up the object"]
             obs["task"] = [tasks[i % len(tasks)] for i in range(batch)]
+        return obs
+
+    @torch.no_grad()
+    def probe_conditioning(self, batch: int = 8, seed: int = 0) -> dict[str, Tensor]:
+        """The denoiser conditioning of probe_observation(batch, seed): compile_cached's
+        precision="auto" measures each precision on it."""
+        obs = self.probe_observation(batch, seed)
         was_training = self.training
         self.eval()
         try:
