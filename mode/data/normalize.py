@@ -108,6 +108,22 @@ class NormStats:
                          rows(self.state_mean), rows(self.state_std),
                          state_min=rows(self.state_min), state_max=rows(self.state_max))
 
+    @staticmethod
+    def binary_action_dims(dataset: DemoDataset) -> list[int]:
+        """The action dimensions whose every demonstrated value is that dimension's minimum or
+        maximum, the two being different (a gripper commanded open or closed): what
+        PolicyConfig.binary_actions snaps."""
+        lo = hi = None
+        for a in dataset.iter_arrays("actions"):
+            lo = a.min(0) if lo is None else np.minimum(lo, a.min(0))
+            hi = a.max(0) if hi is None else np.maximum(hi, a.max(0))
+        if lo is None:
+            return []
+        two = lo < hi
+        for a in dataset.iter_arrays("actions"):
+            two &= ((a == lo) | (a == hi)).all(0)
+        return [int(d) for d in np.flatnonzero(two)]
+
     @classmethod
     def compute(cls, dataset: DemoDataset, state_keys: list[str]) -> "NormStats":
         lo = hi = None
