@@ -77,16 +77,17 @@ def variant_policy(policy: Path, name: str, overrides: dict, root: Path) -> Path
     return folder
 
 
-def legacy_rows(run: Path) -> list[dict]:
-    """The rows of <run>/horizon.json (this script's first form: n_action_steps only)."""
+def legacy(run: Path) -> dict:
+    """The rows (and machine) of <run>/horizon.json, this script's first form (n_action_steps
+    only); {} without one."""
     old = run / "horizon.json"
     if not old.is_file():
-        return []
+        return {}
     record = json.loads(old.read_text())
-    return [{"name": f"n{h['n_action_steps']}", "overrides": {
-             "n_action_steps": h["n_action_steps"]}, "git": record["git"],
-             **{k: v for k, v in h.items() if k != "n_action_steps"}}
-            for h in record["horizons"]]
+    return {"machine": record["machine"], "git": record["git"], "variants": [
+        {"name": f"n{h['n_action_steps']}", "overrides": {"n_action_steps": h["n_action_steps"]},
+         "git": record["git"], **{k: v for k, v in h.items() if k != "n_action_steps"}}
+        for h in record["horizons"]]}
 
 
 def inference_table(records: list[dict], notes: dict[str, dict] | None = None) -> str:
@@ -108,6 +109,12 @@ def inference_table(records: list[dict], notes: dict[str, dict] | None = None) -
     return "\n".join(rows + ([""] + lines if lines else []))
 
 
+def write(target: Path, record: dict) -> None:
+    tmp = target.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=1) + "\n")
+    tmp.replace(target)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run", type=Path, help="a diagnose.py run directory with result.json")
@@ -127,8 +134,10 @@ def main(argv: list[str] | None = None) -> int:
     target = run / "inference_eval.json"
     record = (json.loads(target.read_text()) if target.is_file() else
               {"format": FORMAT, "run": run.name, "setup": result["setup"],
-               "seed": result["seed"], "step": step, "variants": legacy_rows(run)})
+               "seed": result["seed"], "step": step, "variants": [], **legacy(run)})
     done = {v["name"] for v in record["variants"]}
+    if record["variants"] and not target.is_file():         # the first form's rows, kept
+        write(target, record)
     for name, overrides in variants:
         if name in done:
             continue
@@ -148,9 +157,7 @@ def main(argv: list[str] | None = None) -> int:
             "eval_wall_s": time.perf_counter() - t0, "git": git_commit(),
             "outcomes": [[t, e, own[(t, e)], got[(t, e)]] for t, e in sorted(got)]})
         record.update(machine=info["machine"], git=git_commit())
-        tmp = target.with_suffix(".tmp")
-        tmp.write_text(json.dumps(record, indent=1) + "\n")
-        tmp.replace(target)
+        write(target, record)
         v = record["variants"][-1]
         print(f"{run.name}: own {v['own_success']:.3f}, {name} {v['success']:.3f}", flush=True)
     return 0
