@@ -16,12 +16,13 @@ FORMAT = "mode-diagnosis/1"
 PAIRS = "mode-expert-pairs/1"
 
 
-def records_of(results: Path, fmt: str, pattern: str = "*.json") -> list[dict]:
-    """The committed files of one format, each with its file stem (what notes.toml names)."""
+def records_of(results: Path, fmt: str | None, pattern: str = "*.json") -> list[dict]:
+    """The committed files matching `pattern`, of format `fmt` (None: any), each with its file
+    stem (what notes.toml names)."""
     out = []
     for p in sorted(results.glob(pattern)):
         r = json.loads(p.read_text())
-        if isinstance(r, dict) and r.get("format") == fmt:
+        if isinstance(r, dict) and (fmt is None or r.get("format") == fmt):
             out.append({**r, "_stem": p.stem})
     return out
 

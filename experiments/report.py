@@ -40,10 +40,6 @@ DOCS = HERE.parent / "docs"
 CHECKPOINTS = HERE.parent / "checkpoints"     # the committed policies (publish_checkpoint.py)
 
 
-def load(results: Path, pattern: str) -> list[dict]:
-    return [{**json.loads(p.read_text()), "_stem": p.stem} for p in sorted(results.glob(pattern))]
-
-
 def notes(path: Path = HERE / "notes.toml") -> dict[str, dict]:
     """Annotations by result stem or glob of stems: `note` (text printed under its table) and
     `timing` ("not comparable": its training time is left out of the tables) and, for the
@@ -60,7 +56,7 @@ def summaries(results: Path) -> list[dict]:
     """The run summaries (result.json copies) among the committed files, annotated."""
     ann = notes()
     out = []
-    for r in load(results, "*.json"):
+    for r in records_of(results, None, "*.json"):
         if "steps_done" in r and r.get("format") != DIAGNOSIS:
             fields = {k: v for pattern, f in ann.items() if fnmatch(r["_stem"], pattern)
                       for k, v in f.items()}
@@ -391,10 +387,10 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
         out["mt10_ablations"] = ablation_table(mt10)
     if any(label(r).endswith("_3000steps") for r in mt10):
         out["mt10_length"] = length_table(mt10)
-    longer = load(results, "*_long_eval_*.json")
+    longer = records_of(results, None, "*_long_eval_*.json")
     for setup in sorted({setup_of(r) for r in longer}):
         out[f"{setup}_long"] = long_table([r for r in longer if setup_of(r) == setup])
-    cached = load(results, "*_cached_eval.json")
+    cached = records_of(results, None, "*_cached_eval.json")
     if cached:
         out["cached"] = cached_table(cached)
     cost = results / "image_cost.json"
@@ -408,7 +404,7 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
     for setup in sorted({r["setup"] for r in pinned}):
         out[f"expert_pairs_{setup}"] = pairs_table([r for r in pinned if r["setup"] == setup],
                                                    notes())
-    rtc = load(results, RTC_FILES)
+    rtc = records_of(results, None, RTC_FILES)
     if rtc:
         out["rtc_delay"] = rtc_table(rtc)
     cards = [json.loads(c.read_text()) for c in sorted(CHECKPOINTS.glob("*/card.json"))]
@@ -494,10 +490,10 @@ def usage_table(runs: dict[str, str]) -> str:
 OTHER_BLOCKS = {
     # Every inference path (fp32; bf16 and int8 weights; bf16 and int8 W8A8 compute) of a
     # checkpoint retrained on the AVX-512/AMX Xeon (experiments/cached_eval.py of 2026-12-16).
-    "cached_isa": lambda: cached_table(load(RESULTS, "*_cached_eval_isa.json")),
+    "cached_isa": lambda: cached_table(records_of(RESULTS, None, "*_cached_eval_isa.json")),
     # AsyncPolicy's joining modes on the same checkpoints (experiments/async_eval.py success),
     # and the control-loop latency with and without it (async_eval.py latency).
-    "async": lambda: async_table(load(RESULTS, "mode_seed*_async_eval.json")),
+    "async": lambda: async_table(records_of(RESULTS, None, "mode_seed*_async_eval.json")),
     # Training-time expert draws per sample vs per token (experiments/compare.py --runs
     # token_sampling, collected into results/token_sampling_seed<k>.json).
     "router_sampling": lambda: sampling_table(RESULTS),
@@ -506,7 +502,7 @@ OTHER_BLOCKS = {
                                      "mode": "0.01 (`mode`, the paper's default)",
                                      "lb_0.001": "0.001 (`lb_0.001`)"}),
     # The scripted LIBERO experts (mode eval --policy expert --benchmark libero_object ...).
-    "libero_expert": lambda: expert_table(load(RESULTS, "libero_*_expert_eval.json")),
+    "libero_expert": lambda: expert_table(records_of(RESULTS, None, "libero_*_expert_eval.json")),
 }
 
 
@@ -615,7 +611,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     doc.write_text(replace_blocks(doc.read_text(), texts, doc))
     if "rtc_delay" in texts:             # the figure beside its table
-        rtc_plot(load(RESULTS, RTC_FILES), DOCS / "rtc_delay.png")
+        rtc_plot(records_of(RESULTS, None, RTC_FILES), DOCS / "rtc_delay.png")
     print(f"updated {doc}: {', '.join(texts)}")
     return 0
 
