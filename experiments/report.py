@@ -419,16 +419,26 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
     return out
 
 
-def checkpoints_table(cards: list[dict]) -> str:
-    """The committed checkpoints (checkpoints/*/card.json): what each scored and how to
-    evaluate it."""
+def checkpoints_table(cards: list[dict], results: Path = RESULTS) -> str:
+    """The committed checkpoints (checkpoints/*/card.json): what each scored, how to evaluate
+    it, and what its command gave when run from the checkout
+    (results/checkpoint_<name>_eval.json: mode eval's eval_info, outcomes per episode)."""
     rows = ["| checkpoint | setup | variant | demos / task | steps | success (episodes) | "
-            "parameters (active) | evaluate |", "| --- | --- | --- | ---: | ---: | ---: | ---: | --- |"]
+            "parameters (active) | evaluate | the command gave |",
+            "| --- | --- | --- | ---: | ---: | ---: | ---: | --- | --- |"]
     for c in cards:
+        run = results / f"checkpoint_{c['name']}_eval.json"
+        if run.is_file():
+            r = json.loads(run.read_text())
+            gave = (f"{r['aggregate']['success_mean']:.3f} ({r['aggregate']['episodes']}; "
+                    f"{r['machine']['cpu']}, package {r['machine']['mode_commit'][:7]})")
+        else:
+            gave = "not run yet"
         rows.append(f"| `checkpoints/{c['name']}` | {c['setup']} | {c['variant']} (seed "
                     f"{c['seed']}) | {c['demos_per_task']} | {c['steps']} | "
                     f"{c['success_mean']:.3f} ({c['episodes']}) | "
-                    f"{c['parameters']['active'] / 1e6:.2f} M | `{c['eval_command']}` |")
+                    f"{c['parameters']['active'] / 1e6:.2f} M | `{c['eval_command']}` | "
+                    f"{gave} |")
     return "\n".join(rows)
 
 

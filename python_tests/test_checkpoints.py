@@ -60,3 +60,18 @@ def test_the_card_matches_the_committed_summary(card):
     final = summary.get("final") or summary["curve"][-1]
     assert final["per_task"] == card["per_task"] and final["episodes"] == card["episodes"]
     assert card["eval_command"].startswith(f"mode eval --policy checkpoints/{card['name']} ")
+
+
+def test_its_command_reproduced_the_run_episode_by_episode(card):
+    """experiments/results/checkpoint_<name>_eval.json: the eval_info.json its eval_command
+    wrote from a checkout; every episode's outcome is the diagnosis run's."""
+    path = ROOT / "experiments" / "results" / f"checkpoint_{card['name']}_eval.json"
+    if not path.is_file():
+        pytest.skip(f"{path.name}: the command has not been run and committed yet")
+    info = json.loads(path.read_text())
+    summary = json.loads((ROOT / card["summary"]).read_text())
+    ran = {(e["task"], e["episode"]): bool(e["success"]) for e in info["episodes"]}
+    recorded = {(t, k): ok for t, k, ok in summary["outcomes"][str(card["steps"])]}
+    assert ran == recorded
+    assert info["aggregate"]["success_mean"] == pytest.approx(card["success_mean"])
+    assert info["compiled"] and info["benchmark"] == card["setup"]
