@@ -13,6 +13,9 @@ per task: Meta-World held-out layouts of evaluation seed <k>, LIBERO official in
 and, when all are done, result.json (collect_results.py copies it; report.py's diagnosis block
 renders it). With --raw the last checkpoint's raw (non-EMA) weights are evaluated too.
 --threads sets the torch threads per process, so that two variants can train side by side.
+--eval-ahead evaluates a run's checkpoints at --eval-steps as they appear, without training:
+beside the process that trains the same run, on another core, so that its curve is evaluated by
+the time training ends (the training process then skips the evaluations it finds).
 """
 
 from __future__ import annotations
@@ -190,6 +193,25 @@ def train(variant: str, setup: str, data: Path, run_dir: Path, steps: int, ckpt_
     return json.loads(timing.read_text())
 
 
+def evaluate_ahead(variant: str, args: argparse.Namespace, out: Path, poll_s: float = 60.0
+                   ) -> list[dict]:
+    """The curve's evaluations of a run another process is training, each as soon as its
+    checkpoint is written (its EMA weights: the checkpoint's last file)."""
+    run, extra, _ = VARIANTS[variant]
+    run_dir = out / f"diag_{variant}_{args.steps}steps_seed{args.seed}"
+    arch, model_overrides = RUNS[run]
+    compiled = cacheable(arch, {**model_overrides, **extra})
+    curve = []
+    for s in sorted({s for s in args.eval_steps if s < args.steps}):
+        ckpt = run_dir / "checkpoints" / f"step_{s:08d}"
+        while not (ckpt / "ema.safetensors").is_file():
+            time.sleep(poll_s)
+        curve.append(evaluate_checkpoint(args.setup, run_dir, s, args.eval_episodes, args.seed,
+                                         args.workers, compiled))
+        print(f"{run_dir.name} step {s}: success {curve[-1]['success_mean']:.3f}", flush=True)
+    return curve
+
+
 def run_variant(variant: str, args: argparse.Namespace, out: Path) -> dict:
     run, extra, demos = VARIANTS[variant]
     run_dir = out / f"diag_{variant}_{args.steps}steps_seed{args.seed}"
@@ -240,6 +262,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--final-episodes", type=int, default=50)
     p.add_argument("--raw", action="store_true", help="also evaluate the last raw weights")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--eval-ahead", action="store_true",
+                   help="only evaluate the checkpoints at --eval-steps (below --steps) as another "
+                        "process writes them")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default=None, help="default: experiments/runs[/<setup>]")
     args = p.parse_args(argv)
@@ -252,6 +277,9 @@ def main(argv: list[str] | None = None) -> int:
     out = setup_dir(args.setup, args.out)
     out.mkdir(parents=True, exist_ok=True)
     for name in names:
+        if args.eval_ahead:
+            evaluate_ahead(name, args, out)
+            continue
         r = run_variant(name, args, out)
         print(f"{name:24s} seed {args.seed}: success {r['success_mean']:.3f} "
               f"(curve {[round(c['success_mean'], 3) for c in r['curve']]})", flush=True)

@@ -8,6 +8,9 @@
 #   COMMIT=1 WAIT_A=<pid> WAIT_B=<pid> experiments/diagnose_queue.sh /path/to/venv/bin/python
 # Short runs (4000 steps) are evaluated once, on the same 10 official initial states per task as
 # the landed 4000-step pair; the 15000-step curves at 1k/2k/4k/8k and on all 50 at the end.
+# A free core can evaluate a long run's curve while it trains (the lane then skips those):
+#   OMP_NUM_THREADS=1 python diagnose.py --setup libero_object --seed 0 --steps 15000 \
+#     --eval-steps 1000 2000 4000 8000 --threads 1 --workers 1 --variants mode --eval-ahead
 set -euo pipefail
 export OMP_NUM_THREADS=1
 cd "$(dirname "$0")"
