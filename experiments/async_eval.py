@@ -128,8 +128,15 @@ def delay(runs: list[str], workers: int, delays: list[int], horizons: list[int] 
         run_eval = delay_evaluator(run_dir, result, workers)
         chunk = config.model.action_horizon
         target = run_dir / "rtc_eval.json"
-        rows = json.loads(target.read_text())["rows"] if target.is_file() else []
+        old = json.loads(target.read_text()) if target.is_file() else {}
+        rows = old.get("rows", [])
         done = {(r["join"], r["delay"], r["horizon"]) for r in rows}
+        header = {"run": result["run"], "seed": result["seed"],
+                  "setup": result.get("setup", "mt10"), "rtc_form": config.rtc_form,
+                  "rtc_prefix_steps": config.rtc_prefix_steps}
+        if old and any(old.get(k) != v for k, v in header.items()):
+            # A file from before a header field existed: the same rows under today's header.
+            target.write_text(json.dumps({**old, **header}, indent=1) + "\n")
         for name, d, s, asynchronous in delay_grid(chunk, delays, horizons, joins):
             if (name, d, s) in done:
                 continue
@@ -143,10 +150,8 @@ def delay(runs: list[str], workers: int, delays: list[int], horizons: list[int] 
                          "per_task": {t: v["success_mean"] for t, v in info["per_task"].items()}})
             print(f"{run_dir.name} {name:8s} d={d} s={s} success "
                   f"{rows[-1]['success_mean']:.3f}", flush=True)
-            target.write_text(json.dumps({"run": result["run"], "seed": result["seed"],
-                                          "rtc_form": config.rtc_form,
-                                          "rtc_prefix_steps": config.rtc_prefix_steps,
-                                          "git": git_commit(), "rows": rows}, indent=1) + "\n")
+            target.write_text(json.dumps({**header, "git": git_commit(), "rows": rows},
+                                         indent=1) + "\n")
 
 
 def paper_policy(run_dir: Path, directory: Path) -> Path:

@@ -38,10 +38,27 @@ def mean(values: list) -> float | None:
     return statistics.mean(known) if known else None
 
 
+SETUP_NAMES = {"mt10": "MT10", "libero_object": "LIBERO-Object"}
+
+
+def by_setup(records: list[dict]) -> dict[str, list[dict]]:
+    """Records per benchmark (files before the field existed are MT10 comparison runs)."""
+    out: dict[str, list[dict]] = {}
+    for r in records:
+        out.setdefault(r.get("setup", "mt10"), []).append(r)
+    return dict(sorted(out.items()))
+
+
 def rtc_table(records: list[dict]) -> str:
-    """One table per horizon s: a row per runner, a column per delay (mean success over the
-    seeds, the seed count in brackets where it differs from the most), then the seam and
-    within-chunk jumps at the largest delay."""
+    """Per benchmark, one table per horizon s: a row per runner, a column per delay (mean
+    success over the seeds, the seed count in brackets where it differs from the most), then
+    the seam and within-chunk jumps at the largest delay."""
+    groups = by_setup(records)
+    return "\n\n".join((f"**{SETUP_NAMES.get(k, k)}**\n\n" if len(groups) > 1 else "") +
+                       setup_table(v) for k, v in groups.items())
+
+
+def setup_table(records: list[dict]) -> str:
     data = cells(records)
     runners = sorted({k[0] for k in data}, key=lambda n: (n != "sync", n))
     delays = sorted({k[1] for k in data})
@@ -79,16 +96,27 @@ def rtc_table(records: list[dict]) -> str:
 
 
 def rtc_plot(records: list[dict], out: Path) -> Path:
-    """Success against delay, one line per runner, at the largest horizon every delay admits."""
+    """Success against delay, one panel per benchmark, one line per runner, at the largest
+    horizon every delay admits."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    data = cells(records)
+    groups = by_setup(records)
+    fig, axes = plt.subplots(1, len(groups), figsize=(6 * len(groups), 4), squeeze=False)
+    for ax, (setup, rs) in zip(axes[0], groups.items()):
+        plot_setup(ax, cells(rs), SETUP_NAMES.get(setup, setup))
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def plot_setup(ax, data: dict, title: str) -> None:
     delays = sorted({k[1] for k in data})
     shared = [s for s in {k[2] for k in data}
               if all(any(k[1] == d and k[2] == s for k in data) for d in delays)]
     s = max(shared) if shared else max(k[2] for k in data)
-    fig, ax = plt.subplots(figsize=(6, 4))
     for name in sorted({k[0] for k in data}):
         points = [(d, statistics.mean(data[(name, d, s)]["success"])) for d in delays
                   if (name, d, s) in data]
@@ -99,10 +127,5 @@ def rtc_plot(records: list[dict], out: Path) -> Path:
             ax.plot(*zip(*points), marker="o", label=name)
     ax.set_xlabel("inference delay d (control steps)")
     ax.set_ylabel("success")
-    ax.set_title(f"success against delay, execution horizon s = {s}")
+    ax.set_title(f"{title}: success against delay, execution horizon s = {s}")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out

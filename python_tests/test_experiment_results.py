@@ -184,7 +184,7 @@ def test_rtc_delay_table_and_plot_from_delay_files(tmp_path):
     (tmp_path / "mode_rtc_seed0_rtc_eval.json").write_text(json.dumps(
         {"run": "mode_rtc", "seed": 0, "rtc_form": "trained", "git": "abc1234",
          "rows": [row("rtc", 2, 4, 0.75)]}))
-    records = report.load(tmp_path, report.RTC_FILES)
+    records = report.records_of(tmp_path, None, report.RTC_FILES)
     text = rtc.rtc_table(records)
     lines = {l.split(" | ")[0].lstrip("| "): l for l in text.splitlines() if l.startswith("| ")}
     assert "| 0.700 |  | 0.1000 | 0.0500 |" in lines["sync"]          # (0.8 + 0.6) / 2 at d=0
@@ -193,6 +193,16 @@ def test_rtc_delay_table_and_plot_from_delay_files(tmp_path):
     assert "0.750 (1)" in lines["rtc, prefix-trained"]                 # one seed of two
     png = rtc.rtc_plot(records, tmp_path / "rtc.png")
     assert png.stat().st_size > 1000
+    # A LIBERO run is its own section, never averaged with the MT10 seeds.
+    (tmp_path / "libero_object_diag_mode_4000steps_seed0_rtc_eval.json").write_text(json.dumps(
+        {"run": "mode", "seed": 0, "setup": "libero_object", "rtc_form": "inpaint",
+         "git": "abc1234", "rows": [row("sync", 0, 4, 0.1), row("rtc", 2, 4, 0.05)]}))
+    records = report.records_of(tmp_path, None, report.RTC_FILES)
+    text = rtc.rtc_table(records)
+    libero, mt10 = text.split("**MT10**")
+    assert text.startswith("**LIBERO-Object**") and "| 0.700 |" in mt10 and "| 0.100 |" in libero
+    assert "0.700" not in libero and "0.100" not in mt10
+    assert rtc.rtc_plot(records, tmp_path / "rtc2.png").stat().st_size > 1000
 
 
 def test_precision_auto_table_from_a_paired_file():
