@@ -201,7 +201,7 @@ def test_rtc_delay_table_and_plot_from_delay_files(tmp_path):
     text = rtc.rtc_table(records)
     libero, mt10 = text.split("**MT10**")
     assert text.startswith("**LIBERO-Object**") and "| 0.700 |" in mt10 and "| 0.100 |" in libero
-    assert "0.700" not in libero and "0.100" not in mt10
+    assert "| 0.700 |" not in libero and "| 0.100 |" not in mt10
     assert rtc.rtc_plot(records, tmp_path / "rtc2.png").stat().st_size > 1000
 
 
