@@ -17,8 +17,9 @@ cd "$(dirname "$0")"
 py=${1:-python}
 out=runs/libero_object
 mkdir -p "$out"
-LANE_A=${LANE_A-"4000:mode_task_table 4000:mode_topk_routing 4000:mode_state_floor 15000:mode"}
-LANE_B=${LANE_B-"4000:dense_active_task_table 4000:dense_active_state_floor 4000:mode_lb0 15000:dense_active"}
+# The runs still to land (the earlier 4000-step variants have; every run resumes where it stopped).
+LANE_A=${LANE_A-"15000:mode 4000:mode_state_floor 4000:mode_rtc4"}
+LANE_B=${LANE_B-"15000:dense_active 4000:mode_lb0"}
 
 lane() {
   local log=$1 wait_for=$2; shift 2
