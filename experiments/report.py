@@ -406,7 +406,7 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
                                                    notes())
     rtc = records_of(results, None, RTC_FILES)
     if rtc:
-        out["rtc_delay"] = rtc_table(rtc)
+        out["rtc_delay"] = rtc_table(rtc, notes())
     cards = [json.loads(c.read_text()) for c in sorted(CHECKPOINTS.glob("*/card.json"))]
     if cards:
         out["checkpoints"] = checkpoints_table(cards)

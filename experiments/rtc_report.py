@@ -49,13 +49,17 @@ def by_setup(records: list[dict]) -> dict[str, list[dict]]:
     return dict(sorted(out.items()))
 
 
-def rtc_table(records: list[dict]) -> str:
+def rtc_table(records: list[dict], notes: dict[str, dict] | None = None) -> str:
     """Per benchmark, one table per horizon s: a row per runner, a column per delay (mean
     success over the seeds, the seed count in brackets where it differs from the most), then
-    the seam and within-chunk jumps at the largest delay."""
+    the seam and within-chunk jumps at the largest delay; then each file's conclusion from
+    notes.toml."""
     groups = by_setup(records)
-    return "\n\n".join((f"**{SETUP_NAMES.get(k, k)}**\n\n" if len(groups) > 1 else "") +
+    text = "\n\n".join((f"**{SETUP_NAMES.get(k, k)}**\n\n" if len(groups) > 1 else "") +
                        setup_table(v) for k, v in groups.items())
+    lines = [f"- {r['_stem']}: {(notes or {})[r['_stem']]['conclusion']}" for r in records
+             if (notes or {}).get(r["_stem"], {}).get("conclusion")]
+    return text + ("\n\n" + "\n".join(lines) if lines else "")
 
 
 def setup_table(records: list[dict]) -> str:
