@@ -5,6 +5,7 @@
 #include <omp.h>
 
 #include <string>
+#include <vector>
 
 #include "kernels/check.h"
 #include "kernels/isa.h"
@@ -17,19 +18,40 @@ namespace {
 // compiled for their ISA; their constants (kernels/microkernels.h) give the closed forms here.
 constexpr int64_t kMaxIterations = int64_t{1} << 24;
 
+// Each mix once: its name, multiply-adds and lane-sum gain per iteration of one thread (the
+// closed form of its checksum), and its loop (null where this build has none).
 struct Mix {
   const char* name;
   int64_t macs_per_iteration;
+  double gain_per_iteration;
   double (*loop)(int64_t);
 };
 
-const Mix* find_mix(const std::string& name) {
+double quads_gain() {             // 8 int32 lanes per accumulator, 2 accumulators per row
+  double per_lane = 0;
+  for (int r = 0; r < kPeakQuadsRows; ++r)
+    per_lane += 4.0 * peak_quads_a(r) * (kPeakQuadsW0 + kPeakQuadsW1);
+  return 8 * per_lane;
+}
+
 #ifdef MODE_X86
-  static const Mix mixes[] = {{"quads_avx2", kPeakQuadsRows * 64, peak_quads_avx2},
-                              {"rows_fma_avx2", kPeakFmaChains * 8, peak_rows_fma_avx2}};
-  for (const Mix& m : mixes)
-    if (name == m.name) return &m;
+double (*const kQuadsLoop)(int64_t) = peak_quads_avx2;
+double (*const kRowsFmaLoop)(int64_t) = peak_rows_fma_avx2;
+#else
+double (*const kQuadsLoop)(int64_t) = nullptr;
+double (*const kRowsFmaLoop)(int64_t) = nullptr;
 #endif
+
+const std::vector<Mix>& all_mixes() {
+  static const std::vector<Mix> mixes = {
+      {"quads_avx2", kPeakQuadsRows * 64, quads_gain(), kQuadsLoop},
+      {"rows_fma_avx2", kPeakFmaChains * 8, kPeakFmaChains * 8 * 0.5, kRowsFmaLoop}};
+  return mixes;
+}
+
+const Mix* find_mix(const std::string& name) {
+  for (const Mix& m : all_mixes())
+    if (name == m.name) return &m;
   return nullptr;
 }
 
@@ -42,25 +64,22 @@ std::string mix_names() {
 }  // namespace
 
 std::vector<std::string> peak_mixes() {
-  if (!isa_usable(kAvx2)) return {};
-  return {"quads_avx2", "rows_fma_avx2"};
+  std::vector<std::string> out;
+  if (!isa_usable(kAvx2)) return out;        // every mix so far is an AVX2 kernel's
+  for (const Mix& m : all_mixes())
+    if (m.loop != nullptr) out.emplace_back(m.name);
+  return out;
 }
 
 double peak_checksum(const std::string& mix, int64_t iterations, int threads) {
-  const double n = static_cast<double>(iterations) * threads;
-  if (mix == "quads_avx2") {
-    double per_lane = 0;                     // 8 int32 lanes per accumulator, 2 per row
-    for (int r = 0; r < kPeakQuadsRows; ++r)
-      per_lane += 4.0 * peak_quads_a(r) * (kPeakQuadsW0 + kPeakQuadsW1);
-    return n * 8 * per_lane;
-  }
-  require(mix == "rows_fma_avx2", [&] { return "unknown peak mix '" + mix + "'"; });
-  return n * kPeakFmaChains * 8 * 0.5;
+  const Mix* m = find_mix(mix);
+  require(m != nullptr, [&] { return "unknown peak mix '" + mix + "'"; });
+  return static_cast<double>(iterations) * threads * m->gain_per_iteration;
 }
 
 PeakRate peak_rate(const std::string& mix, int64_t iterations, int num_threads) {
   const Mix* m = find_mix(mix);
-  require(m != nullptr && isa_usable(kAvx2), [&] {
+  require(m != nullptr && m->loop != nullptr && isa_usable(kAvx2), [&] {
     return "peak mix '" + mix + "' is not one this CPU runs; choose from: " + mix_names();
   });
   // The checksum stays exact (int32 lanes, fp32 half-integers) up to 2^24 iterations.
