@@ -109,14 +109,21 @@ class NormStats:
                          state_min=rows(self.state_min), state_max=rows(self.state_max))
 
     @staticmethod
-    def binary_action_dims(dataset: DemoDataset) -> list[int]:
-        """The action dimensions whose every demonstrated value is that dimension's minimum or
-        maximum, the two being different (a gripper commanded open or closed): what
-        PolicyConfig.binary_actions snaps."""
+    def action_range(dataset: DemoDataset) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Per action dimension, the smallest and largest demonstrated value (None, None for
+        a dataset without actions)."""
         lo = hi = None
         for a in dataset.iter_arrays("actions"):
             lo = a.min(0) if lo is None else np.minimum(lo, a.min(0))
             hi = a.max(0) if hi is None else np.maximum(hi, a.max(0))
+        return lo, hi
+
+    @staticmethod
+    def binary_action_dims(dataset: DemoDataset) -> list[int]:
+        """The action dimensions whose every demonstrated value is that dimension's minimum or
+        maximum, the two being different (a gripper commanded open or closed): what
+        PolicyConfig.binary_actions snaps."""
+        lo, hi = NormStats.action_range(dataset)
         if lo is None:
             return []
         two = lo < hi
@@ -126,10 +133,7 @@ class NormStats:
 
     @classmethod
     def compute(cls, dataset: DemoDataset, state_keys: list[str]) -> "NormStats":
-        lo = hi = None
-        for a in dataset.iter_arrays("actions"):
-            lo = a.min(0) if lo is None else np.minimum(lo, a.min(0))
-            hi = a.max(0) if hi is None else np.maximum(hi, a.max(0))
+        lo, hi = cls.action_range(dataset)
         mean, std, smin, smax = {}, {}, {}, {}
         for key in state_keys:
             n, s1, s2, x_lo, x_hi = 0, 0.0, 0.0, None, None
