@@ -193,14 +193,19 @@ def train(variant: str, setup: str, data: Path, run_dir: Path, steps: int, ckpt_
     return json.loads(timing.read_text())
 
 
+def compiled_eval(variant: str) -> bool:
+    """Whether a variant's checkpoints are evaluated through compile_cached (noise routing)."""
+    run, extra, _ = VARIANTS[variant]
+    arch, model_overrides = RUNS[run]
+    return cacheable(arch, {**model_overrides, **extra})
+
+
 def evaluate_ahead(variant: str, args: argparse.Namespace, out: Path, poll_s: float = 60.0
                    ) -> list[dict]:
     """The curve's evaluations of a run another process is training, each as soon as its
     checkpoint is written (its EMA weights: the checkpoint's last file)."""
-    run, extra, _ = VARIANTS[variant]
     run_dir = out / f"diag_{variant}_{args.steps}steps_seed{args.seed}"
-    arch, model_overrides = RUNS[run]
-    compiled = cacheable(arch, {**model_overrides, **extra})
+    compiled = compiled_eval(variant)
     curve = []
     for s in sorted({s for s in args.eval_steps if s < args.steps}):
         ckpt = run_dir / "checkpoints" / f"step_{s:08d}"
@@ -213,14 +218,13 @@ def evaluate_ahead(variant: str, args: argparse.Namespace, out: Path, poll_s: fl
 
 
 def run_variant(variant: str, args: argparse.Namespace, out: Path) -> dict:
-    run, extra, demos = VARIANTS[variant]
+    run, _, demos = VARIANTS[variant]
     run_dir = out / f"diag_{variant}_{args.steps}steps_seed{args.seed}"
     if (run_dir / "result.json").is_file():
         return json.loads((run_dir / "result.json").read_text())
     data = demos_file(args.setup, demos, out, args.workers)
     timing = train(variant, args.setup, data, run_dir, args.steps, args.ckpt_every, args.seed)
-    arch, model_overrides = RUNS[run]
-    compiled = cacheable(arch, {**model_overrides, **extra})
+    compiled = compiled_eval(variant)
     steps = sorted({s for s in args.eval_steps if s <= args.steps} | {args.steps})
     curve = [evaluate_checkpoint(args.setup, run_dir, s, args.eval_episodes, args.seed,
                                  args.workers, compiled) for s in steps]

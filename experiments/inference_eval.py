@@ -110,9 +110,8 @@ def inference_table(records: list[dict], notes: dict[str, dict] | None = None) -
 
 
 def write(target: Path, record: dict) -> None:
-    tmp = target.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record, indent=1) + "\n")
-    tmp.replace(target)
+    from mode.utils.atomic import atomic_write
+    atomic_write(target, lambda p: p.write_text(json.dumps(record, indent=1) + "\n"))
 
 
 def main(argv: list[str] | None = None) -> int:
