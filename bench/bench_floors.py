@@ -7,8 +7,9 @@ W8A8 >= 2.0x fp32 on AVX2-only CPUs, 70% of the binding floor).
   python bench/bench_floors.py [--runs 3] [--chunks 5] [--out bench/results/floors_<cpu>.json]
 
 Each run is a fresh process that builds both paths and alternates their chunks (--chunks of each);
-the summary takes the median over runs, and the median of the fp32 / int8 ratios of chunk pairs. Probes: torch.sum over 1 GiB (read GB/s, torch's threads); the peak of each path's
-mix (the median of 7 runs of 2^22 iterations); and, beside them, what the kernel itself reaches
+the summary takes the median over runs, and the median of the fp32 / int8 ratios of chunk pairs.
+Probes: torch.sum over 1 GiB (read GB/s, torch's threads); the peak of each path's mix (the
+median of 7 runs of PEAK_ITERATIONS); and, beside them, what the kernel itself reaches
 through packed_linear at 14 rows on a weight that fits the L2 caches (how much of its peak the
 kernel's loop keeps, before the rest of the chunk).
 """
@@ -53,6 +54,7 @@ def dot_rate(compute: str, n: int, k: int) -> float:
 
 # The instruction mix of each (compute, kernel) whose peak native.peak_rate measures.
 PEAK_MIX = {("int8", "avx2"): "quads_avx2", ("float32", "avx2"): "rows_fma_avx2"}
+PEAK_ITERATIONS = 1 << 22
 
 
 def peak(compute: str, threads: int) -> dict | None:
@@ -62,8 +64,9 @@ def peak(compute: str, threads: int) -> dict | None:
     mix = PEAK_MIX.get((compute, kernel))
     if mix is None or mix not in native.peak_mixes():
         return {"kernel": kernel, "mix": None, "macs_per_s": None}
-    rates = [native.peak_rate(mix, 1 << 22, threads) for _ in range(7)]
-    bad = [r for r in rates if r["checksum"] != native.peak_checksum(mix, 1 << 22, r["threads"])]
+    rates = [native.peak_rate(mix, PEAK_ITERATIONS, threads) for _ in range(7)]
+    bad = [r for r in rates
+           if r["checksum"] != native.peak_checksum(mix, PEAK_ITERATIONS, r["threads"])]
     if bad:
         raise RuntimeError(f"peak_rate({mix}) returned a wrong checksum: {bad[0]}")
     return {"kernel": kernel, "mix": mix, "threads": rates[0]["threads"],
