@@ -20,9 +20,10 @@ delay: real-time chunking (issue 31), on a comparison run (MT10) or a LIBERO dia
 steps (AsyncPolicy lead = d, on_late="wait", so each chunk takes exactly d steps) for every
 admissible execution horizon s (max(1, d) <= s <= chunk - d; --horizons restricts them), joined by
 switch, ensemble, blend (overlap 1) and rtc (the chunk continues the d actions executed while it
-was computed; --joins restricts them), beside the synchronous policy at horizon s (the robot waits: the delay costs time,
-not actions). Same layouts and noise for every runner. Each row also gives the action jump at
-chunk seams against within chunks (mean |a_t - a_{t-1}|, the harness's seam_jump / inner_jump).
+was computed; --joins restricts them), beside the synchronous policy at horizon s (the robot
+waits: the delay costs time, not actions). Same layouts and noise for every runner. Each row
+also gives the action jump at chunk seams against within chunks (mean |a_t - a_{t-1}|, the
+harness's seam_jump / inner_jump).
 A run trained with prefixes (rtc_prefix_steps=P, e.g. common.RUNS' mode_rtc) joins by rtc in
 the trained form (rtc_form in the file), delays up to P. -> <run>/rtc_eval.json
 

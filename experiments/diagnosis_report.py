@@ -16,6 +16,10 @@ FORMAT = "mode-diagnosis/1"
 PAIRS = "mode-expert-pairs/1"
 
 
+def setup_of(record: dict) -> str:
+    return record.get("setup", "mt10")      # the first runs were written before there were setups
+
+
 def records_of(results: Path, fmt: str | None, pattern: str = "*.json") -> list[dict]:
     """The committed files matching `pattern`, of format `fmt` (None: any), each with its file
     stem (what notes.toml names)."""

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from collect_results import read_episodes
 from diagnosis_report import FORMAT as DIAGNOSIS, diagnosis_records, diagnosis_table, \
-    outcome_mismatches, pairs_records, pairs_table, records_of
+    outcome_mismatches, pairs_records, pairs_table, records_of, setup_of
 from inference_eval import FORMAT as INFERENCE_EVAL, inference_table
 from mode.utils import doc_blocks
 from precision_eval import FORMAT as PRECISION_AUTO, precision_table
@@ -90,10 +90,6 @@ def notes_text(records: list[dict]) -> str:
     lines = [f"- {name} seed{'s' if len(s) > 1 else ''} {', '.join(map(str, sorted(s)))}: {note}"
              for (name, note), s in seeds.items()]
     return "\n\nNotes (experiments/notes.toml):\n\n" + "\n".join(lines) if lines else ""
-
-
-def setup_of(record: dict) -> str:
-    return record.get("setup", "mt10")      # the first runs were written before there were setups
 
 
 def grouped(records: list[dict]) -> dict[str, list[dict]]:

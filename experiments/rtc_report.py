@@ -15,6 +15,8 @@ import statistics
 from collections import defaultdict
 from pathlib import Path
 
+from diagnosis_report import setup_of
+
 
 def runner(record: dict, row: dict) -> str:
     return row["join"] + (", prefix-trained" if record.get("rtc_form") == "trained" else "")
@@ -42,10 +44,10 @@ SETUP_NAMES = {"mt10": "MT10", "libero_object": "LIBERO-Object"}
 
 
 def by_setup(records: list[dict]) -> dict[str, list[dict]]:
-    """Records per benchmark (files before the field existed are MT10 comparison runs)."""
+    """Records per benchmark (diagnosis_report.setup_of)."""
     out: dict[str, list[dict]] = {}
     for r in records:
-        out.setdefault(r.get("setup", "mt10"), []).append(r)
+        out.setdefault(setup_of(r), []).append(r)
     return dict(sorted(out.items()))
 
 
