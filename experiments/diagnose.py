@@ -157,6 +157,9 @@ def evaluate_checkpoint(setup: str, run_dir: Path, step: int, episodes: int, see
               "success_mean": info["aggregate"]["success_mean"],
               "per_task": {t: v["success_mean"] for t, v in info["per_task"].items()},
               "episodes": info["aggregate"]["episodes"], "eval_wall_s": time.perf_counter() - t0,
+              # Episodes read back from the journal of an evaluation cut short (mode.eval.journal):
+              # eval_wall_s then covers only the rest.
+              "resumed_episodes": info["aggregate"].get("resumed_episodes", 0),
               "router": router_sharpness(mode.MoDEPolicy.from_pretrained(folder)),
               "outcomes": [[e["task"], e["episode"], bool(e["success"])] for e in info["episodes"]],
               "machine": info["machine"], "git": git_commit()}

@@ -354,7 +354,9 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--workers", type=int, default=2, help="simulator processes")
     ev.add_argument("--episode-timeout", type=positive(float), default=600.0,
                     help="seconds before a hanging episode counts as failed")
-    ev.add_argument("--out", default=None, help="output folder (default: <policy>/eval)")
+    ev.add_argument("--out", default=None,
+                    help="output folder (default: <policy>/eval); an evaluation cut short "
+                         "resumes there from its journal of finished episodes")
     demo = sub.add_parser("demo", help="collect, train briefly, evaluate, print results")
     demo.add_argument("--out", default="mode-demo")
     demo.add_argument("--tasks", default="mt10")

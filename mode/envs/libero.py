@@ -18,6 +18,14 @@ at success or after the suite's step limit (MAX_STEPS, LIBERO's evaluation setti
 (mode.envs.libero_collect) starts instead from a layout freshly sampled from the task's placement
 regions (reset(seed, official=False)), so the official initial states stay held out.
 
+Compiled scenes are kept: robosuite rebuilds the simulator from the task's XML before every
+episode (its hard reset), and compiling that XML (meshes and their convex hulls) is most of the
+reset, while the XML is the same text every time. compiled_models() keeps the compiled MjModel
+per XML text and gives each new simulator its own copy (mj_copyModel: the episodes a fresh
+compilation gives, tested trajectory for trajectory). A LIBERO-Object reset, settling included,
+takes 0.6 s instead of 1.6 s on a 2-core AVX2 EPYC (median of 5, nothing else running), against
+2.5-4.5 s of control steps in an episode.
+
 Without cameras the simulator runs with no renderer at all (about 20x faster). The state part
 "object_states" is robosuite's object-state vector (each object's position, orientation and
 pose relative to the gripper): a state-only policy needs it to know where the objects are.
@@ -25,9 +33,13 @@ pose relative to the gripper): a state-only policy needs it to know where the ob
 
 from __future__ import annotations
 
+import contextlib
+import copy
+import hashlib
 import os
+from collections import OrderedDict
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -89,12 +101,43 @@ def state_vector(raw: dict[str, Any], state_key: str) -> np.ndarray:
                            for p in parts]).astype(np.float32)
 
 
+# sha256 of a scene's XML -> its compiled mujoco.MjModel, the most recently used last. One worker
+# runs the tasks of one suite (10 scenes, a few MB each); the bound is for long-lived processes.
+_MODELS: OrderedDict[str, Any] = OrderedDict()
+MODELS_KEPT = 16
+
+
+@contextlib.contextmanager
+def compiled_models() -> Iterator[None]:
+    """Within the block, robosuite's simulators are built from a kept compilation of their XML
+    (a copy of it: episodes never share a model an episode could modify)."""
+    import mujoco  # type: ignore[import-not-found]
+    from robosuite.utils.binding_utils import MjSim  # type: ignore[import-not-found]
+
+    def from_xml_string(cls: type, xml: str) -> Any:
+        key = hashlib.sha256(xml.encode()).hexdigest()
+        if key not in _MODELS:
+            _MODELS[key] = mujoco.MjModel.from_xml_string(xml)
+            while len(_MODELS) > MODELS_KEPT:
+                _MODELS.popitem(last=False)
+        _MODELS.move_to_end(key)
+        return cls(copy.copy(_MODELS[key]))
+
+    original = MjSim.__dict__["from_xml_string"]
+    MjSim.from_xml_string = classmethod(from_xml_string)
+    try:
+        yield
+    finally:
+        MjSim.from_xml_string = original
+
+
 class LiberoTask:
-    """One LIBERO task behind the interface of mode.eval.harness.rollout."""
+    """One LIBERO task behind the interface of mode.eval.harness.rollout. `keep_compiled=False`
+    compiles the scene's XML at every reset, as robosuite alone does (same episodes, slower)."""
 
     def __init__(self, suite: str, task_index: int, cameras: list[str] | tuple[str, ...] = (),
                  size: int = 128, state_key: str | None = "joint_states+gripper_states",
-                 max_steps: int | None = None):
+                 max_steps: int | None = None, keep_compiled: bool = True):
         benchmark = require_libero()
         from libero.libero import get_libero_path  # type: ignore[import-not-found]
         from libero.libero.envs.env_wrapper import ControlEnv  # type: ignore[import-not-found]
@@ -109,9 +152,11 @@ class LiberoTask:
         self.init_states = bench.get_task_init_states(task_index)
         bddl = Path(get_libero_path("bddl_files")) / task.problem_folder / task.bddl_file
         render = bool(cameras)
-        self.env = ControlEnv(bddl_file_name=str(bddl), camera_heights=size, camera_widths=size,
-                              use_camera_obs=render, has_offscreen_renderer=render,
-                              has_renderer=False)
+        self._compiled = compiled_models if keep_compiled else contextlib.nullcontext
+        with self._compiled():
+            self.env = ControlEnv(bddl_file_name=str(bddl), camera_heights=size,
+                                  camera_widths=size, use_camera_obs=render,
+                                  has_offscreen_renderer=render, has_renderer=False)
         self.parsed_problem = self.env.env.parsed_problem
         self.cameras, self.size, self.state_key = tuple(cameras), size, state_key
         self.max_steps = max_steps or MAX_STEPS[suite]
@@ -123,7 +168,8 @@ class LiberoTask:
         or (official=False) from a layout the simulator samples with seed layout_seed."""
         self.env.seed(int(layout_seed))
         self.layout_seed = int(layout_seed)
-        raw = self.env.reset()
+        with self._compiled():
+            raw = self.env.reset()
         if official:
             raw = self.env.set_init_state(
                 self.init_states[(layout_seed % 1000) % len(self.init_states)])

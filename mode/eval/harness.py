@@ -18,7 +18,9 @@ eval_info.json (format "mode-eval/1"):
                  "error", "video"}],
    "per_task": {task: {"success_mean", "success_std", "per_seed", "mean_length", "episodes"}},
    "per_seed": {seed: success over tasks},
-   "aggregate": {"success_mean", "success_std", "episodes", "failed_with_error", "wall_s",
+   "aggregate": {"success_mean", "success_std", "episodes", "failed_with_error",
+                 "wall_s" (this run's), "resumed_episodes" (read back from the journal of a run
+                 cut short, mode.eval.journal),
                  "step_ms_mean", "replan_ms_median", "replan_ms_p95",
                  "step_ms_p50", "step_ms_p99" (over every control step of every episode),
                  "seam_jump", "inner_jump" (means over the episodes that have them),
@@ -31,6 +33,7 @@ would collide with mode's "per_task" dict here). Both are strict JSON: no value 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import time
@@ -42,6 +45,7 @@ import numpy as np
 from ..envs.runner import EpisodePool
 from ..inference import AsyncPolicy, compile_cached
 from ..policy import MoDEPolicy
+from .journal import EpisodeJournal, fingerprint, job_key
 from .lerobot_info import lerobot_eval_info, strict_json
 from .plots import plot_success
 
@@ -230,40 +234,56 @@ def run_evaluation(factory: str, factory_args: dict[str, Any], jobs: list[dict],
                    tasks: list[str], seeds: list[int], out: Path | None, workers: int,
                    timeout_s: float, progress: bool, meta: dict[str, Any]) -> dict[str, Any]:
     """Run episode jobs ({"task", "seed", "episode", "layout_seed"[, "video"]}) in an
-    EpisodePool, record failures with their errors, summarise, and write eval_info.json."""
-    cores = os.cpu_count() or 1
-    pool = EpisodePool(factory, factory_args, workers=workers, timeout_s=timeout_s,
-                       threads_per_worker=max(1, cores // max(workers, 1)))
-    for job in jobs:
-        pool.submit(job)
+    EpisodePool, record failures with their errors, summarise, and write eval_info.json.
+    With `out`, finished episodes are journaled as they land (mode.eval.journal) and a rerun
+    of the same evaluation after an interruption runs only the episodes still missing."""
+    journal = None
+    episodes = []
+    if out is not None:
+        from ..inference.native import build_info
+        journal = EpisodeJournal(out, fingerprint(factory, factory_args, jobs, meta,
+                                                  build_info().get("commit")))
+        done = journal.done()
+        episodes = [done[job_key(j)] for j in jobs if job_key(j) in done]
+        jobs = [j for j in jobs if job_key(j) not in done]
+    resumed = len(episodes)
     bar = None
     if progress:
         from ..utils.progress import progress_bar
         bar = progress_bar(len(jobs), "eval")
     t0 = time.perf_counter()
-    episodes = []
-    with pool:
-        for _, job, result, error in pool.results():
-            record = {k: job[k] for k in ("task", "seed", "episode", "layout_seed")}
-            if result is None:
-                record.update(success=False, length=0, wall_s=None, step_ms_mean=None,
-                              replans=0, replan_ms=[], step_ms=[], replan_ms_median=None,
-                              sum_reward=None, max_reward=None, seam_jump=None,
-                              inner_jump=None, video=None)
-            else:
-                record.update(result)
-            record["error"] = error
-            episodes.append(record)
-            if bar is not None:
-                bar.update(1)
-                rate = np.mean([e["success"] for e in episodes])
-                bar.set_postfix(success=f"{rate:.2f}", refresh=False)
+    if jobs:
+        cores = os.cpu_count() or 1
+        pool = EpisodePool(factory, factory_args, workers=workers, timeout_s=timeout_s,
+                           threads_per_worker=max(1, cores // max(workers, 1)))
+        for job in jobs:
+            pool.submit(job)
+        with pool, journal or contextlib.nullcontext():
+            for _, job, result, error in pool.results():
+                record = {k: job[k] for k in ("task", "seed", "episode", "layout_seed")}
+                if result is None:
+                    record.update(success=False, length=0, wall_s=None, step_ms_mean=None,
+                                  replans=0, replan_ms=[], step_ms=[], replan_ms_median=None,
+                                  sum_reward=None, max_reward=None, seam_jump=None,
+                                  inner_jump=None, video=None)
+                else:
+                    record.update(result)
+                record["error"] = error
+                episodes.append(record)
+                if journal is not None and error is None:
+                    journal.append(record)
+                if bar is not None:
+                    bar.update(1)
+                    rate = np.mean([e["success"] for e in episodes])
+                    bar.set_postfix(success=f"{rate:.2f}", refresh=False)
     if bar is not None:
         bar.close()
     episodes.sort(key=lambda e: (e["seed"], tasks.index(e["task"]), e["episode"]))
     info = {"format": FORMAT, **meta, "tasks": tasks, "seeds": seeds,
             **summarize(episodes, tasks, seeds), "machine": machine_info()}
+    # wall_s is this run's: the resumed episodes' time was spent by the run that journaled them.
     info["aggregate"]["wall_s"] = time.perf_counter() - t0
+    info["aggregate"]["resumed_episodes"] = resumed
     for e in episodes:
         e.pop("replan_ms", None)
         e.pop("step_ms", None)
@@ -276,6 +296,7 @@ def run_evaluation(factory: str, factory_args: dict[str, Any], jobs: list[dict],
         (out / "eval_info.json").write_text(strict_json(info) + "\n")
         (out / "lerobot_eval_info.json").write_text(strict_json(lerobot) + "\n")
         info["plot"] = plot_success(info, out / "success.png")
+        journal.close(remove=True)
     return info
 
 

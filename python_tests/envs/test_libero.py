@@ -123,6 +123,34 @@ def test_libero_rollout_when_installed(tmp_path):
     assert (tmp_path / "eval" / "eval_info.json").is_file()
 
 
+def test_kept_compilations_give_the_episodes_a_fresh_compilation_gives():
+    pytest.importorskip("libero.libero")
+    from robosuite.utils.binding_utils import MjSim
+    from mode.envs import libero
+    original = MjSim.__dict__["from_xml_string"]
+    kept = libero.LiberoTask("libero_object", 1, state_key=None)
+    fresh = libero.LiberoTask("libero_object", 1, state_key=None, keep_compiled=False)
+    actions = np.random.default_rng(0).uniform(-1, 1, (25, 7))
+    # An official initial state twice (the second reset reuses the compilation a first episode's
+    # simulator ran on) and a sampled layout.
+    for seed, official in [(3, True), (3, True), (10_000_123, False)]:
+        kept.reset(seed, official)
+        fresh.reset(seed, official)
+        for a in actions:
+            raw_k, success_k, _ = kept.step(a)
+            raw_f, success_f, _ = fresh.step(a)
+        assert success_k == success_f
+        assert raw_k.keys() == raw_f.keys()
+        for key in raw_k:
+            assert np.array_equal(np.asarray(raw_k[key]), np.asarray(raw_f[key])), key
+        for sim in ("qpos", "qvel", "act", "qacc_warmstart"):
+            assert np.array_equal(getattr(kept.env.env.sim.data, sim),
+                                  getattr(fresh.env.env.sim.data, sim)), sim
+    key = next(iter(libero._MODELS))
+    assert kept.env.env.sim.model._model is not libero._MODELS[key]   # a copy, never shared
+    assert MjSim.__dict__["from_xml_string"] is original             # restored after each block
+
+
 def test_expert_goals_and_phases_without_the_simulator():
     from mode.envs.libero_expert import NoExpertError, PickPlaceExpert, goal_of
     g = goal_of({"goal_state": [["in", "milk_1", "basket_1_contain_region"]]})
