@@ -156,11 +156,13 @@ def cmd_collect(args: argparse.Namespace) -> int:
             from mode.envs.libero_collect import collect_libero
             tasks = None if args.tasks in (None, "all") else parse_indices(args.tasks)
             summary = collect_libero(args.suite, args.episodes, args.out, tasks=tasks,
-                                     cameras=cameras, size=args.size, workers=args.workers)
+                                     cameras=cameras, size=args.size, workers=args.workers,
+                                     first_attempt=args.first_attempt)
         else:
             from mode.envs.collect import collect_metaworld
             summary = collect_metaworld(args.tasks or "mt10", args.episodes, args.out,
-                                        cameras=cameras, size=args.size, workers=args.workers)
+                                        cameras=cameras, size=args.size, workers=args.workers,
+                                        first_attempt=args.first_attempt)
     except (ValueError, ImportError) as err:
         raise SystemExit(f"mode collect: {err}") from None
     for task, r in summary["tasks"].items():
@@ -317,6 +319,9 @@ def main(argv: list[str] | None = None) -> int:
     collect.add_argument("--cameras", default="", help="e.g. corner,gripperPOV (images)")
     collect.add_argument("--size", type=positive(int), default=128, help="image side (pixels)")
     collect.add_argument("--workers", type=int, default=2, help="simulator processes")
+    collect.add_argument("--first-attempt", type=int, default=0,
+                         help="seed the layouts from this attempt on: a held-out set for "
+                              "--val-data above the 3 x --episodes attempts of the training set")
     ev = sub.add_parser("eval", help="evaluate a saved policy in simulation")
     ev.add_argument("--policy", required=True, help="save_pretrained folder, or 'expert'")
     ev.add_argument("--benchmark", default="metaworld-mt10",

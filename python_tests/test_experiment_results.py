@@ -217,3 +217,31 @@ def test_precision_auto_table_from_a_paired_file():
     record["_stem"] = "x"
     text = precision.precision_table([record], {"x": {"conclusion": "same"}})
     assert "| int8 0.012, bfloat16 0.004 |" in text and text.endswith("- diag_mode_4000steps_seed0: same")
+
+
+def test_heldout_action_error_is_the_error_of_the_policys_own_chunk(tmp_path):
+    """heldout_error.errors: its action error is the masked mean squared error, in normalised
+    units, of the chunk predict_action_chunk gives from the same noise; one file measured twice
+    gives the same figures."""
+    import torch
+
+    import mode
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from policy_fixtures import make_file, tiny_policy
+    heldout = script(EXPERIMENTS / "heldout_error.py", "experiments_heldout_error")
+    path = make_file(tmp_path / "d.hdf5", n_per_task=2)
+    policy = tiny_policy(mode.DemoDataset(path, ["state"], chunk=5)).eval()
+    batch = heldout.windows(path, policy, 16)
+    got = heldout.errors(policy, batch)
+    assert got == heldout.errors(policy, heldout.windows(path, policy, 16))
+    g = torch.Generator().manual_seed(0)
+    torch.randn(batch["action"].shape, generator=g)          # the denoising noise comes first
+    start = torch.randn(batch["action"].shape, generator=g)
+    chunk = policy.predict_action_chunk(batch, noise=start)
+    norm = policy.stats.normalize_actions
+    mask = batch["action_mask"].unsqueeze(-1)
+    want = ((norm(chunk, None) - norm(batch["action"], None)) ** 2 * mask).sum() / (
+        mask.sum() * batch["action"].shape[-1])
+    assert got["action"] == pytest.approx(float(want), rel=1e-4)
+    assert got["windows"] == 16 and len(got["per_sigma"]) == policy.config.steps
+    assert all(e > 0 for e in got["per_sigma"])

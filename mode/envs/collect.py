@@ -15,7 +15,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .collection import collect_episodes
+from .collection import check_first_attempt, collect_episodes
 from .metaworld import (INSTRUCTIONS, MT50, MetaWorldTask, ScriptedExpert, policy_obs,
                         resolve_tasks)
 from .runner import EpisodePool
@@ -55,20 +55,24 @@ def make_expert_episode(cameras: list[str], size: int) -> Callable[[dict], dict]
 def collect_metaworld(tasks: str | list[str], episodes: int, out: str | Path,
                       cameras: list[str] | None = None, size: int = 128, workers: int = 2,
                       max_attempts: int = 3, timeout_s: float = 300.0,
-                      progress: bool = True) -> dict[str, Any]:
-    """Collect `episodes` successful expert demonstrations per task into `out` (HDF5).
+                      progress: bool = True, first_attempt: int = 0) -> dict[str, Any]:
+    """Collect `episodes` successful expert demonstrations per task into `out` (HDF5). Layout
+    seeds are those of attempts first_attempt, first_attempt + 1, ... of each task: a held-out set
+    starts above the attempts of the set it is held out from (at most max_attempts * episodes).
 
     Returns the report: per task, demonstrations kept, attempts and the expert's success rate."""
     names = resolve_tasks(tasks)
     if episodes < 1:
         raise ValueError(f"episodes={episodes}: must be >= 1")
+    check_first_attempt(first_attempt, episodes, max_attempts, SEEDS_PER_TASK)
     cameras = list(cameras or [])
     pool = EpisodePool("mode.envs.collect:make_expert_episode",
                        {"cameras": cameras, "size": size}, workers=workers, timeout_s=timeout_s)
-    jobs = [{"task": task, "seed": collect_seed(task, k)} for task in names
+    jobs = [{"task": task, "seed": collect_seed(task, first_attempt + k)} for task in names
             for k in range(episodes)]
     return collect_episodes(
-        pool, jobs, lambda job, attempt: {**job, "seed": collect_seed(job["task"], attempt)},
+        pool, jobs,
+        lambda job, attempt: {**job, "seed": collect_seed(job["task"], first_attempt + attempt)},
         episodes, out, max_attempts=max_attempts, progress=progress, attrs={
             "env_args": {"benchmark": "metaworld", "version": "3.1.1", "tasks": names,
                          "cameras": cameras, "image_size": size},

@@ -13,6 +13,16 @@ from ..data.hdf5 import write_demos
 from .runner import EpisodePool
 
 
+def check_first_attempt(first_attempt: int, episodes: int, max_attempts: int,
+                        seeds_per_task: int) -> None:
+    """A collection's attempts first_attempt .. first_attempt + max_attempts * episodes - 1 must
+    stay inside the task's seed range: past it they would be another task's seeds."""
+    last = first_attempt + max_attempts * episodes
+    if first_attempt < 0 or last > seeds_per_task:
+        raise ValueError(f"first_attempt={first_attempt}: attempts {first_attempt}..{last - 1} "
+                         f"must lie in [0, {seeds_per_task}) (the seeds of one task)")
+
+
 def collect_episodes(pool: EpisodePool, jobs: list[dict], retry: Callable[[dict, int], dict],
                      episodes: int, out: str | Path, attrs: dict[str, Any],
                      max_attempts: int = 3, progress: bool = True) -> dict[str, Any]:

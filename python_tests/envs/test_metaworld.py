@@ -77,6 +77,23 @@ def test_collected_episodes_replay_from_their_seed(tmp_path):
             assert success
 
 
+def test_a_held_out_collection_starts_at_its_first_attempt(tmp_path):
+    from mode.envs.collect import SEEDS_PER_TASK, collect_seed
+    import h5py
+    path = tmp_path / "held_out.hdf5"
+    collect_metaworld("reach", 2, path, workers=0, progress=False, first_attempt=500)
+    with h5py.File(path) as f:
+        seeds = sorted(int(g.attrs["seed"]) for g in f["data"].values())
+    assert seeds == [collect_seed("reach-v3", 500), collect_seed("reach-v3", 501)]
+    # 3 attempts per demonstration asked for must stay inside the task's seeds
+    with pytest.raises(ValueError, match="first_attempt=999995: attempts 999995..1000000"):
+        collect_metaworld("reach", 2, tmp_path / "x.hdf5", workers=0, progress=False,
+                          first_attempt=SEEDS_PER_TASK - 5)
+    with pytest.raises(ValueError, match="first_attempt=-1"):
+        collect_metaworld("reach", 1, tmp_path / "x.hdf5", workers=0, progress=False,
+                          first_attempt=-1)
+
+
 def _project(env: MetaWorldTask, camera: str, point: np.ndarray) -> tuple[float, float]:
     """(row, col) of a world point in the right-side-up image: the pinhole camera model, turned
     by 180 degrees when the camera's own up axis points at the floor."""
