@@ -8,7 +8,8 @@ For a run directory <runs>/<a>/<b>/ holding result.json, the prefix is "<a>_<b>"
   <prefix>_curve.json           its training curve: the losses averaged over windows of 50 steps
   <prefix>_episodes.jsonl.gz    one line per evaluation episode (task, seed, layout, success, length)
   <prefix>_long_eval_<n>.json, <prefix>_cached_eval.json, <prefix>_rtc_eval.json,
-  <prefix>_precision_auto.json, <prefix>_inference_eval.json  where the run has them
+  <prefix>_precision_auto.json, <prefix>_inference_eval.json, <prefix>_heldout.json
+                                                        where the run has them
 and copies <runs>/images/image_cost.json. Checkpoints and logs stay behind. A committed summary of
 another commit is never overwritten silently: the run is skipped (with a message) unless --replace.
 """
@@ -82,7 +83,7 @@ def collect(runs: Path, keep: Path, replace: bool = False) -> tuple[list[str], l
                 episodes_jsonl_gz(json.loads(info.read_text())))
         for extra in (*run_dir.glob("long_eval_*.json"), run_dir / "cached_eval.json",
                       run_dir / "rtc_eval.json", run_dir / "precision_auto.json",
-                      run_dir / "inference_eval.json"):
+                      run_dir / "inference_eval.json", run_dir / "evals" / "heldout.json"):
             if extra.is_file():
                 shutil.copy(extra, keep / f"{prefix}_{extra.stem}.json")
         written.append(prefix)

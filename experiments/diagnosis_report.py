@@ -2,7 +2,8 @@
 summaries (format mode-diagnosis/1): one row per run, success at each evaluated checkpoint, the
 final fit and the routers' sharpness, and the conclusion written for it in notes.toml. A library
 of report.py, which renders it as the block diagnosis_<setup>; expert_pairs.py's measurements
-(format mode-expert-pairs/1) become the block expert_pairs_<setup>.
+(format mode-expert-pairs/1) become the block expert_pairs_<setup>, heldout_error.py's
+(mode-heldout-error/1) the block heldout_<setup>.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from pathlib import Path
 
 FORMAT = "mode-diagnosis/1"
 PAIRS = "mode-expert-pairs/1"
+HELDOUT = "mode-heldout-error/1"
 
 
 def setup_of(record: dict) -> str:
@@ -118,4 +120,33 @@ def pairs_table(records: list[dict], notes: dict[str, dict]) -> str:
                 for k, v in f.items()}
         if note.get("conclusion"):
             lines.append(f"- {r['run']} at step {r['step']}: {note['conclusion']}")
+    return "\n".join(rows + ([""] + lines if lines else []))
+
+
+def heldout_records(results: Path) -> list[dict]:
+    return records_of(results, HELDOUT, "*_heldout.json")
+
+
+def heldout_table(records: list[dict], runs: list[dict], notes: dict[str, dict]) -> str:
+    """One row per measured checkpoint: the success its run's curve has there (runs: the
+    diagnosis summaries), and the denoising and sampled-chunk action errors on training windows
+    and on held-out demonstrations, with their ratio."""
+    # A run's files share its prefix: <prefix>.json (the summary) and <prefix>_heldout.json.
+    success = {(r["_stem"], c["step"]): c["success_mean"] for r in runs for c in r["curve"]}
+    rows = ["| run | step | success | denoising: train | held-out (ratio) | "
+            "action: train | held-out (ratio) |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    lines = []
+    for r in records:
+        for step, m in sorted(r["steps"].items(), key=lambda kv: int(kv[0])):
+            tr, ho = m["train"], m["held_out"]
+            won = success.get((r["_stem"].removesuffix("_heldout"), int(step)))
+            rows.append(f"| {r['run']} | {step} | {'-' if won is None else f'{won:.2f}'} | "
+                        f"{tr['denoising']:.4f} | {ho['denoising']:.4f} "
+                        f"({ho['denoising'] / tr['denoising']:.2f}x) | {tr['action']:.4f} | "
+                        f"{ho['action']:.4f} ({ho['action'] / tr['action']:.2f}x) |")
+        note = {k: v for pattern, f in notes.items() if fnmatch(r["_stem"], pattern)
+                for k, v in f.items()}
+        if note.get("conclusion"):
+            lines.append(f"- {r['run']}: {note['conclusion']}")
     return "\n".join(rows + ([""] + lines if lines else []))

@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 
 import mode
-from common import git_commit
+from common import SETUPS, git_commit
 from diagnose import checkpoint_policy
 from expert_pairs import denoising_error, write
 from mode.data import collate, open_dataset
@@ -83,9 +83,14 @@ def main(argv: list[str] | None = None) -> int:
     missing = [s for s in steps if s not in kept]
     if missing:
         raise SystemExit(f"{run}: no checkpoints at steps {missing} (kept: {kept})")
+    # The setup: from the run's summary, else its folder (runs/<setup>/<run>; mt10 at the top).
+    summary = run / "result.json"
+    setup = json.loads(summary.read_text())["setup"] if summary.is_file() else \
+        run.parent.name if run.parent.name in SETUPS else "mt10"
     target = run / "evals" / "heldout.json"
     record = json.loads(target.read_text()) if target.is_file() else {
-        "format": "mode-heldout-error/1", "run": run.name, "train_file": train_file,
+        "format": "mode-heldout-error/1", "run": run.name, "setup": setup,
+        "train_file": train_file,
         "held_out_file": str(args.held_out), "windows": args.windows, "steps": {}}
     if record["held_out_file"] != str(args.held_out) or record["windows"] != args.windows:
         raise SystemExit(f"{target} measured another held-out file or window count; move it "

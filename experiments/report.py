@@ -25,8 +25,9 @@ from fnmatch import fnmatch
 from pathlib import Path
 
 from collect_results import read_episodes
-from diagnosis_report import FORMAT as DIAGNOSIS, diagnosis_records, diagnosis_table, \
-    outcome_mismatches, pairs_records, pairs_table, records_of, setup_of
+from diagnosis_report import (FORMAT as DIAGNOSIS, diagnosis_records, diagnosis_table,
+                              heldout_records, heldout_table, outcome_mismatches, pairs_records,
+                              pairs_table, records_of, setup_of)
 from inference_eval import FORMAT as INFERENCE_EVAL, inference_table
 from mode.utils import doc_blocks
 from precision_eval import FORMAT as PRECISION_AUTO, precision_table
@@ -400,6 +401,10 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
     for setup in sorted({r["setup"] for r in pinned}):
         out[f"expert_pairs_{setup}"] = pairs_table([r for r in pinned if r["setup"] == setup],
                                                    notes())
+    heldout = heldout_records(results)
+    for setup in sorted({r["setup"] for r in heldout}):
+        out[f"heldout_{setup}"] = heldout_table([r for r in heldout if r["setup"] == setup],
+                                                diag, notes())
     rtc = records_of(results, None, RTC_FILES)
     if rtc:
         out["rtc_delay"] = rtc_table(rtc, notes())

@@ -245,3 +245,18 @@ def test_heldout_action_error_is_the_error_of_the_policys_own_chunk(tmp_path):
     assert got["action"] == pytest.approx(float(want), rel=1e-4)
     assert got["windows"] == 16 and len(got["per_sigma"]) == policy.config.steps
     assert all(e > 0 for e in got["per_sigma"])
+
+
+def test_heldout_table_joins_each_checkpoint_with_its_runs_success():
+    import diagnosis_report
+    m = lambda d, a: {"denoising": d, "action": a, "per_sigma": [d], "windows": 4}  # noqa: E731
+    record = {"run": "diag_mode_9steps_seed0", "setup": "libero_object",
+              "_stem": "lo_diag_mode_9steps_seed0_heldout",
+              "steps": {"8": {"train": m(0.02, 0.1), "held_out": m(0.03, 0.25)},
+                        "2": {"train": m(0.04, 0.2), "held_out": m(0.04, 0.2)}}}
+    run = {"_stem": "lo_diag_mode_9steps_seed0", "curve": [{"step": 8, "success_mean": 0.7}]}
+    rows = diagnosis_report.heldout_table([record], [run], {}).splitlines()
+    assert rows[2] == "| diag_mode_9steps_seed0 | 2 | - | 0.0400 | 0.0400 (1.00x) | 0.2000 | " \
+                      "0.2000 (1.00x) |"
+    assert rows[3] == "| diag_mode_9steps_seed0 | 8 | 0.70 | 0.0200 | 0.0300 (1.50x) | 0.1000 | " \
+                      "0.2500 (2.50x) |"
