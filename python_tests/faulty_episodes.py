@@ -36,8 +36,9 @@ def make_stuck():
     time.sleep(3600)       # as a factory waiting on a lock or a device that never frees
 
 
-def make_scored(marks: str):
-    """Episodes whose outcome is a function of the layout seed, each run leaving a file in `marks`
+def make_scored(marks: str, policy: str | None = None):
+    """Episodes whose outcome is a function of the layout seed (`policy`, a folder, is only
+    fingerprinted by the evaluation journal), each run leaving a file in `marks`
     (which episodes actually ran); the file `marks`/interrupt makes episode 3 of the task it names
     (of any task when empty) raise KeyboardInterrupt once, as a process stopped mid-evaluation."""
     from pathlib import Path

@@ -31,10 +31,11 @@ def job_key(job: dict) -> tuple:
 
 
 def _folder_digest(folder: Path) -> dict[str, str]:
-    """sha256 of every file of a policy folder (a few MB): retrained weights in the same folder
-    give another fingerprint."""
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    """sha256 of each file of a policy folder (config, weights, statistics: a few MB), so that
+    retrained weights in the same folder give another fingerprint. Its top level only: the
+    evaluation's own output may be a subfolder (mode eval's default <policy>/eval)."""
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.iterdir()) if p.is_file()}
 
 
 def fingerprint(factory: str, factory_args: dict[str, Any], jobs: list[dict],

@@ -16,8 +16,9 @@ JOBS = [{"task": t, "seed": 0, "episode": k, "layout_seed": 100 * i + k}
 META = {"benchmark": "toy", "policy": None, "agent": "scored"}
 
 
-def evaluate(out, marks, meta=META):
-    return run_evaluation("faulty_episodes:make_scored", {"marks": str(marks)},
+def evaluate(out, marks, meta=META, policy=None):
+    args = {"marks": str(marks)} | ({"policy": str(policy)} if policy else {})
+    return run_evaluation("faulty_episodes:make_scored", args,
                           [dict(j) for j in JOBS], TASKS, [0], out, workers=0, timeout_s=60.0,
                           progress=False, meta=meta)
 
@@ -26,13 +27,13 @@ def ran(marks) -> set[str]:
     return {p.name for p in marks.glob("ran-*")}
 
 
-def interrupted(tmp_path):
+def interrupted(tmp_path, out=None, policy=None):
     """An evaluation stopped at task a's episode 3: its journal holds episodes 0-2 of task a."""
-    out, marks = tmp_path / "out", tmp_path / "marks"
+    out, marks = out or tmp_path / "out", tmp_path / "marks"
     marks.mkdir()
     (marks / "interrupt").touch()
     with pytest.raises(KeyboardInterrupt):
-        evaluate(out, marks)
+        evaluate(out, marks, policy=policy)
     for p in marks.glob("ran-*"):
         p.unlink()
     return out, marks
@@ -86,3 +87,22 @@ def test_a_line_torn_by_a_kill_is_skipped_and_the_next_record_starts_a_new_line(
     assert info["aggregate"]["resumed_episodes"] == 8
     assert [(e["task"], e["episode"]) for e in info["episodes"]] == \
         [(t, k) for t in TASKS for k in range(5)]
+
+
+def test_a_journal_inside_its_policy_folder_resumes_and_new_weights_start_over(tmp_path):
+    """mode eval's default output is <policy>/eval: the journal growing there is not part of the
+    policy's fingerprint, while changed weights are."""
+    policy = tmp_path / "policy"
+    policy.mkdir()
+    (policy / "model.safetensors").write_bytes(b"weights v1")
+    out, marks = interrupted(tmp_path, out=policy / "eval", policy=policy)
+    info = evaluate(out, marks, policy=policy)
+    assert info["aggregate"]["resumed_episodes"] == 3
+
+    (marks / "interrupt").touch()
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(out, marks, policy=policy)
+    (policy / "model.safetensors").write_bytes(b"weights v2")        # retrained in place
+    info = evaluate(out, marks, policy=policy)
+    assert info["aggregate"]["resumed_episodes"] == 0
+    assert list(out.glob(f"{JOURNAL}.stale-*"))
