@@ -5,6 +5,7 @@ imports none of them.
 
 from __future__ import annotations
 
+import json
 import subprocess
 from pathlib import Path
 from typing import NamedTuple
@@ -101,6 +102,15 @@ def setup_dir(setup: str, out: str | None) -> Path:
     were written), experiments/runs/<setup> for the others."""
     runs = Path(__file__).parent / "runs"
     return Path(out) if out else runs if setup == "mt10" else runs / setup
+
+
+def run_setup(run: Path) -> str:
+    """A run directory's setup: from its summary once it has one, else from where it lies
+    (runs/<setup>/<run>, the mt10 runs at the top of runs/: setup_dir)."""
+    summary = run / "result.json"
+    if summary.is_file():
+        return json.loads(summary.read_text())["setup"]
+    return run.parent.name if run.parent.name in SETUPS else "mt10"
 
 
 DEFAULT_STEPS = 1500

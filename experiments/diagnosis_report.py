@@ -22,6 +22,12 @@ def setup_of(record: dict) -> str:
     return record.get("setup", "mt10")      # the first runs were written before there were setups
 
 
+def note_of(stem: str, notes: dict[str, dict]) -> dict:
+    """The notes.toml fields of a result file: those of every entry whose stem or glob of stems
+    matches it, later entries over earlier."""
+    return {k: v for pattern, f in notes.items() if fnmatch(stem, pattern) for k, v in f.items()}
+
+
 def records_of(results: Path, fmt: str | None, pattern: str = "*.json") -> list[dict]:
     """The committed files matching `pattern`, of format `fmt` (None: any), each with its file
     stem (what notes.toml names)."""
@@ -76,8 +82,7 @@ def diagnosis_table(records: list[dict], notes: dict[str, dict]) -> str:
         router = r["curve"][-1].get("router")
         sharp = f"{statistics.mean(router['max_prob']):.2f}" if router else "(dense)"
         per_step = r.get("train_s_per_step")
-        note = {k: v for pattern, f in notes.items() if fnmatch(r["_stem"], pattern)
-                for k, v in f.items()}
+        note = note_of(r["_stem"], notes)
         timing = "-" if per_step is None or note.get("timing") == "not comparable" else \
             f"{per_step:.2f}"
         rows.append(f"| {r['variant']} (seed {r['seed']}) | {r['demos_per_task']} | {r['steps']} | "
@@ -116,8 +121,7 @@ def pairs_table(records: list[dict], notes: dict[str, dict]) -> str:
                     f"{r['best']}: {best['mean']:.4f} ({ratio(best):.2f}x) | "
                     f"{r['worst']}: {worst['mean']:.4f} ({ratio(worst):.2f}x) | {first} | "
                     f"{last} | {sim} |")
-        note = {k: v for pattern, f in notes.items() if fnmatch(r["_stem"], pattern)
-                for k, v in f.items()}
+        note = note_of(r["_stem"], notes)
         if note.get("conclusion"):
             lines.append(f"- {r['run']} at step {r['step']}: {note['conclusion']}")
     return "\n".join(rows + ([""] + lines if lines else []))
@@ -145,8 +149,7 @@ def heldout_table(records: list[dict], runs: list[dict], notes: dict[str, dict])
                         f"{tr['denoising']:.4f} | {ho['denoising']:.4f} "
                         f"({ho['denoising'] / tr['denoising']:.2f}x) | {tr['action']:.4f} | "
                         f"{ho['action']:.4f} ({ho['action'] / tr['action']:.2f}x) |")
-        note = {k: v for pattern, f in notes.items() if fnmatch(r["_stem"], pattern)
-                for k, v in f.items()}
+        note = note_of(r["_stem"], notes)
         if note.get("conclusion"):
             lines.append(f"- {r['run']}: {note['conclusion']}")
     return "\n".join(rows + ([""] + lines if lines else []))

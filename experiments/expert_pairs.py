@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 
 import mode
-from common import SETUPS, check_episodes, evaluate_setup, git_commit
+from common import SETUPS, check_episodes, evaluate_setup, git_commit, run_setup
 from diagnose import checkpoint_policy
 from mode.data import collate, open_dataset
 from mode.diffusion import get_sigmas
@@ -81,8 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     run = args.run
     resolved = json.loads((run / "resolved_config.json").read_text())
-    setup = json.loads((run / "result.json").read_text())["setup"] \
-        if (run / "result.json").is_file() else "libero_object"
+    setup = run_setup(run)
     folder = checkpoint_policy(run / "checkpoints" / f"step_{args.step:08d}", raw=False)
     policy = mode.MoDEPolicy.from_pretrained(folder)
     cfg = policy.config

@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 
 import mode
-from common import SETUPS, git_commit
+from common import git_commit, run_setup
 from diagnose import checkpoint_policy
 from expert_pairs import denoising_error, write
 from mode.data import collate, open_dataset
@@ -83,10 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     missing = [s for s in steps if s not in kept]
     if missing:
         raise SystemExit(f"{run}: no checkpoints at steps {missing} (kept: {kept})")
-    # The setup: from the run's summary, else its folder (runs/<setup>/<run>; mt10 at the top).
-    summary = run / "result.json"
-    setup = json.loads(summary.read_text())["setup"] if summary.is_file() else \
-        run.parent.name if run.parent.name in SETUPS else "mt10"
+    setup = run_setup(run)
     target = run / "evals" / "heldout.json"
     record = json.loads(target.read_text()) if target.is_file() else {
         "format": "mode-heldout-error/1", "run": run.name, "setup": setup,

@@ -21,13 +21,12 @@ import json
 import statistics
 import sys
 import tomllib
-from fnmatch import fnmatch
 from pathlib import Path
 
 from collect_results import read_episodes
 from diagnosis_report import (FORMAT as DIAGNOSIS, diagnosis_records, diagnosis_table,
-                              heldout_records, heldout_table, outcome_mismatches, pairs_records,
-                              pairs_table, records_of, setup_of)
+                              heldout_records, heldout_table, note_of, outcome_mismatches,
+                              pairs_records, pairs_table, records_of, setup_of)
 from inference_eval import FORMAT as INFERENCE_EVAL, inference_table
 from mode.utils import doc_blocks
 from precision_eval import FORMAT as PRECISION_AUTO, precision_table
@@ -59,8 +58,7 @@ def summaries(results: Path) -> list[dict]:
     out = []
     for r in records_of(results, None, "*.json"):
         if "steps_done" in r and r.get("format") != DIAGNOSIS:
-            fields = {k: v for pattern, f in ann.items() if fnmatch(r["_stem"], pattern)
-                      for k, v in f.items()}
+            fields = note_of(r["_stem"], ann)
             out.append({**r, **{f"_{k}": v for k, v in fields.items()}})
     return out
 
