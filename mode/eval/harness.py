@@ -45,7 +45,7 @@ import numpy as np
 from ..envs.runner import EpisodePool
 from ..inference import AsyncPolicy, compile_cached
 from ..policy import MoDEPolicy
-from .journal import EpisodeJournal, fingerprint, job_key
+from .journal import JOB_KEYS, EpisodeJournal, fingerprint, job_key
 from .lerobot_info import lerobot_eval_info, strict_json
 from .plots import plot_success
 
@@ -260,7 +260,7 @@ def run_evaluation(factory: str, factory_args: dict[str, Any], jobs: list[dict],
             pool.submit(job)
         with pool, journal or contextlib.nullcontext():
             for _, job, result, error in pool.results():
-                record = {k: job[k] for k in ("task", "seed", "episode", "layout_seed")}
+                record = {k: job[k] for k in JOB_KEYS}
                 if result is None:
                     record.update(success=False, length=0, wall_s=None, step_ms_mean=None,
                                   replans=0, replan_ms=[], step_ms=[], replan_ms_median=None,

@@ -25,9 +25,12 @@ JOURNAL = "episodes.journal.jsonl"
 FORMAT = "mode-eval-journal/1"
 
 
+# What identifies an episode within one evaluation (and what its record copies from its job).
+JOB_KEYS = ("task", "seed", "episode", "layout_seed")
+
+
 def job_key(job: dict) -> tuple:
-    """What identifies an episode within one evaluation."""
-    return (job["task"], job["seed"], job["episode"], job["layout_seed"])
+    return tuple(job[k] for k in JOB_KEYS)
 
 
 def _folder_digest(folder: Path) -> dict[str, str]:
