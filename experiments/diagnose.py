@@ -44,6 +44,10 @@ VARIANTS: dict[str, tuple[str, dict, int]] = {
     "dense_active": ("dense_active", {}, 50),
     "mode_25demos": ("mode", {}, 25),
     "dense_active_25demos": ("dense_active", {}, 25),
+    # Twice the demonstrations at the same steps: the failures of the 50-demonstration runs are
+    # imprecise grasps and carries (failures_*.json), which more layouts may cure.
+    "mode_100demos": ("mode", {}, 100),
+    "dense_active_100demos": ("dense_active", {}, 100),
     "mode_task_table": ("mode", {"goal_encoder": "task-table"}, 50),
     "dense_active_task_table": ("dense_active", {"goal_encoder": "task-table"}, 50),
     "mode_topk_routing": ("mode", {"router_sampling": "topk"}, 50),
