@@ -29,25 +29,27 @@ HERE = Path(__file__).parent
 
 
 def classify(info: dict) -> dict:
-    """Per task and overall: episodes per class, and which objects the wrong-object episodes
-    lifted first; every episode as [task, episode, class, first object lifted]."""
+    """Per task and overall: episodes per class (the harness's own counts, eval_info's per-task
+    and aggregate "outcomes"), and which objects the wrong-object episodes lifted first; every
+    episode as [task, episode, class, first object lifted]."""
     episodes = info["episodes"]
     missing = [(e["task"], e["episode"]) for e in episodes if not e.get("outcome")]
     if missing:
         raise SystemExit(f"{len(missing)} episodes have no outcome class (first: {missing[0]}): "
                          "the setup's tasks must be LIBERO pick-and-place tasks")
+
+    def padded(counts: dict[str, int]) -> dict[str, int]:
+        return {c: counts.get(c, 0) for c in CLASSES}
     per_task: dict[str, dict] = {}
-    for task in sorted({e["task"] for e in episodes}):
+    for task, summary in sorted(info["per_task"].items()):
         mine = [e for e in episodes if e["task"] == task]
-        classes = Counter(e["outcome"]["class"] for e in mine)
         per_task[task] = {
-            "episodes": len(mine), "goal_object": mine[0]["outcome"]["goal_object"],
-            "classes": {c: classes.get(c, 0) for c in CLASSES},
+            "episodes": summary["episodes"], "goal_object": mine[0]["outcome"]["goal_object"],
+            "classes": padded(summary["outcomes"]),
             "wrong_first": dict(Counter(e["outcome"]["first_lifted"] for e in mine
                                         if e["outcome"]["class"] == "wrong_object"))}
-    total = Counter(e["outcome"]["class"] for e in episodes)
-    return {"episodes": len(episodes), "classes": {c: total.get(c, 0) for c in CLASSES},
-            "per_task": per_task,
+    return {"episodes": info["aggregate"]["episodes"],
+            "classes": padded(info["aggregate"]["outcomes"]), "per_task": per_task,
             "outcomes": [[e["task"], e["episode"], e["outcome"]["class"],
                           e["outcome"]["first_lifted"]] for e in episodes]}
 

@@ -310,18 +310,21 @@ def test_checkpoint_policy_is_rewritten_by_another_package_version(tmp_path):
 
 
 def test_failure_classes_count_each_task_and_name_the_objects_lifted():
-    """experiments/failure_classes.py: per task, the episodes of each class add up to the
-    episodes; the wrong-object column names what was lifted first; an episode with no class
-    (a task that is not pick-and-place) is refused."""
+    """experiments/failure_classes.py on the harness's summary of hand-made episodes: per
+    task, the episodes of each class add up to the episodes; the wrong-object column names what
+    was lifted first; an episode with no class (a task that is not pick-and-place) is refused."""
     import failure_classes
+    from mode.eval.harness import summarize
 
     def ep(task, k, kind, first=None, goal="milk_1"):
-        return {"task": task, "episode": k, "success": kind == "success",
+        return {"task": task, "episode": k, "seed": 0, "length": 10, "error": None,
+                "success": kind == "success",
                 "outcome": {"class": kind, "first_lifted": first, "goal_object": goal}}
-    info = {"episodes": [ep("milk", 0, "success", "milk_1"), ep("milk", 1, "wrong_object", "butter_1"),
-                         ep("milk", 2, "wrong_object", "butter_1"), ep("milk", 3, "not_lifted"),
-                         ep("soup", 0, "dropped", "soup_1", "soup_1"),
-                         ep("soup", 1, "wrong_object", "milk_1", "soup_1")]}
+    episodes = [ep("milk", 0, "success", "milk_1"), ep("milk", 1, "wrong_object", "butter_1"),
+                ep("milk", 2, "wrong_object", "butter_1"), ep("milk", 3, "not_lifted"),
+                ep("soup", 0, "dropped", "soup_1", "soup_1"),
+                ep("soup", 1, "wrong_object", "milk_1", "soup_1")]
+    info = {"episodes": episodes, **summarize(episodes, ["milk", "soup"], [0])}
     got = failure_classes.classify(info)
     assert got["classes"] == {"success": 1, "wrong_object": 3, "dropped": 1, "not_lifted": 1}
     milk = got["per_task"]["milk"]
