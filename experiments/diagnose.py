@@ -65,6 +65,9 @@ VARIANTS: dict[str, tuple[str, dict, int]] = {
     # Real-time chunking trained with clean prefixes of up to 4 actions: issue 31's trained
     # runner for async_eval.py delay on LIBERO-Object.
     "mode_rtc4": ("mode", {"rtc_prefix_steps": 4}, 50),
+    # The same with the prefix fed at the clean-data scale (MoDEConfig.rtc_prefix_input): under
+    # c_in(sigma) it reaches the network at 1/160 of that scale at sigma_max.
+    "mode_rtc4_clean": ("mode", {"rtc_prefix_steps": 4, "rtc_prefix_input": "clean"}, 50),
 }
 TRAIN = {"batch_size": 128, "lr": 3e-4, "warmup_frac": 0.05, "hold_frac": 0.15, "ema_max": 0.999,
          "log_every": 50, "keep_last": 0}

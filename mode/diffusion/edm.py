@@ -60,8 +60,20 @@ class EDM:
         """x [B, chunk, A] noisy actions, sigma [B] -> (D(x; sigma) [B, chunk, A], model output)."""
         sigma = sigma.to(x.dtype).reshape(-1)
         c_skip, c_out, c_in, c_noise = (c.view(-1, 1, 1) for c in self.scalings(sigma))
-        out = model(c_in * x, c_noise.view(-1), cond, generator=generator)
+        out = model(self.model_input(model, x, c_in, cond), c_noise.view(-1), cond,
+                    generator=generator)
         return c_skip * x + c_out * out.out.to(x.dtype), out
+
+    def model_input(self, model: Any, x: Tensor, c_in: Tensor, cond: dict[str, Tensor]
+                    ) -> Tensor:
+        """The network's action input: c_in x, except a flagged clean prefix (cond["prefix"])
+        of a denoiser trained with MoDEConfig.rtc_prefix_input = "clean", which enters at the
+        clean-data scale 1 / sigma_data whatever the sigma."""
+        if "prefix" not in cond or \
+                getattr(getattr(model, "cfg", None), "rtc_prefix_input", "c_in") != "clean":
+            return c_in * x
+        flagged = cond["prefix"].to(x.device).unsqueeze(-1) > 0                 # [B, chunk, 1]
+        return torch.where(flagged, x / self.sigma_data, c_in * x)
 
     def sample_sigma(self, n: int, generator: "torch.Generator | BatchDraws | None" = None,
                      device: torch.device | str | None = None) -> Tensor:
@@ -122,7 +134,8 @@ class EDM:
             keep = 1 - prefix
         c_skip, c_out, c_in, c_noise = (c.view(-1, 1, 1) for c in self.scalings(sigma))
         target = (actions - c_skip * x) / c_out
-        out = model(c_in * x, c_noise.view(-1), cond, generator=draws)
+        out = model(self.model_input(model, x, c_in, cond), c_noise.view(-1), cond,
+                    generator=draws)
         sq = (out.out.float() - target.float()).pow(2)                 # [B, chunk, A]
         if dim_mask is None:
             err = sq.mean(dim=-1)                                       # [B, chunk]

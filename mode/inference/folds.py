@@ -70,9 +70,13 @@ class CachedDenoiser(nn.Module):
         self.act_dtype = act_dtype
         S = table.steps
         sigma = table.sigmas[:S].to(next(model.parameters()).dtype)
-        c_skip, c_out, c_in, c_noise = EDM.for_model(model).scalings(sigma)
+        edm = EDM.for_model(model)
+        c_skip, c_out, c_in, c_noise = edm.scalings(sigma)
         # Python floats: the per-step scalings are constants of the compiled program.
         self.scalings = [(float(c_skip[i]), float(c_out[i]), float(c_in[i])) for i in range(S)]
+        # The input scale of a flagged clean prefix (MoDEConfig.rtc_prefix_input), None: c_in.
+        clean = getattr(model.cfg, "rtc_prefix_input", "c_in") == "clean"
+        self.prefix_scale = 1.0 / edm.sigma_data if clean else None
         with torch.no_grad():
             e = model.noise_emb(c_noise)                               # [S, D]
         self.folds = fold_layers(model, e)
@@ -124,7 +128,10 @@ class CachedDenoiser(nn.Module):
         prefix (the trained form of real-time chunking, mode.diffusion.rtc)."""
         cfg = self.cfg
         c_skip, c_out, c_in = self.scalings[step]
-        act = self.linear((c_in * x).to(self.act_dtype), "action", threads)
+        xin = c_in * x
+        if prefix and self.prefix_scale is not None:
+            xin[:, :prefix] = self.prefix_scale * x[:, :prefix]
+        act = self.linear(xin.to(self.act_dtype), "action", threads)
         parts = [cond_tokens, act + self.action_pos(prefix)]
         if cfg.has_noise_token:
             parts.insert(0, self.noise_token[step].expand(x.shape[0], 1, -1))
@@ -237,6 +244,13 @@ class NativeCachedDenoiser(CachedDenoiser):
             return super().forward(x, cond_tokens, step, threads, prefix)
         if prefix not in self.prefix_steps:
             self.prefix_steps[prefix] = self.make_step(prefix)
+        if prefix and self.prefix_scale is not None:
+            # The native step scales every action by c_in: the clean prefix goes in pre-scaled
+            # to reach the network at prefix_scale. Its rows of D are then not D(x) (the
+            # skip term sees the pre-scaled rows), which is harmless: the trained form pins
+            # the prefix after every step (Inpaint.apply), so those rows are never read.
+            x = x.clone()
+            x[:, :prefix] *= self.prefix_scale / self.scalings[step][2]
         return self.prefix_steps[prefix](x, cond_tokens, step, threads)
 
     def blocks(self, h: Tensor, step: int, threads: int | None) -> Tensor:

@@ -27,6 +27,7 @@ NOISE_EMBEDDINGS = ("affine", "fourier")
 BLOCK_STYLES = ("prenorm", "authors")
 LB_PROBS = ("softmax", "topk")
 ROUTER_NETS = ("mlp", "linear")
+RTC_PREFIX_INPUTS = ("c_in", "clean")
 
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper's CALVIN / LIBERO model (hyperparameter table of the appendix).
@@ -94,6 +95,11 @@ class MoDEConfig(TokenLayout):
     d ~ U{0..rtc_prefix_steps} actions per sample, marks its tokens with a learned flag
     embedding and leaves them out of the loss; at inference the previous chunk's first d
     remaining actions are that prefix (mode.diffusion.rtc). Routing stays noise-only."""
+    rtc_prefix_input: str = "c_in"
+    """How a flagged clean prefix enters the network: "c_in" scales it by c_in(sigma) like the
+    noisy actions (at sigma_max = 80 a clean action reaches the network at 1/160 of its scale
+    at sigma = 0), "clean" by c_in(0) = 1 / sigma_data at every sigma (the scale of clean
+    data, which the prefix is)."""
 
     def __post_init__(self) -> None:
         def fail(name: str, why: str) -> None:
@@ -106,6 +112,8 @@ class MoDEConfig(TokenLayout):
         if self.rtc_prefix_steps >= self.action_horizon:
             fail("rtc_prefix_steps", f"must be < action_horizon={self.action_horizon} (a "
                  "chunk needs actions left to predict)")
+        if self.rtc_prefix_input not in RTC_PREFIX_INPUTS:
+            fail("rtc_prefix_input", f"must be one of {RTC_PREFIX_INPUTS}")
         if not isinstance(self.shared_expert, bool):
             fail("shared_expert", "must be a bool")
         for name, allowed in (("routing", ROUTINGS), ("router", ROUTER_NETS),

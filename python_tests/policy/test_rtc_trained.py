@@ -1,6 +1,7 @@
 """Real-time chunking trained with prefixes (MoDEConfig.rtc_prefix_steps, mode.diffusion.rtc): the
 loss sees a clean flagged prefix of d ~ U{0..P} actions and skips it, the policy continues a
-previous chunk exactly, the cached path equals PyTorch with the flag, routes ignore it."""
+previous chunk exactly, the cached path equals PyTorch with the flag, routes ignore it; the
+prefix enters at c_in(sigma) or at the clean scale 1 / sigma_data (MoDEConfig.rtc_prefix_input)."""
 
 import pytest
 import torch
@@ -28,9 +29,10 @@ def prefix_policy(dataset, prefix_steps=2, **fields):
 class Recorder(torch.nn.Module):
     """A denoiser stand-in: outputs zeros and keeps what it was given."""
 
-    def __init__(self, prefix_steps):
+    def __init__(self, prefix_steps, prefix_input="c_in"):
         super().__init__()
-        self.cfg = type("Cfg", (), {"rtc_prefix_steps": prefix_steps, "lb_weight": 0.0})()
+        self.cfg = type("Cfg", (), {"rtc_prefix_steps": prefix_steps, "lb_weight": 0.0,
+                                    "rtc_prefix_input": prefix_input})()
 
     def forward(self, x, c_noise, cond, generator=None):
         self.seen = (x, c_noise, cond)
@@ -51,6 +53,7 @@ def test_the_loss_sees_a_clean_flagged_prefix_and_skips_it():
     assert freq.shape == (3,) and (freq - 1 / 3).abs().max() < 0.03
     # The prefix enters clean (c_in * a), the rest noisy; recover x from the scalings.
     sigma = (4 * c_noise).exp()
+    assert sigma.max() > 10 and sigma.min() < 0.1            # the draws span the schedule
     c_skip, c_out, c_in, _ = (c.view(-1, 1, 1) for c in edm.scalings(sigma))
     x = x_in / c_in
     flagged = prefix.bool()
@@ -62,6 +65,29 @@ def test_the_loss_sees_a_clean_flagged_prefix_and_skips_it():
     torch.testing.assert_close(loss, (target_sq * keep).sum() / (B * H), rtol=1e-4, atol=0)
     torch.testing.assert_close(info["mse"], (target_sq * keep).sum() / keep.sum(), rtol=1e-4,
                                atol=0)
+
+
+def test_a_clean_input_prefix_enters_at_the_clean_data_scale_at_every_sigma():
+    """rtc_prefix_input = "clean": the flagged prefix reaches the network as a / sigma_data
+    (2 a for sigma_data 0.5) at every sigma, the noisy steps as c_in(sigma) x; the loss the
+    same function of x as with "c_in" (the same draws give the same x)."""
+    edm, B, H, A = EDM(), 400, 5, 2
+    actions = torch.randn(B, H, A)
+    model = Recorder(prefix_steps=2, prefix_input="clean")
+    loss, _ = edm.loss(model, actions, {}, generator=torch.Generator().manual_seed(0))
+    x_in, c_noise, cond = model.seen
+    flagged = cond["prefix"].bool()
+    torch.testing.assert_close(x_in[flagged], 2 * actions[flagged], atol=1e-5, rtol=1e-5)
+    plain = Recorder(prefix_steps=2)
+    loss_c, _ = edm.loss(plain, actions, {}, generator=torch.Generator().manual_seed(0))
+    x_c, _, cond_c = plain.seen
+    assert torch.equal(cond_c["prefix"], cond["prefix"])
+    torch.testing.assert_close(x_in[~flagged], x_c[~flagged])
+    sigma = (4 * c_noise).exp()
+    c_in = edm.scalings(sigma)[2].view(-1, 1, 1).expand(B, H, 1)
+    # Under "c_in" the same prefix is c_in * a (a / 80 at inference's sigma_max).
+    torch.testing.assert_close(x_c[flagged], (c_in * actions)[flagged], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(loss, loss_c)      # the zero output's loss skips the prefix
 
 
 def test_training_reaches_the_flag_embedding(dataset):
@@ -97,9 +123,11 @@ def test_a_prefix_trained_policy_continues_the_previous_chunk(dataset):
                                     prev_chunk_left_over=left)
 
 
+@pytest.mark.parametrize("prefix_input", ["c_in", "clean"])
 @pytest.mark.parametrize("backend", ["native", "torch"])
-def test_cached_path_equals_pytorch_with_a_flagged_prefix(dataset, backend):
+def test_cached_path_equals_pytorch_with_a_flagged_prefix(dataset, backend, prefix_input):
     policy = prefix_policy(dataset)
+    policy.model.cfg.rtc_prefix_input = prefix_input
     obs = obs_batch(dataset, [3, 60, 90])
     left = torch.randn(3, 4, 3) * 0.3
     noise = torch.randn(3, 5, 3)
@@ -112,6 +140,11 @@ def test_cached_path_equals_pytorch_with_a_flagged_prefix(dataset, backend):
         torch.testing.assert_close(got, ref, atol=1e-4, rtol=1e-4)
     if backend == "native":
         assert sorted(fast.fast.denoiser.prefix_steps) == [0, 1, 2]   # one step per length
+    # The two inputs give different chunks from the same weights (the scale reaches the net).
+    policy.model.cfg.rtc_prefix_input = "c_in" if prefix_input == "clean" else "clean"
+    other = policy.predict_action_chunk(obs, noise=noise, inference_delay=2,
+                                        prev_chunk_left_over=left)
+    assert (other[:, 2:] - got[:, 2:]).abs().max() > 1e-3
 
 
 def test_the_flag_changes_no_route(dataset):
@@ -144,6 +177,8 @@ def test_bad_prefix_settings_are_refused(dataset):
         tiny_policy(dataset, model_overrides={"rtc_prefix_steps": 5})
     with pytest.raises(ValueError, match="rtc_prefix_steps=-1"):
         tiny_policy(dataset, model_overrides={"rtc_prefix_steps": -1})
+    with pytest.raises(ValueError, match="rtc_prefix_input='noisy': must be one of"):
+        tiny_policy(dataset, model_overrides={"rtc_prefix_steps": 2, "rtc_prefix_input": "noisy"})
     with pytest.raises(ValueError, match="PolicyConfig.rtc='trained': needs a denoiser trained"):
         tiny_policy(dataset, rtc="trained")
     with pytest.raises(ValueError, match="PolicyConfig.rtc='guided'"):
