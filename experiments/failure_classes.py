@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 from collections import Counter
 from pathlib import Path
@@ -40,6 +41,14 @@ def classify(info: dict) -> dict:
 
     def padded(counts: dict[str, int]) -> dict[str, int]:
         return {c: counts.get(c, 0) for c in CLASSES}
+
+    def closest(mine: list[dict]) -> float | None:
+        """The median closest lifted approach to the container of the dropped episodes (None:
+        no dropped episode, or an evaluation from before the tracker measured it)."""
+        d = [e["outcome"].get("closest_carry_m") for e in mine
+             if e["outcome"]["class"] == "dropped"]
+        d = [x for x in d if x is not None]
+        return float(statistics.median(d)) if d else None
     per_task: dict[str, dict] = {}
     for task, summary in sorted(info["per_task"].items()):
         mine = [e for e in episodes if e["task"] == task]
@@ -47,9 +56,11 @@ def classify(info: dict) -> dict:
             "episodes": summary["episodes"], "goal_object": mine[0]["outcome"]["goal_object"],
             "classes": padded(summary["outcomes"]),
             "wrong_first": dict(Counter(e["outcome"]["first_lifted"] for e in mine
-                                        if e["outcome"]["class"] == "wrong_object"))}
+                                        if e["outcome"]["class"] == "wrong_object")),
+            "dropped_closest_m": closest(mine)}
     return {"episodes": info["aggregate"]["episodes"],
             "classes": padded(info["aggregate"]["outcomes"]), "per_task": per_task,
+            "dropped_closest_m": closest(episodes),
             "outcomes": [[e["task"], e["episode"], e["outcome"]["class"],
                           e["outcome"]["first_lifted"]] for e in episodes]}
 
@@ -63,8 +74,9 @@ def failure_table(records: list[dict], notes: dict[str, dict] | None = None) -> 
         out += [f"`{r['policy']}` ({r['episodes']} episodes, {r['episodes_per_task']} per task; "
                 f"{m['cpu']}, {m.get('kernel_isa', '?')} kernels, package "
                 f"{m.get('mode_commit', r['git'])[:7]}):", "",
-                "| task | success | wrong object | dropped | not lifted | wrong object lifted first |",
-                "| --- | ---: | ---: | ---: | ---: | --- |"]
+                "| task | success | wrong object | dropped | dropped: closest to target (cm, median) "
+                "| not lifted | wrong object lifted first |",
+                "| --- | ---: | ---: | ---: | ---: | ---: | --- |"]
         short = short_names(sorted(r["per_task"]))
         rows = [(short[k], v) for k, v in r["per_task"].items()] + \
             [("all", {**r, "wrong_first": {}})]
@@ -72,8 +84,10 @@ def failure_table(records: list[dict], notes: dict[str, dict] | None = None) -> 
             c, n = t["classes"], t["episodes"]
             first = ", ".join(f"{o} {k}" for o, k in sorted(t["wrong_first"].items(),
                                                                key=lambda x: -x[1]))
+            near = t.get("dropped_closest_m")
             out.append(f"| {task} | {c['success'] / n:.2f} | {c['wrong_object']} | "
-                       f"{c['dropped']} | {c['not_lifted']} | {first or '-'} |")
+                       f"{c['dropped']} | {'-' if near is None else f'{100 * near:.1f}'} | "
+                       f"{c['not_lifted']} | {first or '-'} |")
         conclusion = note_of(r["_stem"], notes).get("conclusion")
         if conclusion:
             out += ["", f"- {conclusion}"]

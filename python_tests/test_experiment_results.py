@@ -316,17 +316,23 @@ def test_failure_classes_count_each_task_and_name_the_objects_lifted():
     import failure_classes
     from mode.eval.harness import summarize
 
-    def ep(task, k, kind, first=None, goal="milk_1"):
+    def ep(task, k, kind, first=None, goal="milk_1", closest=None):
         return {"task": task, "episode": k, "seed": 0, "length": 10, "error": None,
                 "success": kind == "success",
-                "outcome": {"class": kind, "first_lifted": first, "goal_object": goal}}
-    episodes = [ep("milk", 0, "success", "milk_1"), ep("milk", 1, "wrong_object", "butter_1"),
+                "outcome": {"class": kind, "first_lifted": first, "goal_object": goal,
+                            "closest_carry_m": closest}}
+    episodes = [ep("milk", 0, "success", "milk_1", closest=0.0),
+                ep("milk", 1, "wrong_object", "butter_1", closest=0.02),
                 ep("milk", 2, "wrong_object", "butter_1"), ep("milk", 3, "not_lifted"),
-                ep("soup", 0, "dropped", "soup_1", "soup_1"),
-                ep("soup", 1, "wrong_object", "milk_1", "soup_1")]
+                ep("soup", 0, "dropped", "soup_1", "soup_1", closest=0.07),
+                ep("soup", 1, "wrong_object", "milk_1", "soup_1"),
+                ep("soup", 2, "dropped", "soup_1", "soup_1", closest=0.09)]
     info = {"episodes": episodes, **summarize(episodes, ["milk", "soup"], [0])}
     got = failure_classes.classify(info)
-    assert got["classes"] == {"success": 1, "wrong_object": 3, "dropped": 1, "not_lifted": 1}
+    assert got["classes"] == {"success": 1, "wrong_object": 3, "dropped": 2, "not_lifted": 1}
+    # The dropped episodes' closest approach: soup's two (7 and 9 cm), none for milk.
+    assert got["per_task"]["soup"]["dropped_closest_m"] == pytest.approx(0.08)
+    assert got["per_task"]["milk"]["dropped_closest_m"] is None
     milk = got["per_task"]["milk"]
     assert milk["classes"] == {"success": 1, "wrong_object": 2, "dropped": 0, "not_lifted": 1}
     assert milk["wrong_first"] == {"butter_1": 2} and milk["goal_object"] == "milk_1"
@@ -334,9 +340,10 @@ def test_failure_classes_count_each_task_and_name_the_objects_lifted():
     record = {**got, "_stem": "failures_x", "policy": "checkpoints/x", "episodes_per_task": 2,
               "machine": {"cpu": "CPU"}, "git": "abcdef0123"}
     table = failure_classes.failure_table([record], {"failures_x": {"conclusion": "Said."}})
-    assert "| milk | 0.25 | 2 | 0 | 1 | butter_1 2 |" in table and "CPU, ? kernels, package abcdef0" in table
-    assert "| soup | 0.00 | 1 | 1 | 0 | milk_1 1 |" in table
-    assert "| all | 0.17 | 3 | 1 | 1 | - |" in table and "- Said." in table
+    assert "| milk | 0.25 | 2 | 0 | - | 1 | butter_1 2 |" in table
+    assert "CPU, ? kernels, package abcdef0" in table
+    assert "| soup | 0.00 | 1 | 2 | 8.0 | 0 | milk_1 1 |" in table
+    assert "| all | 0.14 | 3 | 2 | 8.0 | 1 | - |" in table and "- Said." in table
     info["episodes"][0]["outcome"] = None
     with pytest.raises(SystemExit, match="no outcome class"):
         failure_classes.classify(info)

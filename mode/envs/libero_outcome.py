@@ -14,6 +14,9 @@ Classes of an episode:
   not_lifted    no object was lifted (the approach or the grasp failed)
 An object counts as lifted when its origin rose LIFT_M above where it rested after the reset;
 the container (the basket, a plate) is left out, as it is what the object goes into.
+A dropped episode also says how close the goal's object came to the container while lifted
+(closest_carry_m, horizontal): near zero, it was over the container and missed on the way
+down; a few centimetres, it was let go short of it; far, it fell on the way.
 """
 
 from __future__ import annotations
@@ -33,8 +36,9 @@ class LiftTracker:
     def __init__(self, objects: list[str], goal_object: str, target: str):
         if goal_object not in objects:
             raise ValueError(f"goal object {goal_object!r} is not among the scene's {objects}")
-        self.goal_object = goal_object
+        self.goal_object, self.target = goal_object, target
         self.objects = [o for o in objects if o != target]
+        self.closest: float | None = None
         self.start: dict[str, np.ndarray] = {}
         self.rise: dict[str, float] = {}
         self.first_lifted: str | None = None
@@ -47,6 +51,7 @@ class LiftTracker:
                       for o in self.objects}
         self.rise = {o: 0.0 for o in self.objects}
         self.first_lifted = None
+        self.closest = None
         self.last = dict(self.start)
 
     def update(self, raw: dict[str, Any]) -> None:
@@ -56,6 +61,10 @@ class LiftTracker:
             self.rise[o] = max(self.rise[o], float(pos[2] - self.start[o][2]))
             if self.first_lifted is None and self.rise[o] > LIFT_M:
                 self.first_lifted = o
+        goal, where = self.last[self.goal_object], raw.get(f"{self.target}_pos")
+        if where is not None and goal[2] - self.start[self.goal_object][2] > LIFT_M:
+            d = float(np.linalg.norm(goal[:2] - np.asarray(where, dtype=np.float64)[:2]))
+            self.closest = d if self.closest is None else min(self.closest, d)
 
     def outcome(self, success: bool) -> dict[str, Any]:
         """The episode's class (CLASSES) and what it is read from."""
@@ -72,5 +81,6 @@ class LiftTracker:
             kind = "not_lifted"
         return {"class": kind, "goal_object": self.goal_object, "lifted": lifted,
                 "first_lifted": self.first_lifted, "moved": moved,
-                "goal_rise_m": round(self.rise[self.goal_object], 4)}
+                "goal_rise_m": round(self.rise[self.goal_object], 4),
+                "closest_carry_m": None if self.closest is None else round(self.closest, 4)}
 

@@ -256,11 +256,21 @@ def test_lift_tracker_classes_without_the_simulator():
     dropped = episode({"milk_1": LIFT_M + 0.01})
     assert dropped["class"] == "dropped" and dropped["lifted"] == ["milk_1"]
     assert dropped["goal_rise_m"] == pytest.approx(LIFT_M + 0.01)
+    # Lifted only at the middle frame (rise above LIFT_M), 0.3 from the basket there.
+    assert dropped["closest_carry_m"] == pytest.approx(0.3)
+    assert episode({})["closest_carry_m"] is None                      # never lifted
     wrong = episode({"butter_1": 0.1, "milk_1": 0.1})
     assert wrong["class"] == "wrong_object" and wrong["first_lifted"] == "milk_1"
     assert episode({"butter_1": LIFT_M - 0.01})["class"] == "not_lifted"
     assert episode({"milk_1": 0.2}, success=True)["class"] == "success"
     assert episode({}, shift=0.05)["moved"] == ["butter_1"]
+    # Carried over the basket (y 0.3) and let go 4 cm short of it: the closest lifted approach.
+    tracker = LiftTracker(["milk_1", "butter_1", "basket_1"], "milk_1", "basket_1")
+    tracker.reset({k: np.array(v) for k, v in at.items()})
+    for y, z in ((0.0, 0.2), (0.2, 0.25), (0.26, 0.2), (0.3, 0.07), (0.3, 0.07)):
+        tracker.update({**{k: np.array(v) for k, v in at.items()},
+                        "milk_1_pos": np.array([0.0, y, z])})
+    assert tracker.outcome(False)["closest_carry_m"] == pytest.approx(0.04)
     with pytest.raises(ValueError, match="not among the scene"):
         LiftTracker(["butter_1"], "milk_1", "basket_1")
     tracker = LiftTracker(["milk_1", "basket_1"], "milk_1", "basket_1")
