@@ -66,14 +66,20 @@ SETUPS: dict[str, Setup] = {
 }
 
 
-def collect_setup(setup: str, demos: int, data: Path, workers: int) -> None:
-    """The setup's scripted-expert demonstrations, `demos` per task, into `data`."""
+def collect_setup(setup: str, demos: int, data: Path, workers: int,
+                  action_noise: float = 0.0) -> None:
+    """The setup's scripted-expert demonstrations, `demos` per task, into `data`
+    (action_noise > 0: LIBERO's perturbed execution, mode.envs.libero_collect)."""
     s = SETUPS[setup]
     if s.benchmark == "metaworld":
+        if action_noise:
+            raise ValueError(f"action_noise={action_noise}: only LIBERO collection perturbs "
+                             f"its expert, and {setup} is a Meta-World setup")
         collect_metaworld(s.tasks, demos, data, cameras=s.cameras, workers=workers)
     else:
         from mode.envs.libero_collect import collect_libero
-        collect_libero(s.benchmark, demos, data, cameras=s.cameras, workers=workers)
+        collect_libero(s.benchmark, demos, data, cameras=s.cameras, workers=workers,
+                       action_noise=action_noise)
 
 
 def evaluate_setup(setup: str, policy: Path, tasks: str | list[str], episodes: int, seed: int,

@@ -68,24 +68,40 @@ VARIANTS: dict[str, tuple[str, dict, int]] = {
     # The same with the prefix fed at the clean-data scale (MoDEConfig.rtc_prefix_input): under
     # c_in(sigma) it reaches the network at 1/160 of that scale at sigma_max.
     "mode_rtc4_clean": ("mode", {"rtc_prefix_steps": 4, "rtc_prefix_input": "clean"}, 50),
+    # Demonstrations collected with perturbed execution (DART, mode.envs.libero_collect): the
+    # policies' rollouts leave the expert's path (a higher carry, a slower grasp) and then err
+    # where the data never went; these data go there, labelled with the expert's corrections.
+    "mode_dart": ("mode", {"action_noise": 0.1}, 50),
+    "dense_active_dart": ("dense_active", {"action_noise": 0.1}, 50),
 }
+# Overrides that choose the demonstrations, not the training or the model.
+DATA_KEYS = {"action_noise"}
 TRAIN = {"batch_size": 128, "lr": 3e-4, "warmup_frac": 0.05, "hold_frac": 0.15, "ema_max": 0.999,
          "log_every": 50, "keep_last": 0}
 
 
-def demos_file(setup: str, demos: int, out: Path, workers: int) -> Path:
-    """<out>/<setup>_<demos>.hdf5: collected once; a smaller count is the first `demos`
-    demonstrations of each task of a larger file when one exists (the same expert's episodes)."""
-    path = out / f"{setup}_{demos}.hdf5"
+def demos_file(setup: str, demos: int, out: Path, workers: int, action_noise: float = 0.0
+               ) -> Path:
+    """<out>/<setup>_<demos>.hdf5 (perturbed execution: <setup>_<demos>_dart<noise>.hdf5):
+    collected once; a smaller count is the first `demos` demonstrations of each task of a
+    larger file of the same kind when one exists (the same expert's episodes)."""
+    tag = f"_dart{action_noise:g}" if action_noise else ""
+    path = out / f"{setup}_{demos}{tag}.hdf5"
     if path.is_file():
         return path
-    larger = sorted((int(p.stem.rsplit("_", 1)[1]), p) for p in out.glob(f"{setup}_*.hdf5")
-                    if p.stem.rsplit("_", 1)[1].isdigit() and int(p.stem.rsplit("_", 1)[1]) > demos)
+    counts = {p: p.stem[len(setup) + 1:len(p.stem) - len(tag)]
+              for p in out.glob(f"{setup}_*{tag}.hdf5")}
+    larger = sorted((int(n), p) for p, n in counts.items() if n.isdigit() and int(n) > demos)
     if not larger:
-        collect_setup(setup, demos, path, workers)
+        collect_setup(setup, demos, path, workers, action_noise=action_noise)
         return path
     subset(larger[0][1], path, demos)
     return path
+
+
+def data_options(variant: str) -> dict:
+    """The collection settings of a variant's demonstrations (DATA_KEYS of its overrides)."""
+    return {k: v for k, v in VARIANTS[variant][1].items() if k in DATA_KEYS}
 
 
 def subset(src: Path, dst: Path, per_task: int) -> None:
@@ -199,7 +215,7 @@ def train(variant: str, setup: str, data: Path, run_dir: Path, steps: int, ckpt_
     train_keys = {"lr", "warmup_frac", "hold_frac", "batch_size"}
     overrides = {**TRAIN, **{k: v for k, v in extra.items() if k in train_keys},
                  "steps": steps, "ckpt_every": ckpt_every, "seed": seed}
-    model = {k: v for k, v in extra.items() if k not in train_keys}
+    model = {k: v for k, v in extra.items() if k not in train_keys | DATA_KEYS}
     prepared = prepare(run, setup, data, run_dir, {**overrides, **model})
     trainer = Trainer(prepared.policy, prepared.dataset, prepared.train_config, run_dir)
     latest = trainer.latest_checkpoint()
@@ -247,7 +263,7 @@ def run_variant(variant: str, args: argparse.Namespace, out: Path) -> dict:
     run_dir = out / f"diag_{variant}_{args.steps}steps_seed{args.seed}"
     if (run_dir / "result.json").is_file():
         return json.loads((run_dir / "result.json").read_text())
-    data = demos_file(args.setup, demos, out, args.workers)
+    data = demos_file(args.setup, demos, out, args.workers, **data_options(variant))
     timing = train(variant, args.setup, data, run_dir, args.steps, args.ckpt_every, args.seed)
     compiled = compiled_eval(variant)
     steps = sorted({s for s in args.eval_steps if s <= args.steps} | {args.steps})
@@ -309,8 +325,9 @@ def main(argv: list[str] | None = None) -> int:
     out = setup_dir(args.setup, args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.collect_only:
-        for demos in sorted({VARIANTS[n][2] for n in names}, reverse=True):
-            print(demos_file(args.setup, demos, out, args.workers), flush=True)
+        files = {(VARIANTS[n][2], tuple(sorted(data_options(n).items()))) for n in names}
+        for demos, options in sorted(files, reverse=True):
+            print(demos_file(args.setup, demos, out, args.workers, **dict(options)), flush=True)
         return 0
     for name in names:
         if args.eval_ahead:

@@ -157,8 +157,12 @@ def cmd_collect(args: argparse.Namespace) -> int:
             tasks = None if args.tasks in (None, "all") else parse_indices(args.tasks)
             summary = collect_libero(args.suite, args.episodes, args.out, tasks=tasks,
                                      cameras=cameras, size=args.size, workers=args.workers,
-                                     first_attempt=args.first_attempt)
+                                     first_attempt=args.first_attempt,
+                                     action_noise=args.action_noise,
+                                     noise_correlation=args.noise_correlation)
         else:
+            if args.action_noise:
+                raise ValueError("--action-noise: only LIBERO collection perturbs its expert")
             from mode.envs.collect import collect_metaworld
             summary = collect_metaworld(args.tasks or "mt10", args.episodes, args.out,
                                         cameras=cameras, size=args.size, workers=args.workers,
@@ -322,6 +326,11 @@ def main(argv: list[str] | None = None) -> int:
     collect.add_argument("--first-attempt", type=int, default=0,
                          help="seed the layouts from this attempt on: a held-out set for "
                               "--val-data above the 3 x --episodes attempts of the training set")
+    collect.add_argument("--action-noise", type=float, default=0.0,
+                         help="LIBERO: execute the expert's arm actions with AR(1) noise of this "
+                              "std (DART; the clean actions are recorded)")
+    collect.add_argument("--noise-correlation", type=float, default=0.9,
+                         help="with --action-noise: the noise's step-to-step correlation")
     ev = sub.add_parser("eval", help="evaluate a saved policy in simulation")
     ev.add_argument("--policy", required=True, help="save_pretrained folder, or 'expert'")
     ev.add_argument("--benchmark", default="metaworld-mt10",

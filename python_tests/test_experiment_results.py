@@ -388,8 +388,8 @@ def test_collect_only_makes_each_demonstration_file_once_largest_first(tmp_path,
     diagnose = script(EXPERIMENTS / "diagnose.py", "experiments_diagnose_collect")
     calls = []
 
-    def collect(setup, demos, path, workers):
-        calls.append(("collect", setup, demos, path.name, workers))
+    def collect(setup, demos, path, workers, action_noise=0.0):
+        calls.append(("collect", setup, demos, path.name, workers, action_noise))
         path.write_bytes(b"")
 
     def subset(src, dst, per_task):
@@ -400,7 +400,24 @@ def test_collect_only_makes_each_demonstration_file_once_largest_first(tmp_path,
     argv = ["--setup", "mt10", "--variants", "mode_25demos,mode,dense_active_25demos",
             "--collect-only", "--workers", "2", "--out", str(tmp_path)]
     assert diagnose.main(argv) == 0
-    assert calls == [("collect", "mt10", 50, "mt10_50.hdf5", 2),
+    assert calls == [("collect", "mt10", 50, "mt10_50.hdf5", 2, 0.0),
                      ("subset", "mt10_50.hdf5", "mt10_25.hdf5", 25)]
     assert diagnose.main(argv) == 0 and len(calls) == 2
     assert not (tmp_path / "diag_mode_15000steps_seed0").exists()      # nothing trained
+    # Perturbed-execution variants have a file of their own, never a subset of the clean ones
+    # (nor clean ones of theirs), collected once for both twins.
+    calls.clear()
+    argv = ["--setup", "libero_object", "--variants", "mode_dart,dense_active_dart,mode",
+            "--collect-only", "--workers", "2", "--out", str(tmp_path)]
+    (tmp_path / "libero_object_100.hdf5").write_bytes(b"")
+    assert diagnose.main(argv) == 0
+    assert calls == [("collect", "libero_object", 50, "libero_object_50_dart0.1.hdf5", 2, 0.1),
+                     ("subset", "libero_object_100.hdf5", "libero_object_50.hdf5", 50)]
+    (tmp_path / "libero_object_100_dart0.1.hdf5").write_bytes(b"")
+    calls.clear()
+    assert diagnose.demos_file("libero_object", 25, tmp_path, 2, action_noise=0.1).name == \
+        "libero_object_25_dart0.1.hdf5"           # from the smallest larger file of its kind
+    assert calls == [("subset", "libero_object_50_dart0.1.hdf5", "libero_object_25_dart0.1.hdf5",
+                      25)]
+    assert diagnose.data_options("mode_dart") == {"action_noise": 0.1}
+    assert diagnose.data_options("mode") == {}

@@ -296,3 +296,52 @@ def test_an_expert_sent_to_another_object_is_a_wrong_object_episode():
     outcome = task.episode_outcome()
     assert outcome["class"] == "wrong_object" and outcome["first_lifted"] == other
     assert goal.obj not in outcome["lifted"] and outcome["goal_object"] == goal.obj
+
+
+def test_arm_noise_is_a_stationary_correlated_process_that_spares_the_gripper():
+    """mode.envs.libero_collect.ArmNoise: the noise has the asked std and step-to-step
+    correlation (AR(1), measured over a long run), the perturbed action stays in [-1, 1], the
+    gripper command is untouched, and bad settings are refused."""
+    from mode.envs.libero_collect import ArmNoise
+    noise = ArmNoise(0.1, 0.9, np.random.default_rng(0))
+    action = np.array([0.0, 0.95, -0.2, 0.0, 0.0, 0.0, 1.0])
+    draws = []
+    for _ in range(20000):
+        draws.append(noise.n.copy())
+        out = noise.perturb(action)
+        assert out[6] == 1.0 and np.all(np.abs(out[:6]) <= 1.0)
+    n = np.array(draws)
+    assert n.std(0) == pytest.approx(np.full(6, 0.1), rel=0.08)
+    lag1 = [np.corrcoef(n[:-1, d], n[1:, d])[0, 1] for d in range(6)]
+    assert np.allclose(lag1, 0.9, atol=0.02)
+    np.testing.assert_array_equal(action, [0.0, 0.95, -0.2, 0.0, 0.0, 0.0, 1.0])   # not in place
+    with pytest.raises(ValueError, match="action_noise=-0.1"):
+        ArmNoise(-0.1, 0.9, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="noise_correlation=1.0"):
+        ArmNoise(0.1, 1.0, np.random.default_rng(0))
+
+
+def test_perturbed_collection_leaves_the_path_and_records_the_experts_actions(tmp_path):
+    """collect_libero(action_noise=...): the same layout seed, executed with noise, visits other
+    states than the clean run; the recorded actions are the expert's (gripper exactly +-1, arm
+    within [-1, 1]; the noise never reaches the file), and the file says how it was made."""
+    pytest.importorskip("libero.libero")
+    from mode.envs.libero_collect import collect_libero
+    from mode.data.hdf5 import demo_names
+    clean, noisy = tmp_path / "clean.hdf5", tmp_path / "noisy.hdf5"
+    collect_libero("libero_object", 1, clean, tasks=[0], workers=0, progress=False)
+    collect_libero("libero_object", 1, noisy, tasks=[0], workers=0, progress=False,
+                   action_noise=0.1)
+    with h5py.File(clean) as f, h5py.File(noisy) as g:
+        (a,), (b,) = demo_names(f), demo_names(g)
+        assert f["data"][a].attrs["seed"] == g["data"][b].attrs["seed"]   # the same layout
+        ee_a, ee_b = f["data"][a]["obs"]["ee_states"][:, :3], g["data"][b]["obs"]["ee_states"][:, :3]
+        n = min(len(ee_a), len(ee_b))
+        assert np.abs(ee_a[:n] - ee_b[:n]).max() > 0.01              # the arm left the path
+        acts = g["data"][b]["actions"][:]
+        assert set(np.unique(acts[:, 6])) <= {-1.0, 1.0} and np.abs(acts[:, :6]).max() <= 1.0
+        args = json.loads(g["data"].attrs["env_args"])
+        assert args["action_noise"] == 0.1 and args["noise_correlation"] == 0.9
+    with pytest.raises(ValueError, match="noise_correlation=1.5"):
+        collect_libero("libero_object", 1, tmp_path / "x.hdf5", tasks=[0], workers=0,
+                       progress=False, action_noise=0.1, noise_correlation=1.5)
