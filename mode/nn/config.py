@@ -112,15 +112,14 @@ class MoDEConfig(TokenLayout):
         if self.rtc_prefix_steps >= self.action_horizon:
             fail("rtc_prefix_steps", f"must be < action_horizon={self.action_horizon} (a "
                  "chunk needs actions left to predict)")
-        if self.rtc_prefix_input not in RTC_PREFIX_INPUTS:
-            fail("rtc_prefix_input", f"must be one of {RTC_PREFIX_INPUTS}")
         if not isinstance(self.shared_expert, bool):
             fail("shared_expert", "must be a bool")
         for name, allowed in (("routing", ROUTINGS), ("router", ROUTER_NETS),
                               ("router_sampling", ROUTER_SAMPLING),
                               ("noise_conditioning", NOISE_CONDITIONING),
                               ("noise_embedding", NOISE_EMBEDDINGS),
-                              ("block_style", BLOCK_STYLES), ("lb_probs", LB_PROBS)):
+                              ("block_style", BLOCK_STYLES), ("lb_probs", LB_PROBS),
+                              ("rtc_prefix_input", RTC_PREFIX_INPUTS)):
             if getattr(self, name) not in allowed:
                 fail(name, f"must be one of {allowed}")
         check_finite_numbers(self, ("lb_weight", "router_init_std", "attn_dropout",
