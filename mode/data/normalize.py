@@ -174,6 +174,13 @@ class NormStats:
         lo, hi = self._row(self.action_min, member, a), self._row(self.action_max, member, a)
         return (a + 1) / 2 * (hi - lo).clamp_min(MIN_RANGE) + lo
 
+    def action_midpoint(self, member: Member = None) -> Tensor:
+        """[A] ([B, A] for a mixture's [B] members): the middle of each action dimension's
+        range, the point snap_actions rounds at."""
+        like = self.action_min.new_empty(1, 1)
+        return (self._row(self.action_min, member, like) +
+                self._row(self.action_max, member, like)) / 2
+
     def snap_actions(self, a: Tensor, dims: list[int], member: Member = None) -> Tensor:
         """Un-normalised actions with each dimension in `dims` set to the nearer end of its
         range (a gripper that the demonstrations only open or close: a diffusion sample near a

@@ -122,6 +122,10 @@ class AsyncPolicy:
                              f"n_action_steps <= chunk ({lead} + {n} > {T})")
         if join not in JOINS:
             raise ValueError(f"join={join!r}: must be one of {JOINS}")
+        if getattr(cfg, "replan_on_switch", None):
+            raise ValueError(f"replan_on_switch={cfg.replan_on_switch}: replanning when an action "
+                             "switches is the synchronous action queue's (select_action); "
+                             "AsyncPolicy computes its chunks ahead; clear it in the config")
         if on_late not in ON_LATE:
             raise ValueError(f"on_late={on_late!r}: must be one of {ON_LATE}")
         if join == "blend" and (not isint(overlap) or overlap < 1 or lead + n + overlap > T):

@@ -233,6 +233,7 @@ class CachedPolicy(ActionQueue):
         self.policy = policy
         self.fast = fast
         self.n_action_steps = policy.config.n_action_steps
+        self.replan_dims = tuple(policy.config.replan_on_switch)
         self.reset()
 
     def __repr__(self) -> str:
@@ -242,6 +243,10 @@ class CachedPolicy(ActionQueue):
     def config(self) -> Any:
         """The policy's configuration (its sampling settings, chunk and action sizes)."""
         return self.policy.config
+
+    def switch_midpoint(self, obs: dict[str, Any]) -> Tensor:
+        """The policy's (ActionQueue's replan_on_switch)."""
+        return self.policy.switch_midpoint(obs)
 
     def supports_rtc(self) -> bool:
         """Real-time chunking on the cached path, in the policy's form (see MoDEPolicy)."""

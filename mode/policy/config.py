@@ -55,6 +55,16 @@ class PolicyConfig(DictConfig):
     """Action dimensions the demonstrations only ever set to their minimum or maximum (a
     gripper's open / close): predictions are snapped to the nearer of the two, after
     un-normalising (NormStats.snap_actions). Empty: every dimension as sampled."""
+    replan_on_switch: list[int] = field(default_factory=list)
+    """Action dimensions that switch something (a gripper's open / close): when the next queued
+    action would put one of them on the other side of its range's midpoint than the action
+    executed last, the action queue drops the rest of the chunk and replans from the current
+    observation, then executes the new chunk from its first action, whatever it says: a
+    switch runs only as the first action of a chunk computed on the current observation. A
+    queued action was decided from an observation up to n_action_steps steps old; a close
+    decided that early lands where the arm was expected to be, not where it is. Empty (the default):
+    every chunk runs its n_action_steps actions, as in the paper. The synchronous action queue
+    only (select_action); AsyncPolicy refuses it."""
     shift_pad: int = 4
     """DrQ random-shift padding in training (0 disables)."""
     rtc: str = "auto"
@@ -116,12 +126,13 @@ class PolicyConfig(DictConfig):
             fail("resnet_depth", "must be 18 or 50")
         if self.goal == "state" and self.state_key is None:
             fail("goal", "goal='state' needs a state_key")
-        dims = self.binary_actions
-        if (not isinstance(dims, list) or any(isinstance(d, bool) or not isinstance(d, int)
-                                              for d in dims)
-                or len(set(dims)) != len(dims) or any(not 0 <= d < self.action_dim for d in dims)):
-            fail("binary_actions", f"must be a list of distinct action dimensions in "
-                 f"[0, action_dim={self.action_dim})")
+        for name in ("binary_actions", "replan_on_switch"):
+            dims = getattr(self, name)
+            if (not isinstance(dims, list) or any(isinstance(d, bool) or not isinstance(d, int)
+                                                  for d in dims) or len(set(dims)) != len(dims)
+                    or any(not 0 <= d < self.action_dim for d in dims)):
+                fail(name, f"must be a list of distinct action dimensions in "
+                     f"[0, action_dim={self.action_dim})")
         if not 1 <= self.n_action_steps <= self.model.action_horizon:
             fail("n_action_steps", f"must be in [1, action_horizon={self.model.action_horizon}]")
         m = self.model

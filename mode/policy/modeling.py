@@ -58,6 +58,7 @@ class MoDEPolicy(ActionQueue, nn.Module):
                 # Frozen and not part of the state dict: it is rebuilt from its own package.
                 object.__setattr__(self, "text_encoder", FrozenTextEncoder(config.goal_encoder))
         self.n_action_steps = config.n_action_steps
+        self.replan_dims = tuple(config.replan_on_switch)
         self.reset()
 
     def _check_stats(self, stats: NormStats) -> None:
@@ -176,6 +177,10 @@ class MoDEPolicy(ActionQueue, nn.Module):
 
     def _member(self, obs: dict[str, Any]) -> Tensor | None:
         return torch.as_tensor(obs["dataset_id"]) if self.stats.is_mixture else None
+
+    def switch_midpoint(self, obs: dict[str, Any]) -> Tensor:
+        """The middle of each action dimension's range (ActionQueue's replan_on_switch)."""
+        return self.stats.action_midpoint(self._member(obs))
 
     def _state(self, obs: dict[str, Any], key: str) -> Tensor:
         x = obs[key]

@@ -280,3 +280,96 @@ def test_binary_actions_survive_save_and_load(dataset, tmp_path):
     policy = tiny_policy(dataset, binary_actions=[0, 2])
     policy.save_pretrained(tmp_path / "p")
     assert mode.MoDEPolicy.from_pretrained(tmp_path / "p").config.binary_actions == [0, 2]
+
+
+def scripted(policy, chunks):
+    """Make policy.predict_action_chunk return `chunks` in turn, recording each call's state."""
+    calls = []
+
+    def predict(obs, noise=None):
+        calls.append(obs["observation.state"].clone())
+        return chunks[len(calls) - 1]
+    policy.predict_action_chunk = predict
+    return calls
+
+
+def gripper_chunk(values, batch=None):
+    """[5, 3] (or [B, 5, 3]) actions whose last dimension takes `values`, the rest distinct."""
+    c = torch.stack([torch.tensor([0.1 * i, -0.1 * i, v]) for i, v in enumerate(values)])
+    return c if batch is None else c.expand(batch, -1, -1).clone()
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_replan_on_switch_replans_from_the_current_observation_when_the_gripper_switches(
+        dataset, compiled):
+    torch.manual_seed(0)
+    policy = tiny_policy(dataset, replan_on_switch=[2])
+    if compiled:
+        policy = mode.compile_cached(policy, precision="float32")
+    stats = policy.policy.stats if compiled else policy.stats
+    lo, hi = float(stats.action_min[2]), float(stats.action_max[2])
+    first = gripper_chunk([lo, lo, hi, hi, hi])          # a close decided two steps ahead
+    second = gripper_chunk([lo, hi, hi, hi, hi])        # fresh: wait one step (then a stale close)
+    third = gripper_chunk([hi, hi, lo, lo, lo])         # fresh: close now; then a stale open
+    fourth = gripper_chunk([lo, lo, lo, lo, lo])
+    calls = scripted(policy, [first, second, third, fourth])
+    policy.reset()
+    obs = [obs_batch(dataset, [i])["observation.state"][0] for i in range(8)]
+    got, seams = [], []
+    for i in range(7):
+        got.append(policy.select_action({"observation.state": obs[i], "task": TASKS[0]}))
+        seams.append(policy.seam)
+    # A switch runs only as the first action of a chunk computed on the current observation.
+    expected = [first[0], first[1], second[0], third[0], third[1], fourth[0], fourth[1]]
+    for g, e in zip(got, expected):
+        assert torch.equal(g, e)
+    assert seams == [False, False, True, True, False, True, False]
+    assert policy.switch_replans == 3 and len(calls) == 4
+    # Each replan read the observation of its own step.
+    assert [torch.equal(c, obs[i]) for c, i in zip(calls, (0, 2, 3, 5))] == [True] * 4
+    policy.reset()
+    assert policy.switch_replans == 0
+
+
+def test_without_replan_on_switch_the_whole_chunk_runs(dataset):
+    policy = tiny_policy(dataset)
+    lo, hi = float(policy.stats.action_min[2]), float(policy.stats.action_max[2])
+    chunk = gripper_chunk([lo, hi, lo, hi, lo])
+    calls = scripted(policy, [chunk, chunk])
+    obs = {"observation.state": obs_batch(dataset, [0])["observation.state"][0], "task": TASKS[0]}
+    got = torch.stack([policy.select_action(obs) for _ in range(5)])
+    assert torch.equal(got, chunk) and len(calls) == 1 and policy.switch_replans == 0
+
+
+def test_replan_on_switch_in_one_sample_of_a_batch_replans_all(dataset):
+    policy = tiny_policy(dataset, replan_on_switch=[2])
+    lo, hi = float(policy.stats.action_min[2]), float(policy.stats.action_max[2])
+    first = gripper_chunk([lo, lo, lo, lo, lo], batch=2)
+    first[1, 1, 2] = hi                                   # sample 1 switches at step 1
+    second = gripper_chunk([lo, lo, lo, lo, lo], batch=2)
+    calls = scripted(policy, [first, second])
+    obs = obs_batch(dataset, [0, 1])
+    a0, a1 = policy.select_action(obs), policy.select_action(obs)
+    assert torch.equal(a0, first[:, 0]) and torch.equal(a1, second[:, 0]) and len(calls) == 2
+
+
+def test_replan_on_switch_is_validated_saved_and_refused_by_async_policy(dataset, tmp_path):
+    for dims in ([3], [-1], [2, 2], [True]):
+        with pytest.raises(ValueError, match=r"PolicyConfig.replan_on_switch=.*distinct"):
+            tiny_policy(dataset, replan_on_switch=dims)
+    policy = tiny_policy(dataset, replan_on_switch=[2])
+    policy.save_pretrained(tmp_path / "p")
+    loaded = mode.MoDEPolicy.from_pretrained(tmp_path / "p")
+    assert loaded.config.replan_on_switch == [2] and loaded.replan_dims == (2,)
+    with pytest.raises(ValueError, match="replan_on_switch=.*synchronous action queue"):
+        mode.AsyncPolicy(loaded)
+
+
+def test_action_midpoint_by_hand_for_one_dataset_and_a_mixture():
+    one = mode.NormStats(torch.tensor([-1.0, 0.0, 2.0]), torch.tensor([1.0, 4.0, 3.0]))
+    assert one.action_midpoint().tolist() == [0.0, 2.0, 2.5]
+    mix = mode.NormStats.stack([one, mode.NormStats(torch.tensor([0.0, -2.0]),
+                                                     torch.tensor([2.0, 0.0]))])
+    assert mix.action_midpoint(1).tolist() == [1.0, -1.0, 0.0]     # padded with [-1, 1]
+    assert mix.action_midpoint(torch.tensor([1, 0])).tolist() == [[1.0, -1.0, 0.0],
+                                                                 [0.0, 2.0, 2.5]]
