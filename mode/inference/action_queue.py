@@ -12,18 +12,20 @@ from torch import Tensor
 class ActionQueue:
     """select_action over predicted chunks: executes n_action_steps actions, then replans.
 
-    Subclasses set `n_action_steps` and `replan_dims` (PolicyConfig.replan_on_switch; may be
-    empty) and implement predict_action_chunk and, when replan_dims is not empty,
-    switch_midpoint."""
+    Subclasses set `n_action_steps`, `replan_dims` and `switch_age` (PolicyConfig's
+    replan_on_switch, may be empty, and replan_switch_age) and implement predict_action_chunk
+    and, when replan_dims is not empty, switch_midpoint."""
 
     n_action_steps: int
     replan_dims: tuple[int, ...] = ()
+    switch_age: int = 0
 
     def reset(self) -> None:
         """Forget the queued actions (call between episodes)."""
         self._queue: deque[Tensor] = deque()
         self._started = False
         self._last: Tensor | None = None
+        self._index = 0                  # the next queued action's index in its chunk
         self.seam = False
         self.switch_replans = 0          # replans forced by replan_dims since the reset
 
@@ -31,10 +33,10 @@ class ActionQueue:
     def select_action(self, obs: dict[str, Any]) -> Tensor:
         """[B, action_dim] ([action_dim] for an unbatched observation): the next action of the
         current chunk; replans when the queue empties, or early when the next queued action
-        switches one of `replan_dims` (see PolicyConfig.replan_on_switch; in a batch, a switch
-        in any sample replans all). `seam` says whether this action is the first of a new chunk
+        switches one of `replan_dims` and comes later than index `switch_age` of its chunk (see
+        PolicyConfig.replan_on_switch; in a batch, a switch in any sample replans all). `seam` says whether this action is the first of a new chunk
         after an action of another (a chunk boundary the robot crosses)."""
-        if self._queue and self.replan_dims and self._last is not None and \
+        if self._queue and self.replan_dims and self._index > self.switch_age and \
                 self._switches(self._last, self._queue[0], obs):
             self._queue.clear()
             self.switch_replans += 1
@@ -42,7 +44,9 @@ class ActionQueue:
         if not self._queue:
             chunk = self.predict_action_chunk(obs)            # [B, T, A] or [T, A]
             self._queue.extend(chunk[..., : self.n_action_steps, :].unbind(dim=-2))
+            self._index = 0
         self._started = True
+        self._index += 1
         self._last = self._queue.popleft()
         return self._last
 

@@ -234,6 +234,7 @@ class CachedPolicy(ActionQueue):
         self.fast = fast
         self.n_action_steps = policy.config.n_action_steps
         self.replan_dims = tuple(policy.config.replan_on_switch)
+        self.switch_age = policy.config.replan_switch_age
         self.reset()
 
     def __repr__(self) -> str:

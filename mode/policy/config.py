@@ -59,12 +59,16 @@ class PolicyConfig(DictConfig):
     """Action dimensions that switch something (a gripper's open / close): when the next queued
     action would put one of them on the other side of its range's midpoint than the action
     executed last, the action queue drops the rest of the chunk and replans from the current
-    observation, then executes the new chunk from its first action, whatever it says: a
-    switch runs only as the first action of a chunk computed on the current observation. A
-    queued action was decided from an observation up to n_action_steps steps old; a close
-    decided that early lands where the arm was expected to be, not where it is. Empty (the default):
-    every chunk runs its n_action_steps actions, as in the paper. The synchronous action queue
-    only (select_action); AsyncPolicy refuses it."""
+    observation, unless the switch comes within the first replan_switch_age + 1 actions of its
+    chunk. A queued action was decided from an observation up to n_action_steps steps old; a
+    close decided that early lands where the arm was expected to be, not where it is. Empty
+    (the default): every chunk runs its n_action_steps actions, as in the paper. The
+    synchronous action queue only (select_action); AsyncPolicy refuses it."""
+    replan_switch_age: int = 2
+    """With replan_on_switch: the latest index in its chunk at which a switch runs without a
+    replan (0: only a chunk's first action may switch). 0 makes a policy that samples "switch
+    in a step or two" from the state just before the switch hesitate there, replanning at every
+    step (LIBERO-Object: grasps and releases delayed past the episode's end)."""
     shift_pad: int = 4
     """DrQ random-shift padding in training (0 disables)."""
     rtc: str = "auto"
@@ -97,7 +101,8 @@ class PolicyConfig(DictConfig):
 
         check_ints(self, ("action_dim", "image_size", "task_dim", "steps", "n_action_steps",
                           "format_version"))
-        check_ints(self, ("state_dim", "shift_pad", "rtc_horizon"), minimum=0)
+        check_ints(self, ("state_dim", "shift_pad", "rtc_horizon", "replan_switch_age"),
+                   minimum=0)
         check_finite_numbers(self, ("sigma_min", "sigma_max"))
         try:                  # the sampler's own checks, at load time rather than first use
             get_sigmas(self.schedule, self.steps, self.sigma_min, self.sigma_max)
@@ -133,6 +138,8 @@ class PolicyConfig(DictConfig):
                     or any(not 0 <= d < self.action_dim for d in dims)):
                 fail(name, f"must be a list of distinct action dimensions in "
                      f"[0, action_dim={self.action_dim})")
+        if not 0 <= self.replan_switch_age < self.model.action_horizon:
+            fail("replan_switch_age", f"must be in [0, action_horizon={self.model.action_horizon})")
         if not 1 <= self.n_action_steps <= self.model.action_horizon:
             fail("n_action_steps", f"must be in [1, action_horizon={self.model.action_horizon}]")
         m = self.model

@@ -59,6 +59,7 @@ class MoDEPolicy(ActionQueue, nn.Module):
                 object.__setattr__(self, "text_encoder", FrozenTextEncoder(config.goal_encoder))
         self.n_action_steps = config.n_action_steps
         self.replan_dims = tuple(config.replan_on_switch)
+        self.switch_age = config.replan_switch_age
         self.reset()
 
     def _check_stats(self, stats: NormStats) -> None:

@@ -303,7 +303,7 @@ def gripper_chunk(values, batch=None):
 def test_replan_on_switch_replans_from_the_current_observation_when_the_gripper_switches(
         dataset, compiled):
     torch.manual_seed(0)
-    policy = tiny_policy(dataset, replan_on_switch=[2])
+    policy = tiny_policy(dataset, replan_on_switch=[2], replan_switch_age=0)
     if compiled:
         policy = mode.compile_cached(policy, precision="float32")
     stats = policy.policy.stats if compiled else policy.stats
@@ -331,6 +331,23 @@ def test_replan_on_switch_replans_from_the_current_observation_when_the_gripper_
     assert policy.switch_replans == 0
 
 
+def test_a_switch_within_replan_switch_age_runs_and_a_later_one_replans(dataset):
+    policy = tiny_policy(dataset, replan_on_switch=[2], replan_switch_age=2)
+    lo, hi = float(policy.stats.action_min[2]), float(policy.stats.action_max[2])
+    first = gripper_chunk([lo, lo, hi, hi, lo])      # index 2 switches (runs), index 4 replans
+    second = gripper_chunk([hi, lo, lo, lo, hi])     # index 1 switches (runs), index 4 replans
+    third = gripper_chunk([hi, hi, hi, hi, hi])
+    calls = scripted(policy, [first, second, third])
+    obs = [obs_batch(dataset, [i])["observation.state"][0] for i in range(8)]
+    got = [policy.select_action({"observation.state": obs[i], "task": TASKS[0]})
+           for i in range(8)]
+    expected = [*first[:4], *second[:4]]
+    assert all(torch.equal(g, e) for g, e in zip(got, expected))
+    assert policy.switch_replans == 1 and len(calls) == 2
+    policy.select_action({"observation.state": obs[0], "task": TASKS[0]})
+    assert policy.switch_replans == 2 and len(calls) == 3
+
+
 def test_without_replan_on_switch_the_whole_chunk_runs(dataset):
     policy = tiny_policy(dataset)
     lo, hi = float(policy.stats.action_min[2]), float(policy.stats.action_max[2])
@@ -342,7 +359,7 @@ def test_without_replan_on_switch_the_whole_chunk_runs(dataset):
 
 
 def test_replan_on_switch_in_one_sample_of_a_batch_replans_all(dataset):
-    policy = tiny_policy(dataset, replan_on_switch=[2])
+    policy = tiny_policy(dataset, replan_on_switch=[2], replan_switch_age=0)
     lo, hi = float(policy.stats.action_min[2]), float(policy.stats.action_max[2])
     first = gripper_chunk([lo, lo, lo, lo, lo], batch=2)
     first[1, 1, 2] = hi                                   # sample 1 switches at step 1
@@ -357,10 +374,14 @@ def test_replan_on_switch_is_validated_saved_and_refused_by_async_policy(dataset
     for dims in ([3], [-1], [2, 2], [True]):
         with pytest.raises(ValueError, match=r"PolicyConfig.replan_on_switch=.*distinct"):
             tiny_policy(dataset, replan_on_switch=dims)
-    policy = tiny_policy(dataset, replan_on_switch=[2])
+    for age in (5, -1, True):
+        with pytest.raises(ValueError, match=r"PolicyConfig.replan_switch_age="):
+            tiny_policy(dataset, replan_on_switch=[2], replan_switch_age=age)
+    policy = tiny_policy(dataset, replan_on_switch=[2], replan_switch_age=3)
     policy.save_pretrained(tmp_path / "p")
     loaded = mode.MoDEPolicy.from_pretrained(tmp_path / "p")
     assert loaded.config.replan_on_switch == [2] and loaded.replan_dims == (2,)
+    assert loaded.switch_age == 3
     with pytest.raises(ValueError, match="replan_on_switch=.*synchronous action queue"):
         mode.AsyncPolicy(loaded)
 
