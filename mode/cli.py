@@ -181,6 +181,23 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def parse_settings(items: list[str]) -> dict | None:
+    """--setting KEY=JSON (repeated) -> {key: value}; the keys are checked when the policy loads
+    (MoDEPolicy.from_pretrained: INFERENCE_SETTINGS)."""
+    out = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise SystemExit(f"mode eval: --setting {item!r}: expected KEY=VALUE (VALUE in JSON, "
+                             "e.g. replan_on_switch=[6])")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError as err:
+            raise SystemExit(f"mode eval: --setting {item!r}: the value is not JSON ({err})") \
+                from None
+    return out or None
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from mode.eval import evaluate, format_table
 
@@ -190,6 +207,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             raise SystemExit("mode eval: --precision auto needs --compiled and replaces "
                              "--weights / --compute")
         args.weights = args.compute = args.precision
+    settings = parse_settings(args.setting)
     asynchronous = None if args.async_join is None else {
         "join": args.async_join, "lead": args.async_lead, "n_action_steps": args.n_action_steps,
         "on_late": args.on_late}
@@ -204,7 +222,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                                    args.seeds, out=out, workers=args.workers,
                                    compiled=args.compiled, weights=args.weights,
                                    compute=args.compute, asynchronous=asynchronous,
-                                   timeout_s=args.episode_timeout)
+                                   timeout_s=args.episode_timeout, settings=settings)
         except (ValueError, ImportError) as err:
             raise SystemExit(f"mode eval: {err}") from None
         print(format_table(info))
@@ -214,7 +232,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
                         args.episodes_per_task, args.seeds, out=out, workers=args.workers,
                         compiled=args.compiled, weights=args.weights, videos=args.videos,
                         compute=args.compute, asynchronous=asynchronous,
-                        control_hz=args.control_hz, timeout_s=args.episode_timeout)
+                        control_hz=args.control_hz, timeout_s=args.episode_timeout,
+                        settings=settings)
     except ValueError as err:
         raise SystemExit(f"mode eval: {err}") from None
     print(format_table(info))
@@ -360,6 +379,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="with --compiled: compile_cached's precision='auto' (the fastest compute "
                          "this CPU has whose actions stay within its tolerance of float32; "
                          "instead of --weights / --compute; each episode records its choice)")
+    ev.add_argument("--setting", action="append", default=[], metavar="KEY=JSON",
+                    help="another value of one of the policy's inference settings, weights "
+                         "untouched (repeatable), e.g. --setting replan_on_switch=[6] or "
+                         "--setting n_action_steps=5; see mode.policy.config.INFERENCE_SETTINGS")
     ev.add_argument("--async", dest="async_join", default=None,
                     choices=["switch", "ensemble", "blend", "rtc"],
                     help="run the policy through mode.AsyncPolicy (next chunk on a background "

@@ -127,12 +127,14 @@ def write_video(path: str, frames: list[np.ndarray], fps: int = 30) -> str | Non
 
 
 def load_agent(policy: str, compiled: bool, weights: str, compute: str = "float32",
-               asynchronous: dict[str, Any] | None = None) -> Any:
-    """A saved instruction-conditioned policy, optionally through compile_cached in the weight
+               asynchronous: dict[str, Any] | None = None,
+               settings: dict[str, Any] | None = None) -> Any:
+    """A saved instruction-conditioned policy, with other inference `settings` of its config
+    when given (MoDEPolicy.from_pretrained), optionally through compile_cached in the weight
     format `weights` at compute precision `compute` (both "auto": compile_cached's
     precision="auto"), and through an AsyncPolicy with the settings `asynchronous` (lead, join,
     ...) when given."""
-    agent = MoDEPolicy.from_pretrained(policy)
+    agent = MoDEPolicy.from_pretrained(policy, **(settings or {}))
     if agent.config.goal != "task":
         raise ValueError(f"{policy}: a goal-state policy needs goal states; simulation "
                          "evaluation runs instruction-conditioned policies (goal='task')")
@@ -144,6 +146,19 @@ def load_agent(policy: str, compiled: bool, weights: str, compute: str = "float3
     elif compiled:
         agent = compile_cached(agent, weights=weights, compute=compute)
     return agent if asynchronous is None else AsyncPolicy(agent, **asynchronous)
+
+
+def check_settings(policy: str | None, asynchronous: dict[str, Any] | None,
+                   settings: dict[str, Any] | None) -> None:
+    """Refuse other inference settings that the policy cannot take (an unknown key, a bad
+    value, one AsyncPolicy refuses) here, before any simulator worker loads it with them."""
+    if not settings:
+        return
+    if policy is None:
+        raise ValueError("settings: the scripted expert has no policy settings")
+    agent = load_agent(policy, False, "float32", asynchronous=asynchronous, settings=settings)
+    if isinstance(agent, AsyncPolicy):
+        agent.close()
 
 
 def precision_of(agent: Any) -> str | None:

@@ -14,7 +14,8 @@ import numpy as np
 
 from ..envs.libero import LiberoTask, suite_tasks
 from ..envs.libero_expert import PickPlaceExpert, goal_of
-from .harness import check_seeds, load_agent, precision_of, rollout, run_evaluation
+from .harness import (check_seeds, check_settings, load_agent, precision_of, rollout,
+                      run_evaluation)
 
 
 class ExpertAgent:
@@ -38,12 +39,14 @@ class ExpertAgent:
 def make_libero_episode(policy: str | None, suite: str, compiled: bool = False,
                         weights: str = "float32", compute: str = "float32",
                         max_steps: int | None = None,
-                        asynchronous: dict[str, Any] | None = None) -> Callable[[dict], dict]:
+                        asynchronous: dict[str, Any] | None = None,
+                        settings: dict[str, Any] | None = None) -> Callable[[dict], dict]:
     """Episode factory for EpisodePool: job {"task_index", "layout_seed", ...} -> rollout.
     policy=None drives the scripted expert (state only, no renderer); `asynchronous`: the
-    AsyncPolicy settings the policy runs through (as for Meta-World)."""
+    AsyncPolicy settings the policy runs through (as for Meta-World); `settings`: other values
+    of the policy's inference settings (load_agent)."""
     agent = None if policy is None else load_agent(policy, compiled, weights, compute,
-                                                   asynchronous)
+                                                   asynchronous, settings)
     envs: dict[int, tuple[LiberoTask, Any]] = {}
 
     def episode(job: dict) -> dict:
@@ -70,12 +73,15 @@ def evaluate_libero(policy: str | None, suite: str = "libero_spatial", episodes_
                     compute: str = "float32",
                     task_indices: list[int] | None = None, max_steps: int | None = None,
                     timeout_s: float = 1800.0, progress: bool = True,
-                    asynchronous: dict[str, Any] | None = None) -> dict[str, Any]:
+                    asynchronous: dict[str, Any] | None = None,
+                    settings: dict[str, Any] | None = None) -> dict[str, Any]:
     """Evaluate a saved policy (None: the scripted expert) on a LIBERO suite; the same
     eval_info.json as Meta-World. `asynchronous`: AsyncPolicy settings (lead, join,
-    n_action_steps, ...), as mode.eval.evaluate takes them."""
+    n_action_steps, ...), `settings`: other values of the policy's inference settings, as
+    mode.eval.evaluate takes them."""
     if asynchronous is not None and policy is None:
         raise ValueError("asynchronous: the scripted expert has no chunks to compute ahead")
+    check_settings(policy, asynchronous, settings)
     names = suite_tasks(suite)
     seeds = check_seeds(seeds, episodes_per_task, policy)
     indices = list(range(len(names))) if task_indices is None else list(task_indices)
@@ -87,7 +93,7 @@ def evaluate_libero(policy: str | None, suite: str = "libero_spatial", episodes_
                           {"policy": None if policy is None else str(policy), "suite": suite,
                            "compiled": compiled,
                            "weights": weights, "compute": compute, "max_steps": max_steps,
-                           "asynchronous": asynchronous},
+                           "asynchronous": asynchronous, "settings": settings},
                           jobs, tasks, seeds, Path(out) if out else None, workers, timeout_s,
                           progress, {"benchmark": suite,
                                      "policy": None if policy is None else str(policy),
@@ -95,5 +101,5 @@ def evaluate_libero(policy: str | None, suite: str = "libero_spatial", episodes_
                                      "compiled": compiled,
                                      "dtype": weights if compiled else "float32",
                                      "compute": compute if compiled else "float32",
-                                     "async": asynchronous,
+                                     "async": asynchronous, "settings": settings or None,
                                      "episodes_per_task": episodes_per_task})

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ..envs.metaworld import MT50, MetaWorldTask, ScriptedExpert, resolve_tasks
-from .harness import (check_seeds, load_agent, memory_mb, precision_of, rollout,
+from .harness import (check_seeds, check_settings, load_agent, memory_mb, precision_of, rollout,
                       run_evaluation)
 
 EVAL_SEED_BASE = 1_000_000_000
@@ -31,14 +31,15 @@ def eval_seed(seed: int, task: str, episode: int) -> int:
 def make_agent_episode(policy: str | None, compiled: bool = False, weights: str = "float32",
                        compute: str = "float32", asynchronous: dict[str, Any] | None = None,
                        control_hz: float | None = None,
-                       video_camera: str = "corner", video_size: int = 224
-                       ) -> Callable[[dict], dict]:
-    """Episode factory for EpisodePool. policy=None drives Meta-World's scripted expert."""
+                       video_camera: str = "corner", video_size: int = 224,
+                       settings: dict[str, Any] | None = None) -> Callable[[dict], dict]:
+    """Episode factory for EpisodePool. policy=None drives Meta-World's scripted expert;
+    `settings`: other values of the policy's inference settings (load_agent)."""
     agent = None
     cameras: tuple[str, ...] = ()
     size, state = 128, True
     if policy is not None:
-        agent = load_agent(policy, compiled, weights, compute, asynchronous)
+        agent = load_agent(policy, compiled, weights, compute, asynchronous, settings)
         cfg = agent.config                 # MoDEPolicy, compiled policy or AsyncPolicy
         if cfg.state_key is not None and cfg.state_dim != 39:
             raise ValueError(f"{policy}: state_dim {cfg.state_dim}, Meta-World states are 39-d")
@@ -63,14 +64,18 @@ def evaluate(policy: str | None, tasks: str | list[str] = "mt10", episodes_per_t
              workers: int = 2, compiled: bool = False, weights: str = "float32", videos: int = 0,
              compute: str = "float32", asynchronous: dict[str, Any] | None = None,
              control_hz: float | None = None,
-             timeout_s: float = 600.0, progress: bool = True) -> dict[str, Any]:
+             timeout_s: float = 600.0, progress: bool = True,
+             settings: dict[str, Any] | None = None) -> dict[str, Any]:
     """Roll out `policy` (a saved policy directory; None = the scripted expert) on Meta-World and
     return the eval_info dict (mode.eval.harness) (also written to out/eval_info.json with
     out/success.png when `out` is set). `asynchronous`: AsyncPolicy settings (lead, join,
     n_action_steps, overlap, ensemble_decay, on_late) to run the policy through one;
-    `control_hz`: pace the control loop (see harness.rollout)."""
+    `control_hz`: pace the control loop (see harness.rollout); `settings`: other values of the
+    policy config's inference settings (mode.policy.config.INFERENCE_SETTINGS, e.g.
+    {"replan_on_switch": [6]}), the weights untouched."""
     if asynchronous is not None and policy is None:
         raise ValueError("asynchronous: the scripted expert has no chunks to compute ahead")
+    check_settings(policy, asynchronous, settings)
     names = resolve_tasks(tasks)
     seeds = check_seeds(seeds, episodes_per_task, policy)
     out = Path(out) if out is not None else None
@@ -86,7 +91,7 @@ def evaluate(policy: str | None, tasks: str | list[str] = "mt10", episodes_per_t
     return run_evaluation("mode.eval.metaworld:make_agent_episode",
                           {"policy": None if policy is None else str(policy),
                            "compiled": compiled, "weights": weights, "compute": compute,
-                           "asynchronous": asynchronous, "control_hz": control_hz},
+                           "asynchronous": asynchronous, "control_hz": control_hz, "settings": settings},
                           jobs, names, seeds, out, workers, timeout_s, progress,
                           {"benchmark": "metaworld", "policy": None if policy is None else
                            str(policy), "agent": "scripted-expert" if policy is None else
@@ -94,4 +99,5 @@ def evaluate(policy: str | None, tasks: str | list[str] = "mt10", episodes_per_t
                            "dtype": weights if compiled else "float32",
                            "compute": compute if compiled else "float32",
                            "async": asynchronous, "control_hz": control_hz,
+                           "settings": settings or None,
                            "episodes_per_task": episodes_per_task})

@@ -12,6 +12,11 @@ from ..utils.validation import DictConfig, check_finite_numbers, check_ints
 from .language import FrozenTextEncoder
 
 FORMAT_VERSION = 1
+# Fields that change how a trained policy acts and not what it learned: a saved policy can be
+# loaded with other values (MoDEPolicy.from_pretrained(path, **settings), mode eval --setting).
+INFERENCE_SETTINGS = ("steps", "schedule", "sigma_min", "sigma_max", "n_action_steps",
+                      "binary_actions", "replan_on_switch", "replan_switch_age", "rtc",
+                      "rtc_schedule", "rtc_horizon")
 GOALS = ("task", "state")
 RTC_FORMS = ("auto", "inpaint", "trained")
 STATE_NORMS = ("mean_std", "min_max")

@@ -15,6 +15,7 @@ predict_action_chunk). Training batches (forward) must be tensors as documented 
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any, Callable
 
@@ -29,7 +30,7 @@ from ..nn.encoders import FiLMResNet, random_shift
 from ..nn.registry import build_denoiser
 from .checkpoint import check_weights, read_checkpoint, write_checkpoint
 from .processor import lerobot_inputs
-from .config import PolicyConfig
+from .config import INFERENCE_SETTINGS, PolicyConfig
 from .language import FrozenTextEncoder, TaskTable
 
 
@@ -371,9 +372,18 @@ class MoDEPolicy(ActionQueue, nn.Module):
         write_checkpoint(directory, self.config, self.stats, state_dict or self.state_dict())
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path) -> "MoDEPolicy":
-        """Load a saved policy. Never executes code from the directory (JSON + safetensors)."""
+    def from_pretrained(cls, directory: str | Path, **settings: Any) -> "MoDEPolicy":
+        """Load a saved policy. Never executes code from the directory (JSON + safetensors).
+        `settings`: other values of the config's inference settings (INFERENCE_SETTINGS, e.g.
+        n_action_steps=5, replan_on_switch=[6]), validated as the config is; the weights and
+        statistics are the saved ones."""
         config, stats, weights = read_checkpoint(directory)
+        unknown = sorted(set(settings) - set(INFERENCE_SETTINGS))
+        if unknown:
+            raise ValueError(f"from_pretrained: {unknown} are not inference settings; those "
+                             f"are {list(INFERENCE_SETTINGS)}")
+        if settings:
+            config = dataclasses.replace(config, **settings)
         policy = cls(config, stats)
         check_weights(directory, policy.state_dict(), weights)
         policy.load_state_dict(weights)

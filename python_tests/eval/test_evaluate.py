@@ -173,6 +173,34 @@ def test_training_with_validation_rollouts(reach_data, tmp_path, capsys):
               "--val-every", "1", "--val-rollouts", "1", "steps=1"])
 
 
+def test_inference_settings_reach_the_workers_and_bad_ones_are_refused_first(reach_data,
+                                                                              tmp_path, capsys):
+    """settings={"n_action_steps": 2}: the workers' policy replans every 2 steps instead of its
+    saved 5, the record says so; an unknown key, a bad value and a setting AsyncPolicy refuses
+    are errors before any episode runs; the CLI's --setting passes JSON values."""
+    policy = save_policy(reach_data, tmp_path / "policy")
+    info = evaluate(str(policy), "reach", 1, out=tmp_path / "n2", workers=1, compiled=True,
+                    settings={"n_action_steps": 2}, progress=False)
+    e = info["episodes"][0]
+    assert e["error"] is None and e["replans"] == -(-e["length"] // 2)
+    assert json.loads((tmp_path / "n2" / "eval_info.json").read_text())["settings"] == \
+        {"n_action_steps": 2}
+    for settings, message in [({"embed_dim": 64}, "not inference settings"),
+                              ({"n_action_steps": 9}, "n_action_steps=9"),
+                              ({"replan_on_switch": [3]}, "synchronous action queue")]:
+        with pytest.raises(ValueError, match=message):
+            evaluate(str(policy), "reach", 1, workers=0, settings=settings, progress=False,
+                     asynchronous={"lead": 1} if "replan_on_switch" in settings else None)
+    with pytest.raises(ValueError, match="scripted expert has no policy settings"):
+        evaluate(None, "reach", 1, settings={"n_action_steps": 2}, progress=False)
+    out = tmp_path / "cli"
+    assert main(["eval", "--policy", str(policy), "--benchmark", "reach", "--episodes-per-task",
+                 "1", "--workers", "0", "--setting", "n_action_steps=1", "--out", str(out)]) == 0
+    saved = json.loads((out / "eval_info.json").read_text())
+    assert saved["settings"] == {"n_action_steps": 1}
+    assert saved["episodes"][0]["replans"] == saved["episodes"][0]["length"]
+
+
 def test_cli_collect_and_eval(tmp_path, capsys):
     data = tmp_path / "d.hdf5"
     assert main(["collect", "metaworld", "--tasks", "drawer-close", "--episodes", "1",
@@ -197,6 +225,8 @@ def test_cli_collect_and_eval(tmp_path, capsys):
     (["eval", "--policy", "expert", "--seeds", "1", "1"], "distinct"),
     (["eval", "--policy", "/no/such/dir"], "no such directory"),
     (["eval", "--policy", "expert", "--precision", "auto"], "--precision auto needs --compiled"),
+    (["eval", "--policy", "expert", "--setting", "n_action_steps"], "expected KEY=VALUE"),
+    (["eval", "--policy", "expert", "--setting", "n_action_steps=five"], "is not JSON"),
 ])
 def test_cli_rejects_bad_arguments(argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

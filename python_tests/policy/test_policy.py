@@ -394,3 +394,17 @@ def test_action_midpoint_by_hand_for_one_dataset_and_a_mixture():
     assert mix.action_midpoint(1).tolist() == [1.0, -1.0, 0.0]     # padded with [-1, 1]
     assert mix.action_midpoint(torch.tensor([1, 0])).tolist() == [[1.0, -1.0, 0.0],
                                                                  [0.0, 2.0, 2.5]]
+
+
+def test_from_pretrained_takes_other_inference_settings_and_only_those(dataset, tmp_path):
+    policy = tiny_policy(dataset)
+    policy.save_pretrained(tmp_path / "p")
+    loaded = mode.MoDEPolicy.from_pretrained(tmp_path / "p", n_action_steps=2,
+                                             replan_on_switch=[2], steps=4)
+    assert (loaded.n_action_steps, loaded.replan_dims, loaded.config.steps) == (2, (2,), 4)
+    assert all(torch.equal(a, b) for a, b in zip(policy.state_dict().values(),
+                                                 loaded.state_dict().values()))
+    with pytest.raises(ValueError, match=r"\['embed_dim'\] are not inference settings"):
+        mode.MoDEPolicy.from_pretrained(tmp_path / "p", embed_dim=8)
+    with pytest.raises(ValueError, match="PolicyConfig.replan_switch_age=9"):
+        mode.MoDEPolicy.from_pretrained(tmp_path / "p", replan_switch_age=9)
