@@ -25,6 +25,12 @@ class ModeConfig(PreTrainedConfig):
     """Actions predicted per chunk (the denoiser's action_horizon)."""
     n_action_steps: int = 10
     """Actions executed from each chunk before the next is computed."""
+    replan_on_switch: list[int] = field(default_factory=list)
+    """Action dimensions (a gripper) at whose switch select_action replans from the current
+    observation when the switch comes later than index replan_switch_age of its chunk (mode's
+    PolicyConfig.replan_on_switch); empty: the whole chunk runs."""
+    replan_switch_age: int = 2
+    """The latest index in its chunk at which a switch runs without a replan."""
     embed_dim: int | None = None
     """Overrides of the preset's denoiser (None keeps the preset's value)."""
     n_layers: int | None = None

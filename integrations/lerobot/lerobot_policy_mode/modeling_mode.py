@@ -10,6 +10,7 @@ mode.compile_cached (the cached native kernels) when compile_rollouts is set.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from typing import Any
 
@@ -29,6 +30,13 @@ def stats_from_lerobot(dataset_stats: dict, state_key: str | None) -> mode.NormS
                 for feature, s in dataset_stats.items()}
     return mode.NormStats.from_lerobot(as_lists, {state_key: "observation.state"}
                                        if state_key else {})
+
+
+def inference_settings(config: ModeConfig) -> dict[str, Any]:
+    """mode's PolicyConfig inference settings that ModeConfig carries, by mode's names."""
+    return {"steps": config.num_inference_steps, "n_action_steps": config.n_action_steps,
+            "replan_on_switch": list(config.replan_on_switch),
+            "replan_switch_age": config.replan_switch_age}
 
 
 def placeholder_stats(action_dim: int, state_dim: int, state_key: str | None) -> mode.NormStats:
@@ -54,7 +62,12 @@ class ModePolicy(PreTrainedPolicy):
         if dataset_meta is not None and not config.task_vocab:
             config.task_vocab = [str(t) for t in dataset_meta.tasks.index]   # task_index order
         if config.mode_config_json:
-            policy_config = mode.PolicyConfig.from_dict(json.loads(config.mode_config_json))
+            # The saved policy, with this config's inference settings (lerobot-eval
+            # --policy.n_action_steps=5 on a trained checkpoint acts on them).
+            policy_config = dataclasses.replace(
+                mode.PolicyConfig.from_dict(json.loads(config.mode_config_json)),
+                **inference_settings(config))
+            config.mode_config_json = json.dumps(policy_config.to_dict())
         else:
             overrides = {k: getattr(config, k) for k in ("embed_dim", "n_layers", "n_heads",
                                                          "n_experts", "top_k", "rtc_prefix_steps",
@@ -68,8 +81,8 @@ class ModePolicy(PreTrainedPolicy):
                 cameras=cameras, goal="task", goal_encoder=config.goal_encoder,
                 task_dim=config.task_dim, task_vocab=sorted(set(config.task_vocab)),
                 task_names=list(config.task_vocab), image_size=config.image_size,
-                state_norm=config.state_norm, steps=config.num_inference_steps,
-                n_action_steps=config.n_action_steps, model_overrides=overrides)
+                state_norm=config.state_norm, model_overrides=overrides,
+                **inference_settings(config))
             config.mode_config_json = json.dumps(policy_config.to_dict())
         # mode's name for the state (a policy trained by mode may call it otherwise).
         state_key = policy_config.state_key

@@ -154,6 +154,31 @@ def test_a_policy_trained_by_mode_runs_as_a_lerobot_policy(tmp_path):
                                mode.compile_cached(ours).predict_action_chunk(batch, noise=noise))
 
 
+def test_inference_settings_of_the_lerobot_config_act_on_a_saved_policy(tmp_path):
+    """As lerobot-eval --policy.path=DIR --policy.n_action_steps=2 --policy.replan_on_switch=[1]
+    gives them: the loaded policy runs with those settings (the saved weights untouched), and the
+    folder written by mode convert carries the saved policy's own settings."""
+    run = tmp_path / "mode_run"
+    done = subprocess.run(["mode", "train", "--data", str(FIXTURES / "state"), "--out", str(run),
+                           "--chunk", "4", "embed_dim=32", "n_layers=2", "n_heads=4",
+                           "task_dim=16", "steps=2", "batch_size=4", "replan_on_switch=[1]"],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    out = tmp_path / "as_lerobot"
+    assert subprocess.run(["mode", "convert", str(run / "policy"), str(out)]).returncode == 0
+    saved = PreTrainedConfig.from_pretrained(out)
+    assert (saved.replan_on_switch, saved.replan_switch_age, saved.n_action_steps) == ([1], 2, 4)
+    saved.n_action_steps, saved.replan_switch_age = 2, 0
+    theirs = ModePolicy.from_pretrained(out, config=saved)
+    assert (theirs.mode.n_action_steps, theirs.mode.replan_dims, theirs.mode.switch_age) == \
+        (2, (1,), 0)
+    runner = theirs._runner()
+    assert (runner.n_action_steps, runner.replan_dims, runner.switch_age) == (2, (1,), 0)
+    ours = mode.MoDEPolicy.from_pretrained(run / "policy")
+    assert all(torch.equal(a, b) for a, b in zip(ours.state_dict().values(),
+                                                 theirs.mode.state_dict().values()))
+
+
 def test_lerobot_eval_runs_a_mode_policy_and_its_info_is_the_schema_mode_writes(tmp_path):
     """lerobot-eval in PushT (gym-pusht): a policy lerobot-train made from frames of that env,
     and lerobot-eval's eval_info.json has the fields mode's lerobot_eval_info.json has."""
