@@ -91,7 +91,8 @@ def evaluate(policy: str | None, tasks: str | list[str] = "mt10", episodes_per_t
     return run_evaluation("mode.eval.metaworld:make_agent_episode",
                           {"policy": None if policy is None else str(policy),
                            "compiled": compiled, "weights": weights, "compute": compute,
-                           "asynchronous": asynchronous, "control_hz": control_hz, "settings": settings},
+                           "asynchronous": asynchronous, "control_hz": control_hz,
+                           "settings": settings},
                           jobs, names, seeds, out, workers, timeout_s, progress,
                           {"benchmark": "metaworld", "policy": None if policy is None else
                            str(policy), "agent": "scripted-expert" if policy is None else

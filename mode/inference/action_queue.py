@@ -34,8 +34,9 @@ class ActionQueue:
         """[B, action_dim] ([action_dim] for an unbatched observation): the next action of the
         current chunk; replans when the queue empties, or early when the next queued action
         switches one of `replan_dims` and comes later than index `switch_age` of its chunk (see
-        PolicyConfig.replan_on_switch; in a batch, a switch in any sample replans all). `seam` says whether this action is the first of a new chunk
-        after an action of another (a chunk boundary the robot crosses)."""
+        PolicyConfig.replan_on_switch; in a batch, a switch in any sample replans all). `seam`
+        says whether this action is the first of a new chunk after an action of another (a
+        chunk boundary the robot crosses)."""
         if self._queue and self.replan_dims and self._index > self.switch_age and \
                 self._switches(self._last, self._queue[0], obs):
             self._queue.clear()
