@@ -23,8 +23,7 @@ class ActionQueue:
     def reset(self) -> None:
         """Forget the queued actions (call between episodes)."""
         self._queue: deque[Tensor] = deque()
-        self._started = False
-        self._last: Tensor | None = None
+        self._last: Tensor | None = None  # the action executed last (None: none yet)
         self._index = 0                  # the next queued action's index in its chunk
         self.seam = False
         self.switch_replans = 0          # replans forced by replan_dims since the reset
@@ -41,12 +40,11 @@ class ActionQueue:
                 self._switches(self._last, self._queue[0], obs):
             self._queue.clear()
             self.switch_replans += 1
-        self.seam = not self._queue and self._started
+        self.seam = not self._queue and self._last is not None
         if not self._queue:
             chunk = self.predict_action_chunk(obs)            # [B, T, A] or [T, A]
             self._queue.extend(chunk[..., : self.n_action_steps, :].unbind(dim=-2))
             self._index = 0
-        self._started = True
         self._index += 1
         self._last = self._queue.popleft()
         return self._last
