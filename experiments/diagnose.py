@@ -84,38 +84,72 @@ VARIANTS: dict[str, tuple[str, dict, int]] = {
     "dense_active_dartpos": ("dense_active", {"action_noise": 0.1}, 50),
     # ... and the descent onto the object perturbed too, gently: the DART policies' failed
     # grasps close the gripper 2-3 cm above the object and 1 cm beside it.
+    # Position-only DART from the expert's revision 2 (mode.envs.libero_expert.REVISION): its
+    # descent ends on contact, where revision 1's tall-bottle descents ran to the phase timeout
+    # (a close timed by a counter no observation shows, 55-60 steps of pressing per episode).
+    "mode_dartpos_r2": ("mode", {"action_noise": 0.1, "expert_revision": 2}, 50),
+    "dense_active_dartpos_r2": ("dense_active", {"action_noise": 0.1, "expert_revision": 2}, 50),
     "mode_dartpos_descent": ("mode", {"action_noise": 0.1, "descent_noise": 0.03}, 50),
     "dense_active_dartpos_descent": ("dense_active", {"action_noise": 0.1,
                                                       "descent_noise": 0.03}, 50),
 }
-# Overrides that choose the demonstrations, not the training or the model.
-DATA_KEYS = {"action_noise", "descent_noise", "rotation_noise"}
+# Overrides that choose the demonstrations, not the training or the model. A LIBERO variant
+# without "expert_revision" was collected by the expert's revision 1.
+DATA_KEYS = {"action_noise", "descent_noise", "rotation_noise", "expert_revision"}
 TRAIN = {"batch_size": 128, "lr": 3e-4, "warmup_frac": 0.05, "hold_frac": 0.15, "ema_max": 0.999,
          "log_every": 50, "keep_last": 0}
 
 
 def demos_file(setup: str, demos: int, out: Path, workers: int, action_noise: float = 0.0,
-               descent_noise: float = 0.0, rotation_noise: bool = False) -> Path:
+               descent_noise: float = 0.0, rotation_noise: bool = False,
+               expert_revision: int = 1) -> Path:
     """<out>/<setup>_<demos>.hdf5 (perturbed execution: <setup>_<demos>_dartpos<noise>.hdf5,
-    _dart<noise> for the first files, which perturbed the rotation too, and _desc<noise> with
-    the descent perturbed): collected once; a smaller count is the first `demos`
-    demonstrations of each task of a larger file of the same kind when one exists (the same
-    expert's episodes)."""
+    _dart<noise> for the first files, which perturbed the rotation too, _desc<noise> with the
+    descent perturbed, and _r<n> from the LIBERO expert's revision n > 1): collected once; a
+    smaller count is the first `demos` demonstrations of each task of a larger file of the
+    same kind when one exists (the same expert's episodes). A LIBERO file from another
+    revision of the expert than the one asked for is refused, and so is collecting for a
+    revision that is not this package's (check out the commit that had it)."""
     kind = "dart" if rotation_noise else "dartpos"
     tag = (f"_{kind}{action_noise:g}" if action_noise else "") + \
-        (f"_desc{descent_noise:g}" if descent_noise else "")
+        (f"_desc{descent_noise:g}" if descent_noise else "") + \
+        (f"_r{expert_revision}" if expert_revision != 1 else "")
     path = out / f"{setup}_{demos}{tag}.hdf5"
+    libero = SETUPS[setup].benchmark != "metaworld"
+    if expert_revision != 1 and not libero:
+        raise SystemExit(f"expert_revision={expert_revision}: a LIBERO setting, and {setup} is "
+                         "a Meta-World setup")
     if path.is_file():
+        if libero:
+            check_revision(path, expert_revision)
         return path
     counts = {p: p.stem[len(setup) + 1:len(p.stem) - len(tag)]
               for p in out.glob(f"{setup}_*{tag}.hdf5")}
     larger = sorted((int(n), p) for p, n in counts.items() if n.isdigit() and int(n) > demos)
     if not larger:
+        if libero:
+            from mode.envs.libero_expert import REVISION
+            if expert_revision != REVISION:
+                raise SystemExit(f"{path.name}: demonstrations of the LIBERO expert's revision "
+                                 f"{expert_revision}, and this package's expert is revision "
+                                 f"{REVISION} (mode.envs.libero_expert.REVISION); collect them "
+                                 "with the commit that had that revision")
         collect_setup(setup, demos, path, workers, action_noise=action_noise,
                       descent_noise=descent_noise, rotation_noise=rotation_noise)
         return path
+    if libero:
+        check_revision(larger[0][1], expert_revision)
     subset(larger[0][1], path, demos)
     return path
+
+
+def check_revision(path: Path, expert_revision: int) -> None:
+    """Refuse a LIBERO demonstration file that another revision of the expert collected."""
+    with h5py.File(path, "r") as f:
+        got = json.loads(f["data"].attrs.get("env_args", "{}")).get("expert_revision", 1)
+    if got != expert_revision:
+        raise SystemExit(f"{path}: collected by the LIBERO expert's revision {got}, and the "
+                         f"variant asks for revision {expert_revision}")
 
 
 def data_options(variant: str) -> dict:

@@ -412,20 +412,29 @@ def test_seed_pairs_pair_each_mode_run_with_its_dense_twin_on_the_same_episodes(
 def test_collect_only_makes_each_demonstration_file_once_largest_first(tmp_path, monkeypatch):
     """diagnose.py --collect-only (the queue's first step, so that two lanes never collect the
     same file at once): the largest count is collected, a smaller one is its subset, and a
-    second call finds both and collects nothing."""
+    second call finds both and collects nothing. LIBERO files carry the expert's revision."""
+    import shutil
+
+    import h5py
+    from mode.envs.libero_expert import REVISION
     diagnose = script(EXPERIMENTS / "diagnose.py", "experiments_diagnose_collect")
     calls = []
+
+    def demo_file(path, revision=None):      # the attributes the revision check reads
+        with h5py.File(path, "w") as f:
+            f.create_group("data").attrs["env_args"] = json.dumps(
+                {} if revision is None else {"expert_revision": revision})
 
     def collect(setup, demos, path, workers, action_noise=0.0, descent_noise=0.0,
                 rotation_noise=False):
         calls.append(("collect", setup, demos, path.name, workers, action_noise)
                      + ((descent_noise,) if descent_noise else ())
                      + (("rotation",) if rotation_noise else ()))
-        path.write_bytes(b"")
+        demo_file(path, REVISION if setup.startswith("libero") else None)
 
     def subset(src, dst, per_task):
         calls.append(("subset", src.name, dst.name, per_task))
-        dst.write_bytes(b"")
+        shutil.copy(src, dst)
     monkeypatch.setattr(diagnose, "collect_setup", collect)
     monkeypatch.setattr(diagnose, "subset", subset)
     argv = ["--setup", "mt10", "--variants", "mode_25demos,mode,dense_active_25demos",
@@ -435,17 +444,19 @@ def test_collect_only_makes_each_demonstration_file_once_largest_first(tmp_path,
                      ("subset", "mt10_50.hdf5", "mt10_25.hdf5", 25)]
     assert diagnose.main(argv) == 0 and len(calls) == 2
     assert not (tmp_path / "diag_mode_15000steps_seed0").exists()      # nothing trained
-    # Perturbed-execution variants have a file of their own, never a subset of the clean ones
-    # (nor clean ones of theirs), collected once for both twins.
+    # LIBERO variants without "expert_revision" use files of the expert's revision 1, which
+    # this package no longer collects; found, they serve (such files carry no revision).
+    # Perturbed-execution files are never a subset of the clean ones, nor clean ones of theirs.
     calls.clear()
     argv = ["--setup", "libero_object", "--variants", "mode_dart,dense_active_dart,mode",
             "--collect-only", "--workers", "2", "--out", str(tmp_path)]
-    (tmp_path / "libero_object_100.hdf5").write_bytes(b"")
+    with pytest.raises(SystemExit, match="revision 1, and this package's expert is revision 2"):
+        diagnose.main(argv)
+    assert calls == []
+    demo_file(tmp_path / "libero_object_100.hdf5")
+    demo_file(tmp_path / "libero_object_50_dart0.1.hdf5")
     assert diagnose.main(argv) == 0
-    assert calls == [("collect", "libero_object", 50, "libero_object_50_dart0.1.hdf5", 2, 0.1,
-                      "rotation"),
-                     ("subset", "libero_object_100.hdf5", "libero_object_50.hdf5", 50)]
-    (tmp_path / "libero_object_100_dart0.1.hdf5").write_bytes(b"")
+    assert calls == [("subset", "libero_object_100.hdf5", "libero_object_50.hdf5", 50)]
     calls.clear()
     assert diagnose.demos_file("libero_object", 25, tmp_path, 2, action_noise=0.1,
                                rotation_noise=True).name == \
@@ -454,15 +465,23 @@ def test_collect_only_makes_each_demonstration_file_once_largest_first(tmp_path,
                       25)]
     assert diagnose.data_options("mode_dart") == {"action_noise": 0.1, "rotation_noise": True}
     assert diagnose.data_options("mode") == {}
-    # Position-only DART, and the descent perturbed as well: files of their own again, never a
-    # subset of another kind's.
-    calls.clear()
-    argv = ["--setup", "libero_object", "--variants", "mode_dartpos,mode_dartpos_descent",
-            "--collect-only", "--workers", "2", "--out", str(tmp_path)]
-    assert diagnose.main(argv) == 0
-    assert sorted(calls) == [
-        ("collect", "libero_object", 50, "libero_object_50_dartpos0.1.hdf5", 2, 0.1),
-        ("collect", "libero_object", 50, "libero_object_50_dartpos0.1_desc0.03.hdf5", 2, 0.1,
-         0.03)]
     assert diagnose.data_options("dense_active_dartpos_descent") == {"action_noise": 0.1,
                                                                      "descent_noise": 0.03}
+    # The revision-2 twins share one file of their own, named by the revision, collected once.
+    calls.clear()
+    argv = ["--setup", "libero_object", "--variants", "mode_dartpos_r2,dense_active_dartpos_r2",
+            "--collect-only", "--workers", "2", "--out", str(tmp_path)]
+    assert diagnose.main(argv) == 0 and diagnose.main(argv) == 0
+    assert calls == [("collect", "libero_object", 50, "libero_object_50_dartpos0.1_r2.hdf5",
+                      2, 0.1)]
+    assert diagnose.data_options("mode_dartpos_r2") == {"action_noise": 0.1,
+                                                        "expert_revision": 2}
+    # A file that another revision made is refused, found or as the source of a subset.
+    demo_file(tmp_path / "libero_object_50_dartpos0.1_r2.hdf5", revision=1)
+    with pytest.raises(SystemExit, match="revision 1, and the variant asks for revision 2"):
+        diagnose.main(argv)
+    with pytest.raises(SystemExit, match="revision 1, and the variant asks for revision 2"):
+        diagnose.demos_file("libero_object", 25, tmp_path, 2, action_noise=0.1,
+                            expert_revision=2)
+    with pytest.raises(SystemExit, match="a LIBERO setting"):
+        diagnose.demos_file("mt10", 25, tmp_path, 2, expert_revision=2)

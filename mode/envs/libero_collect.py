@@ -39,7 +39,7 @@ import numpy as np
 
 from .collection import check_first_attempt, collect_episodes
 from .libero import CAMERAS, STATE_PARTS, LiberoTask, suite_tasks
-from .libero_expert import PickPlaceExpert, goal_of
+from .libero_expert import REVISION, PickPlaceExpert, goal_of
 from .runner import EpisodePool
 
 SEED_BASE, SEEDS_PER_TASK = 10_000_000, 100_000
@@ -173,5 +173,5 @@ def collect_libero(suite: str, episodes: int, out: str | Path, tasks: list[int] 
                          "action_noise": float(action_noise),
                          "noise_correlation": float(noise_correlation),
                          "descent_noise": float(descent_noise),
-                         "rotation_noise": rotation_noise}})
+                         "rotation_noise": rotation_noise, "expert_revision": REVISION}})
     return {**summary, "suite": suite}

@@ -21,9 +21,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# Revisions of the script, recorded in every collected file's env_args (older files have none:
+# revision 1). 2: once centred, the descent no longer stops to centre again, and it ends on
+# contact (a stall); revision 1's tall-bottle descents ran to PHASE_TIMEOUT (closes timed by a
+# counter; bottle episodes 175-197 steps against 118-126).
+REVISION = 2
 POS_SCALE = 0.05       # OSC_POSE: an action of 1 moves the target 5 cm (robosuite's output_max)
 ROT_SCALE = 0.5        # ... and turns it 0.5 rad
-XY_TOLERANCE = 0.002   # the descent waits while the gripper is further than this off the object:
+XY_TOLERANCE = 0.002   # the descent starts once the gripper is within this of the object (xy):
                        # flat boxes leave the open fingers a few millimetres a side
 CARRY = {"in": 0.28, "on": 0.20}       # height above the target's origin to carry at
 RELEASE = {"in": 0.18, "on": 0.10}     # ... and to open the gripper at
@@ -32,7 +37,9 @@ YAW_TOLERANCE = 0.08   # rad: the gripper is turned to the object before it desc
 # Where to grasp, from the object's origin, by a word of its name: a bowl by its rim wall (its
 # centre is empty); everything else at its origin, turned to its yaw.
 RIM = {"bowl": np.array([0.0, 0.047, 0.045])}
-STALL_STEPS = 6        # a descent that stops moving (fingers on the object) ends there
+# A descent that goes down less than STALL_DROP in STALL_STEPS steps has met the object (the
+# fingers or the palm on a tall bottle's top, which it cannot pass) and closes there.
+STALL_STEPS, STALL_DROP = 6, 0.002
 
 
 class NoExpertError(ValueError):
@@ -88,7 +95,8 @@ class PickPlaceExpert:
         self.held = self.grasp_at * [1, 1, 0] if rim is not None else np.zeros(3)
         self.phase, self.count = 0, 0
         self.lift_z: float | None = None       # fixed when the lift starts (the object rises)
-        self.last_z, self.stalled = None, 0
+        self.descending = False                 # centred once: the descent has begun
+        self.descent_z: list[float] = []        # the gripper's heights, the last STALL_STEPS + 1
 
     @property
     def done(self) -> bool:
@@ -109,9 +117,14 @@ class PickPlaceExpert:
             goal = obj + self.above_at
         elif name in ("descend", "grasp"):
             goal = obj + self.grasp_at
-            centring = bool(np.linalg.norm((goal - eef)[:2]) > XY_TOLERANCE)
+            # Centre first, then go down, correcting xy on the way. Stopping to centre again
+            # mid-descent made a tall bottle (its top pressed, pushed a few mm aside) alternate
+            # pressing and re-centring until the phase timed out, and the close then came at
+            # a moment no observation shows.
+            centring = name == "descend" and not self.descending and \
+                bool(np.linalg.norm((goal - eef)[:2]) > XY_TOLERANCE)
             if centring:
-                goal[2] = eef[2]                    # centre first, then go down
+                goal[2] = eef[2]
         elif name == "lift":
             if self.lift_z is None:
                 self.lift_z = max(obj[2] + 0.15, target[2] + CARRY[g.relation])
@@ -134,17 +147,17 @@ class PickPlaceExpert:
     def _advance(self, name: str, distance: float, z: float, centring: bool,
                  turn: float) -> None:
         self.count += 1
-        if name == "descend":                      # a stall while going down: contact
-            self.stalled = self.stalled + 1 if self.last_z is not None and not centring and \
-                abs(z - self.last_z) < 1e-3 else 0
-            self.last_z = z
+        if name == "descend" and not centring:
+            self.descending = True
+            self.descent_z = (self.descent_z + [z])[-(STALL_STEPS + 1):]
         if name == "grasp":
             reached = self.count > GRASP_STEPS
         elif name == "release":
             return
         else:
             close = distance < {"descend": 0.01, "above": 0.01}.get(name, 0.02)
-            stalled = name == "descend" and self.stalled >= STALL_STEPS
+            stalled = name == "descend" and len(self.descent_z) > STALL_STEPS and \
+                self.descent_z[0] - z < STALL_DROP
             aligned = name != "above" or abs(turn) < YAW_TOLERANCE    # turned before going down
             reached = ((close or stalled) and aligned and not centring) or \
                 self.count > PHASE_TIMEOUT

@@ -186,6 +186,54 @@ def test_expert_goals_and_phases_without_the_simulator():
     assert expert.lift_z == pytest.approx(0.28)           # max(object + 0.15, basket + carry)
 
 
+def test_a_descent_blocked_by_the_object_ends_in_a_stall_not_the_timeout():
+    """A tall bottle's top stops the fingers above the grasp point, and pressing on it tips it
+    a few millimetres aside, one way and then the other. The descent must end on the stall and
+    close there, not alternate pressing and re-centring until PHASE_TIMEOUT (a close timed by
+    a counter that no observation shows). Kinematic stand-in: 2 cm per unit of action, no lower
+    than the top; each press that starts tips the bottle 3 mm, the other way than the last,
+    and it stands up again when the press ends."""
+    from mode.envs import libero_expert as le
+    expert = le.PickPlaceExpert(le.PickPlaceGoal("in", "milk_1", "basket_1"),
+                                np.random.default_rng(0))
+    rest, top = np.array([0.2, 0.0, 0.05]), 0.05 + 0.03     # the bottle's origin and its top
+    raw = {"robot0_eef_pos": np.array([0.2, 0.0, 0.2]), "milk_1_pos": rest.copy(),
+           "basket_1_pos": np.array([-0.2, 0.3, 0.0])}
+    phases, pressed, side = [], False, 1.0
+    for _ in range(3 * le.PHASE_TIMEOUT):
+        phases.append(expert.PHASES[expert.phase])
+        if phases[-1] == "grasp":
+            break
+        action = expert.act(raw)
+        eef = raw["robot0_eef_pos"] + 0.02 * action[:3]
+        side = -side if eef[2] < top and not pressed else side
+        pressed = eef[2] < top
+        eef[2] = max(eef[2], top)
+        raw["robot0_eef_pos"] = eef
+        raw["milk_1_pos"] = rest + [0.003 * side * pressed, 0.0, 0.0]
+    descent = phases.count("descend")
+    assert phases[-1] == "grasp" and descent < le.PHASE_TIMEOUT // 2, descent
+    assert raw["robot0_eef_pos"][2] == pytest.approx(top)     # closes on the top it met
+
+
+def test_the_expert_grasps_a_tall_bottle_on_contact_when_installed():
+    """In the simulator: the milk carton's top stops the fingers 2-3 cm above the grasp point.
+    The expert closes on that contact within a few steps of reaching it (before the fix, every
+    tall bottle's descent ran to PHASE_TIMEOUT) and finishes well inside the suite's limit."""
+    pytest.importorskip("libero.libero")
+    from mode.envs import libero_expert as le
+    from mode.envs.libero import LiberoTask, suite_tasks
+    index = next(i for i, t in enumerate(suite_tasks("libero_object")) if "_milk_" in t)
+    task = LiberoTask("libero_object", index, (), 128, "state", None)
+    expert = le.PickPlaceExpert(le.goal_of(task.parsed_problem), np.random.default_rng(0))
+    raw, done, phases = task.reset(0), False, []
+    while not (done or expert.done):
+        phases.append(expert.PHASES[expert.phase])
+        raw, success, done = task.step(expert.act(raw))
+    assert success and phases.count("descend") < le.PHASE_TIMEOUT // 2, phases.count("descend")
+    assert len(phases) < 160
+
+
 def test_libero_expert_collection_training_and_evaluation_when_installed(tmp_path):
     """The scripted expert on official initial states, a collected demonstration read back, and a
     tiny policy trained on it evaluated in the same simulator (state only, no renderer)."""
@@ -350,6 +398,8 @@ def test_perturbed_collection_leaves_the_path_and_records_the_experts_actions(tm
         assert set(np.unique(acts[:, 6])) <= {-1.0, 1.0} and np.abs(acts[:, :6]).max() <= 1.0
         args = json.loads(g["data"].attrs["env_args"])
         assert args["action_noise"] == 0.1 and args["noise_correlation"] == 0.9
+        from mode.envs.libero_expert import REVISION
+        assert args["expert_revision"] == REVISION == 2   # which script made these data
     with pytest.raises(ValueError, match="noise_correlation=1.5"):
         collect_libero("libero_object", 1, tmp_path / "x.hdf5", tasks=[0], workers=0,
                        progress=False, action_noise=0.1, noise_correlation=1.5)
