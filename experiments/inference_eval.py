@@ -6,6 +6,11 @@ replans (n_action_steps; the paper executes all 10), the gripper snapped to open
 
   python experiments/inference_eval.py runs/libero_object/diag_mode_4000steps_seed0 \
       --variant n5:n_action_steps=5 --variant grip:binary_actions=[6]
+  python experiments/inference_eval.py runs/libero_object/diag_mode_dartpos_15000steps_seed0 \
+      --variant switch_age2:replan_on_switch=[6],replan_switch_age=2 --final --workers 2
+
+Paired against the run's last curve evaluation (its --eval-episodes per task), or with --final
+against its final one (--final-episodes per task: LIBERO's 50 official states, 500 episodes).
 
 Writes <run>/inference_eval.json, one row per variant, resumable: a variant already in the file
 is kept (rows of <run>/horizon.json, this script's first form, come along as n<k>). collect_results.py
@@ -122,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variant", action="append", default=[], required=True,
                    help="name:key=value[,key=value] (values in JSON)")
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--final", action="store_true",
+                   help="pair against the run's final evaluation instead of its last curve point")
     args = p.parse_args(argv)
     try:
         variants = [parse_variant(v) for v in args.variant]
@@ -130,29 +137,35 @@ def main(argv: list[str] | None = None) -> int:
     run = args.run
     result = json.loads((run / "result.json").read_text())
     step = result["steps"]
-    own = {(t, e): ok for t, e, ok in result["outcomes"][str(step)]}
-    episodes = result["curve"][-1]["episodes_per_task"]
+    if args.final and not result.get("final"):
+        raise SystemExit(f"{run}: result.json has no final evaluation (diagnose.py "
+                         "--final-episodes)")
+    paired = result["final"] if args.final else result["curve"][-1]
+    own = {(t, e): ok for t, e, ok in
+           (paired["outcomes"] if args.final else result["outcomes"][str(step)])}
+    episodes = paired["episodes_per_task"]
     target = run / "inference_eval.json"
     record = (json.loads(target.read_text()) if target.is_file() else
               {"format": FORMAT, "run": run.name, "setup": result["setup"],
                "seed": result["seed"], "step": step, "variants": [], **legacy(run)})
-    done = {v["name"] for v in record["variants"]}
+    done = {(v["name"], v.get("final", False)) for v in record["variants"]}
     if record["variants"] and not target.is_file():         # the first form's rows, kept
         write(target, record)
     for name, overrides in variants:
-        if name in done:
+        if (name, args.final) in done:
             continue
         folder = variant_policy(run / "policy", name, overrides, run / "inference_eval")
         t0 = time.perf_counter()
         info = evaluate_setup(result["setup"], folder, "all", episodes, result["seed"],
-                              run / "inference_eval" / f"eval_{name}", args.workers,
+                              run / "inference_eval" / f"eval_{name}{'_final' * args.final}",
+                              args.workers,
                               result["compiled_eval"])
         check_episodes(info, f"{run} {name}")
         got = {(e["task"], e["episode"]): bool(e["success"]) for e in info["episodes"]}
         if set(got) != set(own):
             raise SystemExit(f"{run}: the {name} evaluation's episodes differ from the run's")
         record["variants"].append({
-            "name": name, "overrides": overrides, "episodes": len(got),
+            "name": name, "overrides": overrides, "episodes": len(got), "final": args.final,
             "own_success": sum(own.values()) / len(own), "success": sum(got.values()) / len(got),
             "per_task": {t: v["success_mean"] for t, v in info["per_task"].items()},
             "eval_wall_s": time.perf_counter() - t0, "git": git_commit(),

@@ -485,3 +485,44 @@ def test_collect_only_makes_each_demonstration_file_once_largest_first(tmp_path,
                             expert_revision=2)
     with pytest.raises(SystemExit, match="a LIBERO setting"):
         diagnose.demos_file("mt10", 25, tmp_path, 2, expert_revision=2)
+
+
+def test_inference_eval_pairs_the_curve_or_the_final_episodes(tmp_path, monkeypatch):
+    """inference_eval.py: a variant is paired episode by episode against the run's last curve
+    evaluation, or with --final against its final one; the two rows of one variant coexist,
+    and a row already in the file is not evaluated again."""
+    ie = script(EXPERIMENTS / "inference_eval.py", "experiments_inference_eval")
+    run = tmp_path / "diag_mode_4000steps_seed0"
+    (run / "policy").mkdir(parents=True)
+    (run / "policy" / "config.json").write_text(json.dumps({"n_action_steps": 10}))
+    curve = [["a", 0, True], ["b", 0, False]]
+    final = [["a", 0, True], ["a", 1, False], ["b", 0, False], ["b", 1, True]]
+    (run / "result.json").write_text(json.dumps({
+        "setup": "libero_object", "seed": 0, "steps": 4000, "compiled_eval": True,
+        "curve": [{"step": 4000, "episodes_per_task": 1}], "outcomes": {"4000": curve},
+        "final": {"episodes_per_task": 2, "outcomes": final}}))
+    calls = []
+
+    def evaluate(setup, folder, tasks, episodes, seed, out, workers, compiled):
+        calls.append(episodes)
+        assert json.loads((folder / "config.json").read_text())["n_action_steps"] == 5
+        eps = [{"task": t, "episode": e, "success": True, "error": None}
+               for t in "ab" for e in range(episodes)]
+        return {"episodes": eps, "per_task": {t: {"success_mean": 1.0} for t in "ab"},
+                "machine": {"cpu": "test"}}
+    monkeypatch.setattr(ie, "evaluate_setup", evaluate)
+    assert ie.main([str(run), "--variant", "n5:n_action_steps=5"]) == 0
+    assert ie.main([str(run), "--variant", "n5:n_action_steps=5", "--final"]) == 0
+    assert ie.main([str(run), "--variant", "n5:n_action_steps=5", "--final"]) == 0
+    assert calls == [1, 2]
+    rows = json.loads((run / "inference_eval.json").read_text())["variants"]
+    assert [(r["name"], r["final"], r["episodes"]) for r in rows] == [("n5", False, 2),
+                                                                       ("n5", True, 4)]
+    assert rows[0]["own_success"] == 0.5 and rows[1]["own_success"] == 0.5
+    assert [o[2:] for o in rows[1]["outcomes"]] == [[True, True], [False, True],
+                                                    [False, True], [True, True]]
+    (run / "result.json").write_text(json.dumps({
+        "setup": "libero_object", "seed": 0, "steps": 4000, "compiled_eval": True,
+        "curve": [{"step": 4000, "episodes_per_task": 1}], "outcomes": {"4000": curve}}))
+    with pytest.raises(SystemExit, match="no final evaluation"):
+        ie.main([str(run), "--variant", "n6:n_action_steps=6", "--final"])
