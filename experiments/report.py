@@ -456,15 +456,16 @@ def episode_mismatches(results: Path = RESULTS) -> list[str]:
 def expert_table(records: list[dict]) -> str:
     """LIBERO's scripted experts on each suite's official initial states (`mode eval --policy
     expert --benchmark <suite>`; eval_info.json without its episode list)."""
-    rows = ["| suite | task | success | episodes | mean length |",
-            "| --- | --- | ---: | ---: | ---: |"]
+    rows = ["| suite | expert revision | task | success | episodes | mean length |",
+            "| --- | ---: | --- | ---: | ---: | ---: |"]
     for r in records:
+        revision = r.get("expert_revision", 1)       # recorded since revision 2
         for task, t in r["per_task"].items():
-            rows.append(f"| {r['benchmark']} | {task.replace('_', ' ')} | "
+            rows.append(f"| {r['benchmark']} | {revision} | {task.replace('_', ' ')} | "
                         f"{t['success_mean']:.2f} | {t['episodes']} | {t['mean_length']:.0f} |")
         a = r["aggregate"]
-        rows.append(f"| {r['benchmark']} | **all tasks** | **{a['success_mean']:.3f}** | "
-                    f"{a['episodes']} | |")
+        rows.append(f"| {r['benchmark']} | {revision} | **all tasks** | "
+                    f"**{a['success_mean']:.3f}** | {a['episodes']} | |")
     cpu = records[0]["machine"] if records else {}
     rows.append(f"\nEach episode starts from one of the task's 50 official initial states; "
                 f"episodes end at success or at the suite's step limit. torch "
@@ -506,7 +507,7 @@ OTHER_BLOCKS = {
                                      "mode": "0.01 (`mode`, the paper's default)",
                                      "lb_0.001": "0.001 (`lb_0.001`)"}),
     # The scripted LIBERO experts (mode eval --policy expert --benchmark libero_object ...).
-    "libero_expert": lambda: expert_table(records_of(RESULTS, None, "libero_*_expert_eval.json")),
+    "libero_expert": lambda: expert_table(records_of(RESULTS, None, "libero_*_expert_r*_eval.json")),
 }
 
 

@@ -13,7 +13,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..envs.libero import LiberoTask, suite_tasks
-from ..envs.libero_expert import PickPlaceExpert, goal_of
+from ..envs.libero_expert import REVISION, PickPlaceExpert, goal_of
 from .harness import (check_seeds, check_settings, load_agent, precision_of, rollout,
                       run_evaluation)
 
@@ -98,6 +98,7 @@ def evaluate_libero(policy: str | None, suite: str = "libero_spatial", episodes_
                           progress, {"benchmark": suite,
                                      "policy": None if policy is None else str(policy),
                                      "agent": "scripted-expert" if policy is None else "policy",
+                                     **({"expert_revision": REVISION} if policy is None else {}),
                                      "compiled": compiled,
                                      "dtype": weights if compiled else "float32",
                                      "compute": compute if compiled else "float32",

@@ -243,6 +243,8 @@ def test_libero_expert_collection_training_and_evaluation_when_installed(tmp_pat
     info = evaluate_libero(None, "libero_object", 2, task_indices=[0], workers=0,
                            progress=False, out=tmp_path / "expert")
     assert info["agent"] == "scripted-expert" and info["aggregate"]["success_mean"] == 1.0
+    from mode.envs.libero_expert import REVISION
+    assert info["expert_revision"] == REVISION             # which script the figures are of
     # Each episode says what it did: the expert lifts the goal's object first, and only it.
     for e in info["episodes"]:
         assert e["outcome"]["class"] == "success" and e["outcome"]["lifted"] == ["alphabet_soup_1"]
