@@ -91,25 +91,29 @@ def collect_setup(setup: str, demos: int, data: Path, workers: int,
 
 def evaluate_setup(setup: str, policy: Path, tasks: str | list[str], episodes: int, seed: int,
                    out: Path, workers: int, compiled: bool,
-                   asynchronous: dict | None = None, precision: str = "float32") -> dict:
+                   asynchronous: dict | None = None, precision: str = "float32",
+                   settings: dict | None = None) -> dict:
     """eval_info of a saved policy on the setup's simulator: `episodes` per task on evaluation
     seed `seed` (Meta-World: held-out layouts; LIBERO: the first `episodes` official initial
     states, which every seed shares), through an AsyncPolicy with `asynchronous` if given;
-    `precision`: compile_cached's weights and compute ("auto": its precision="auto")."""
+    `precision`: compile_cached's weights and compute ("auto": its precision="auto");
+    `settings`: other values of the policy's inference settings (load time, the weights as
+    saved; mode.policy.config.INFERENCE_SETTINGS)."""
     s = SETUPS[setup]
     how = {"weights": precision, "compute": precision}
     if tasks == "all":                    # every task of the setup (a LIBERO suite's, MT10's)
         tasks = s.tasks
     if s.benchmark == "metaworld":
         return evaluate(policy, tasks, episodes, seeds=[seed], out=out, workers=workers,
-                        compiled=compiled, progress=False, asynchronous=asynchronous, **how)
+                        compiled=compiled, progress=False, asynchronous=asynchronous,
+                        settings=settings, **how)
     from mode.envs.libero import suite_tasks
     from mode.eval.libero import evaluate_libero
     names = suite_tasks(s.benchmark)
     indices = None if tasks == "all" else [names.index(t) for t in tasks]
     return evaluate_libero(policy, s.benchmark, episodes, seeds=[seed], out=out, workers=workers,
                            compiled=compiled, task_indices=indices, progress=False,
-                           asynchronous=asynchronous, **how)
+                           asynchronous=asynchronous, settings=settings, **how)
 
 
 def setup_dir(setup: str, out: str | None) -> Path:

@@ -1,6 +1,7 @@
-"""Issue 29's inference-setting rows: a diagnosis run's policy evaluated again with settings of its
-config.json changed (the weights and statistics untouched) on the same episode set, episode by
-episode against the run's committed outcomes: fewer of each chunk's actions executed before it
+"""Issue 29's inference-setting rows: a diagnosis run's policy evaluated again with other values of
+its inference settings (given at load time, MoDEPolicy.from_pretrained(dir, **settings); the
+saved folder untouched) on the same episode set, episode by episode against the run's
+committed outcomes: fewer of each chunk's actions executed before it
 replans (n_action_steps; the paper executes all 10), the gripper snapped to open / close
 (binary_actions), or both.
 
@@ -21,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -58,29 +58,6 @@ def _split(text: str) -> list[str]:
             out.append(text[start:i])
             start = i + 1
     return out + [text[start:]]
-
-
-def variant_policy(policy: Path, name: str, overrides: dict, root: Path) -> Path:
-    """A copy of a saved policy with `overrides` in its config.json (validated on load)."""
-    folder = root / f"policy_{name}"
-    if (folder / "config.json").is_file():
-        return folder
-    tmp = folder.with_name(folder.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(policy, tmp)
-    import dataclasses
-
-    import mode
-    config = json.loads((tmp / "config.json").read_text())
-    settings = {f.name for f in dataclasses.fields(mode.PolicyConfig)}
-    unknown = sorted(set(overrides) - settings)
-    if unknown:      # a policy saved before a setting existed loads it with its default
-        raise SystemExit(f"--variant {name}: {unknown} are not policy settings; have "
-                         f"{sorted(settings)}")
-    config.update(overrides)
-    (tmp / "config.json").write_text(json.dumps(config, indent=1) + "\n")
-    tmp.replace(folder)
-    return folder
 
 
 def legacy(run: Path) -> dict:
@@ -154,12 +131,10 @@ def main(argv: list[str] | None = None) -> int:
     for name, overrides in variants:
         if (name, args.final) in done:
             continue
-        folder = variant_policy(run / "policy", name, overrides, run / "inference_eval")
         t0 = time.perf_counter()
-        info = evaluate_setup(result["setup"], folder, "all", episodes, result["seed"],
+        info = evaluate_setup(result["setup"], run / "policy", "all", episodes, result["seed"],
                               run / "inference_eval" / f"eval_{name}{'_final' * args.final}",
-                              args.workers,
-                              result["compiled_eval"])
+                              args.workers, result["compiled_eval"], settings=overrides)
         check_episodes(info, f"{run} {name}")
         got = {(e["task"], e["episode"]): bool(e["success"]) for e in info["episodes"]}
         if set(got) != set(own):

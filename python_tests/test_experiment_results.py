@@ -489,12 +489,12 @@ def test_collect_only_makes_each_demonstration_file_once_largest_first(tmp_path,
 
 def test_inference_eval_pairs_the_curve_or_the_final_episodes(tmp_path, monkeypatch):
     """inference_eval.py: a variant is paired episode by episode against the run's last curve
-    evaluation, or with --final against its final one; the two rows of one variant coexist,
-    and a row already in the file is not evaluated again."""
+    evaluation, or with --final against its final one, with the variant's settings given at
+    load time (the saved policy untouched); the two rows of one variant coexist, and a row
+    already in the file is not evaluated again."""
     ie = script(EXPERIMENTS / "inference_eval.py", "experiments_inference_eval")
     run = tmp_path / "diag_mode_4000steps_seed0"
-    (run / "policy").mkdir(parents=True)
-    (run / "policy" / "config.json").write_text(json.dumps({"n_action_steps": 10}))
+    run.mkdir()
     curve = [["a", 0, True], ["b", 0, False]]
     final = [["a", 0, True], ["a", 1, False], ["b", 0, False], ["b", 1, True]]
     (run / "result.json").write_text(json.dumps({
@@ -503,9 +503,9 @@ def test_inference_eval_pairs_the_curve_or_the_final_episodes(tmp_path, monkeypa
         "final": {"episodes_per_task": 2, "outcomes": final}}))
     calls = []
 
-    def evaluate(setup, folder, tasks, episodes, seed, out, workers, compiled):
+    def evaluate(setup, folder, tasks, episodes, seed, out, workers, compiled, settings):
         calls.append(episodes)
-        assert json.loads((folder / "config.json").read_text())["n_action_steps"] == 5
+        assert folder == run / "policy" and settings == {"n_action_steps": 5}   # at load time
         eps = [{"task": t, "episode": e, "success": True, "error": None}
                for t in "ab" for e in range(episodes)]
         return {"episodes": eps, "per_task": {t: {"success_mean": 1.0} for t in "ab"},
