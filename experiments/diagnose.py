@@ -84,14 +84,14 @@ VARIANTS: dict[str, tuple[str, dict, int]] = {
     "dense_active_dartpos": ("dense_active", {"action_noise": 0.1}, 50),
     # ... and the descent onto the object perturbed too, gently: the DART policies' failed
     # grasps close the gripper 2-3 cm above the object and 1 cm beside it.
+    "mode_dartpos_descent": ("mode", {"action_noise": 0.1, "descent_noise": 0.03}, 50),
+    "dense_active_dartpos_descent": ("dense_active", {"action_noise": 0.1,
+                                                      "descent_noise": 0.03}, 50),
     # Position-only DART from the expert's revision 2 (mode.envs.libero_expert.REVISION): its
     # descent ends on contact, where revision 1's tall-bottle descents ran to the phase timeout
     # (a close timed by a counter no observation shows, 55-60 steps of pressing per episode).
     "mode_dartpos_r2": ("mode", {"action_noise": 0.1, "expert_revision": 2}, 50),
     "dense_active_dartpos_r2": ("dense_active", {"action_noise": 0.1, "expert_revision": 2}, 50),
-    "mode_dartpos_descent": ("mode", {"action_noise": 0.1, "descent_noise": 0.03}, 50),
-    "dense_active_dartpos_descent": ("dense_active", {"action_noise": 0.1,
-                                                      "descent_noise": 0.03}, 50),
 }
 # Overrides that choose the demonstrations, not the training or the model. A LIBERO variant
 # without "expert_revision" was collected by the expert's revision 1.

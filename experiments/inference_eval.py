@@ -117,10 +117,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.final and not result.get("final"):
         raise SystemExit(f"{run}: result.json has no final evaluation (diagnose.py "
                          "--final-episodes)")
-    paired = result["final"] if args.final else result["curve"][-1]
-    own = {(t, e): ok for t, e, ok in
-           (paired["outcomes"] if args.final else result["outcomes"][str(step)])}
-    episodes = paired["episodes_per_task"]
+    if args.final:
+        episodes, outcomes = result["final"]["episodes_per_task"], result["final"]["outcomes"]
+    else:
+        episodes, outcomes = result["curve"][-1]["episodes_per_task"], result["outcomes"][str(step)]
+    own = {(t, e): ok for t, e, ok in outcomes}
     target = run / "inference_eval.json"
     record = (json.loads(target.read_text()) if target.is_file() else
               {"format": FORMAT, "run": run.name, "setup": result["setup"],

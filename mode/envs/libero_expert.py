@@ -24,7 +24,7 @@ import numpy as np
 # Revisions of the script, recorded in every collected file's env_args (older files have none:
 # revision 1). 2: once centred, the descent no longer stops to centre again, and it ends on
 # contact (a stall); revision 1's tall-bottle descents ran to PHASE_TIMEOUT (closes timed by a
-# counter; bottle episodes 175-197 steps against 118-126).
+# counter; bottle episodes 175-197 steps against 123-133 for the boxes).
 REVISION = 2
 POS_SCALE = 0.05       # OSC_POSE: an action of 1 moves the target 5 cm (robosuite's output_max)
 ROT_SCALE = 0.5        # ... and turns it 0.5 rad
@@ -95,8 +95,8 @@ class PickPlaceExpert:
         self.held = self.grasp_at * [1, 1, 0] if rim is not None else np.zeros(3)
         self.phase, self.count = 0, 0
         self.lift_z: float | None = None       # fixed when the lift starts (the object rises)
-        self.descending = False                 # centred once: the descent has begun
-        self.descent_z: list[float] = []        # the gripper's heights, the last STALL_STEPS + 1
+        # The gripper's heights since the descent began (centred once), the last STALL_STEPS + 1.
+        self.descent_z: list[float] = []
 
     @property
     def done(self) -> bool:
@@ -121,7 +121,7 @@ class PickPlaceExpert:
             # mid-descent made a tall bottle (its top pressed, pushed a few mm aside) alternate
             # pressing and re-centring until the phase timed out, and the close then came at
             # a moment no observation shows.
-            centring = name == "descend" and not self.descending and \
+            centring = name == "descend" and not self.descent_z and \
                 bool(np.linalg.norm((goal - eef)[:2]) > XY_TOLERANCE)
             if centring:
                 goal[2] = eef[2]
@@ -148,7 +148,6 @@ class PickPlaceExpert:
                  turn: float) -> None:
         self.count += 1
         if name == "descend" and not centring:
-            self.descending = True
             self.descent_z = (self.descent_z + [z])[-(STALL_STEPS + 1):]
         if name == "grasp":
             reached = self.count > GRASP_STEPS
