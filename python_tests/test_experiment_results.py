@@ -476,6 +476,13 @@ def test_collect_only_makes_each_demonstration_file_once_largest_first(tmp_path,
                       2, 0.1)]
     assert diagnose.data_options("mode_dartpos_r2") == {"action_noise": 0.1,
                                                         "expert_revision": 2}
+    # The descent perturbed as well: a file of its own again, never a subset of another kind's.
+    calls.clear()
+    assert diagnose.demos_file("libero_object", 50, tmp_path, 2, action_noise=0.1,
+                               descent_noise=0.03, expert_revision=2).name == \
+        "libero_object_50_dartpos0.1_desc0.03_r2.hdf5"
+    assert calls == [("collect", "libero_object", 50,
+                      "libero_object_50_dartpos0.1_desc0.03_r2.hdf5", 2, 0.1, 0.03)]
     # A file that another revision made is refused, found or as the source of a subset.
     demo_file(tmp_path / "libero_object_50_dartpos0.1_r2.hdf5", revision=1)
     with pytest.raises(SystemExit, match="revision 1, and the variant asks for revision 2"):
