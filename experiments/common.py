@@ -175,14 +175,15 @@ def forward_flops(policy: mode.MoDEPolicy) -> int:
     return counter.get_total_flops()
 
 
-def prepare(name: str, setup: str, data: Path, run_dir: Path, train: dict):
+def prepare(name: str, setup: str, data: Path, run_dir: Path, train: dict,
+            state_key: str | None = None):
     """The policy, dataset and training config of run `name` in `setup` (mode.train.prepare_run
-    with the run's architecture and overrides, the setup's observations and the MiniLM goal
-    unless `train` names another goal_encoder)."""
+    with the run's architecture and overrides, the setup's observations, or `state_key` instead
+    of its state, and the MiniLM goal unless `train` names another goal_encoder)."""
     arch, overrides = RUNS[name]
     s = SETUPS[setup]
     return prepare_run(data, run_dir, preset="small", architecture=arch, cameras=s.cameras,
-                       state_key=s.state_key,
+                       state_key=state_key or s.state_key,
                        overrides={"goal_encoder": "minilm", **overrides, **train})
 
 

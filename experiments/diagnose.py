@@ -38,6 +38,8 @@ from mode.data.hdf5 import demo_names, instruction_of
 from mode.diffusion import get_sigmas
 from mode.train import Trainer
 
+# The LIBERO state with velocities (mode.envs.libero.STATE_PARTS), for the _vel variants.
+VEL_STATE = "ee_states+gripper_states+joint_vel+gripper_vel+object_states"
 # name: (comparison run of common.RUNS, overrides on top of it, demonstrations per task)
 VARIANTS: dict[str, tuple[str, dict, int]] = {
     "mode": ("mode", {}, 50),
@@ -92,20 +94,33 @@ VARIANTS: dict[str, tuple[str, dict, int]] = {
     # (a close timed by a counter no observation shows, 55-60 steps of pressing per episode).
     "mode_dartpos_r2": ("mode", {"action_noise": 0.1, "expert_revision": 2}, 50),
     "dense_active_dartpos_r2": ("dense_active", {"action_noise": 0.1, "expert_revision": 2}, 50),
+    # ... with the arm's and the fingers' velocities in the state: revision 2 closes once the
+    # descent has stalled for STALL_STEPS steps and lifts GRASP_STEPS after the close, moments
+    # that one observation of positions cannot tell from the arm still moving onto the object.
+    "mode_dartpos_r2_vel": ("mode", {"action_noise": 0.1, "expert_revision": 2,
+                                     "velocities": True, "state_key": VEL_STATE}, 50),
+    "dense_active_dartpos_r2_vel": ("dense_active", {"action_noise": 0.1, "expert_revision": 2,
+                                                     "velocities": True,
+                                                     "state_key": VEL_STATE}, 50),
 }
 # Overrides that choose the demonstrations, not the training or the model. A LIBERO variant
-# without "expert_revision" was collected by the expert's revision 1.
-DATA_KEYS = {"action_noise", "descent_noise", "rotation_noise", "expert_revision"}
+# without "expert_revision" was collected by the expert's revision 1; "velocities": its file
+# must hold the velocity state parts (collected since they are recorded). "state_key": the
+# policy's observation instead of the setup's.
+DATA_KEYS = {"action_noise", "descent_noise", "rotation_noise", "expert_revision", "velocities"}
+POLICY_KEYS = {"state_key"}
+VELOCITY_PARTS = ("joint_vel", "gripper_vel")
 TRAIN = {"batch_size": 128, "lr": 3e-4, "warmup_frac": 0.05, "hold_frac": 0.15, "ema_max": 0.999,
          "log_every": 50, "keep_last": 0}
 
 
 def demos_file(setup: str, demos: int, out: Path, workers: int, action_noise: float = 0.0,
                descent_noise: float = 0.0, rotation_noise: bool = False,
-               expert_revision: int = 1) -> Path:
+               expert_revision: int = 1, velocities: bool = False) -> Path:
     """<out>/<setup>_<demos>.hdf5 (perturbed execution: <setup>_<demos>_dartpos<noise>.hdf5,
     _dart<noise> for the first files, which perturbed the rotation too, _desc<noise> with the
-    descent perturbed, and _r<n> from the LIBERO expert's revision n > 1): collected once; a
+    descent perturbed, _r<n> from the LIBERO expert's revision n > 1, _vel with the velocity
+    state parts, which older files lack): collected once; a
     smaller count is the first `demos` demonstrations of each task of a larger file of the
     same kind when one exists (the same expert's episodes). A LIBERO file from another
     revision of the expert than the one asked for is refused, and so is collecting for a
@@ -113,15 +128,15 @@ def demos_file(setup: str, demos: int, out: Path, workers: int, action_noise: fl
     kind = "dart" if rotation_noise else "dartpos"
     tag = (f"_{kind}{action_noise:g}" if action_noise else "") + \
         (f"_desc{descent_noise:g}" if descent_noise else "") + \
-        (f"_r{expert_revision}" if expert_revision != 1 else "")
+        (f"_r{expert_revision}" if expert_revision != 1 else "") + ("_vel" if velocities else "")
     path = out / f"{setup}_{demos}{tag}.hdf5"
     libero = SETUPS[setup].benchmark != "metaworld"
-    if expert_revision != 1 and not libero:
-        raise SystemExit(f"expert_revision={expert_revision}: a LIBERO setting, and {setup} is "
-                         "a Meta-World setup")
+    if (expert_revision != 1 or velocities) and not libero:
+        raise SystemExit(f"expert_revision={expert_revision}, velocities={velocities}: LIBERO "
+                         f"settings, and {setup} is a Meta-World setup")
     if path.is_file():
         if libero:
-            check_revision(path, expert_revision)
+            check_revision(path, expert_revision, velocities)
         return path
     counts = {p: p.stem[len(setup) + 1:len(p.stem) - len(tag)]
               for p in out.glob(f"{setup}_*{tag}.hdf5")}
@@ -138,18 +153,24 @@ def demos_file(setup: str, demos: int, out: Path, workers: int, action_noise: fl
                       descent_noise=descent_noise, rotation_noise=rotation_noise)
         return path
     if libero:
-        check_revision(larger[0][1], expert_revision)
+        check_revision(larger[0][1], expert_revision, velocities)
     subset(larger[0][1], path, demos)
     return path
 
 
-def check_revision(path: Path, expert_revision: int) -> None:
-    """Refuse a LIBERO demonstration file that another revision of the expert collected."""
+def check_revision(path: Path, expert_revision: int, velocities: bool = False) -> None:
+    """Refuse a LIBERO demonstration file that another revision of the expert collected, or
+    one without the velocity parts when they are asked for."""
     with h5py.File(path, "r") as f:
-        got = json.loads(f["data"].attrs.get("env_args", "{}")).get("expert_revision", 1)
+        env_args = json.loads(f["data"].attrs.get("env_args", "{}"))
+    got = env_args.get("expert_revision", 1)
     if got != expert_revision:
         raise SystemExit(f"{path}: collected by the LIBERO expert's revision {got}, and the "
                          f"variant asks for revision {expert_revision}")
+    missing = [p for p in VELOCITY_PARTS if velocities and p not in env_args.get("state_parts", [])]
+    if missing:
+        raise SystemExit(f"{path}: records no {missing} (collected before the velocities were "
+                         "recorded), and the variant's state needs them")
 
 
 def data_options(variant: str) -> dict:
@@ -268,8 +289,9 @@ def train(variant: str, setup: str, data: Path, run_dir: Path, steps: int, ckpt_
     train_keys = {"lr", "warmup_frac", "hold_frac", "batch_size"}
     overrides = {**TRAIN, **{k: v for k, v in extra.items() if k in train_keys},
                  "steps": steps, "ckpt_every": ckpt_every, "seed": seed}
-    model = {k: v for k, v in extra.items() if k not in train_keys | DATA_KEYS}
-    prepared = prepare(run, setup, data, run_dir, {**overrides, **model})
+    model = {k: v for k, v in extra.items() if k not in train_keys | DATA_KEYS | POLICY_KEYS}
+    prepared = prepare(run, setup, data, run_dir, {**overrides, **model},
+                       state_key=extra.get("state_key"))
     trainer = Trainer(prepared.policy, prepared.dataset, prepared.train_config, run_dir)
     latest = trainer.latest_checkpoint()
     if latest is not None:

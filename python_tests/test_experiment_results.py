@@ -416,21 +416,24 @@ def test_collect_only_makes_each_demonstration_file_once_largest_first(tmp_path,
     import shutil
 
     import h5py
+    from mode.envs.libero_collect import RECORDED
     from mode.envs.libero_expert import REVISION
     diagnose = script(EXPERIMENTS / "diagnose.py", "experiments_diagnose_collect")
     calls = []
 
-    def demo_file(path, revision=None):      # the attributes the revision check reads
+    def demo_file(path, revision=None, parts=None):    # what the revision check reads
+        args = {} if revision is None else {"expert_revision": revision}
         with h5py.File(path, "w") as f:
             f.create_group("data").attrs["env_args"] = json.dumps(
-                {} if revision is None else {"expert_revision": revision})
+                args if parts is None else {**args, "state_parts": list(parts)})
 
     def collect(setup, demos, path, workers, action_noise=0.0, descent_noise=0.0,
                 rotation_noise=False):
         calls.append(("collect", setup, demos, path.name, workers, action_noise)
                      + ((descent_noise,) if descent_noise else ())
                      + (("rotation",) if rotation_noise else ()))
-        demo_file(path, REVISION if setup.startswith("libero") else None)
+        libero = setup.startswith("libero")
+        demo_file(path, REVISION if libero else None, RECORDED if libero else None)
 
     def subset(src, dst, per_task):
         calls.append(("subset", src.name, dst.name, per_task))
@@ -490,8 +493,26 @@ def test_collect_only_makes_each_demonstration_file_once_largest_first(tmp_path,
     with pytest.raises(SystemExit, match="revision 1, and the variant asks for revision 2"):
         diagnose.demos_file("libero_object", 25, tmp_path, 2, action_noise=0.1,
                             expert_revision=2)
-    with pytest.raises(SystemExit, match="a LIBERO setting"):
+    with pytest.raises(SystemExit, match="LIBERO settings"):
         diagnose.demos_file("mt10", 25, tmp_path, 2, expert_revision=2)
+    with pytest.raises(SystemExit, match="LIBERO settings"):
+        diagnose.demos_file("mt10", 25, tmp_path, 2, velocities=True)
+    # The velocity variants: a file of their own, which must record the velocity parts, and
+    # the policy reads them (their state key, not the setup's).
+    calls.clear()
+    argv = ["--setup", "libero_object", "--variants", "mode_dartpos_r2_vel",
+            "--collect-only", "--workers", "2", "--out", str(tmp_path)]
+    assert diagnose.main(argv) == 0
+    assert calls == [("collect", "libero_object", 50, "libero_object_50_dartpos0.1_r2_vel.hdf5",
+                      2, 0.1)]
+    assert diagnose.data_options("dense_active_dartpos_r2_vel") == {
+        "action_noise": 0.1, "expert_revision": 2, "velocities": True}
+    assert set(diagnose.VELOCITY_PARTS) <= set(diagnose.VEL_STATE.split("+"))
+    assert diagnose.VARIANTS["mode_dartpos_r2_vel"][1]["state_key"] == diagnose.VEL_STATE
+    demo_file(tmp_path / "libero_object_50_dartpos0.1_r2_vel.hdf5", revision=2,
+              parts=("joint_states", "gripper_states", "ee_states", "object_states"))
+    with pytest.raises(SystemExit, match=r"records no \['joint_vel', 'gripper_vel'\]"):
+        diagnose.main(argv)
 
 
 def test_inference_eval_pairs_the_curve_or_the_final_episodes(tmp_path, monkeypatch):

@@ -29,6 +29,9 @@ takes 0.6 s instead of 1.6 s on a 2-core AVX2 EPYC (median of 5, nothing else ru
 Without cameras the simulator runs with no renderer at all (about 20x faster). The state part
 "object_states" is robosuite's object-state vector (each object's position, orientation and
 pose relative to the gripper): a state-only policy needs it to know where the objects are.
+"joint_vel" and "gripper_vel" are the arm's joint and the fingers' velocities, which LIBERO's own
+demonstrations do not store: without them one observation cannot tell an arm still moving onto
+an object from one that has stopped there.
 """
 
 from __future__ import annotations
@@ -68,6 +71,8 @@ def quat_to_axis_angle(q: np.ndarray) -> np.ndarray:
 STATE_PARTS: dict[str, Callable[[dict[str, Any]], np.ndarray]] = {
     "joint_states": lambda o: o["robot0_joint_pos"],
     "gripper_states": lambda o: o["robot0_gripper_qpos"],
+    "joint_vel": lambda o: o["robot0_joint_vel"],
+    "gripper_vel": lambda o: o["robot0_gripper_qvel"],
     "ee_pos": lambda o: o["robot0_eef_pos"],
     "ee_ori": lambda o: quat_to_axis_angle(o["robot0_eef_quat"]),
     "ee_states": lambda o: np.concatenate([o["robot0_eef_pos"],

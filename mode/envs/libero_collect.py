@@ -7,7 +7,8 @@ done or the suite's step limit, and is kept only on success; a failed attempt is
 seed, up to `max_attempts` per demonstration asked for. Layout seeds: 10,000,000 + task index *
 100,000 + attempt, far from the evaluation seeds (0..N * 1000 + 49). Recorded per step: the
 state parts of mode.envs.libero.STATE_PARTS (joint_states, gripper_states, ee_states,
-object_states, ...) and the cameras asked for ("<camera>_image").
+object_states, joint_vel, gripper_vel: files collected before 2026-12-24 lack the two
+velocities) and the cameras asked for ("<camera>_image").
 
 With `action_noise` > 0 the executed arm actions are perturbed (DART, Laskey et al. 2017): the
 simulator receives the expert's action plus AR(1) noise of that standard deviation (correlation
@@ -43,7 +44,8 @@ from .libero_expert import REVISION, PickPlaceExpert, goal_of
 from .runner import EpisodePool
 
 SEED_BASE, SEEDS_PER_TASK = 10_000_000, 100_000
-RECORDED = ("joint_states", "gripper_states", "ee_states", "object_states")
+RECORDED = ("joint_states", "gripper_states", "ee_states", "object_states", "joint_vel",
+            "gripper_vel")
 PERTURBED_PHASES = ("above", "lift", "carry")      # of PickPlaceExpert.PHASES
 POSITION_DIMS, ARM_DIMS = 3, 6                      # x, y, z; and the rotation's three
 DESCENT_PHASE = "descend"                           # descent_noise: position only

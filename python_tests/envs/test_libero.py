@@ -89,6 +89,9 @@ def test_state_parts_rebuilt_from_simulator_observations():
     np.testing.assert_allclose(
         state_vector({**raw, "object-state": np.arange(5.0)}, "ee_states+gripper_states+object_states"),
         [1, 1, 1, 0, 0, 0.8, 0.1, -0.1, 0, 1, 2, 3, 4], atol=1e-6)
+    vel = {**raw, "robot0_joint_vel": -np.arange(7.0), "robot0_gripper_qvel": np.array([0.3, -0.3])}
+    np.testing.assert_allclose(state_vector(vel, "gripper_states+joint_vel+gripper_vel"),
+                               [0.1, -0.1, 0, -1, -2, -3, -4, -5, -6, 0.3, -0.3], atol=1e-6)
     with pytest.raises(ValueError, match="can rebuild"):
         state_vector(raw, "wrist_force")
 
@@ -260,6 +263,12 @@ def test_libero_expert_collection_training_and_evaluation_when_installed(tmp_pat
     with h5py.File(out) as f:
         g = f["data"][name]
         assert set(g["obs"]) == set(RECORDED) and g.attrs["seed"] >= SEED_BASE
+        # The velocities are the simulator's: the arm moves (up to ~1 rad/s at a joint) and the
+        # fingers close and open, and they rest near 0 at the first step, after the settling.
+        jv, gv = g["obs"]["joint_vel"][:], g["obs"]["gripper_vel"][:]
+        assert jv.shape[1:] == (7,) and gv.shape[1:] == (2,)
+        assert np.abs(jv).max() > 0.1 and np.abs(gv).max() > 0.01
+        assert np.abs(jv[0]).max() < 0.05
         assert g.attrs["instruction"] == "pick up the alphabet soup and place it in the basket"
     run = prepare_run(str(out), tmp_path / "run", state_key=key, chunk=4,
                       overrides=dict(embed_dim=32, n_layers=1, n_heads=4, task_dim=16,
