@@ -68,25 +68,29 @@ SETUPS: dict[str, Setup] = {
 
 def collect_setup(setup: str, demos: int, data: Path, workers: int,
                   action_noise: float = 0.0, descent_noise: float = 0.0,
-                  rotation_noise: bool = False) -> None:
+                  rotation_noise: bool = False, expert_revision: int | None = None) -> None:
     """The setup's scripted-expert demonstrations, `demos` per task, into `data`
     (action_noise / descent_noise > 0, rotation_noise: LIBERO's perturbed execution,
     mode.envs.libero_collect, with twice the attempts: under noise the expert kept as few as
     0.36 of its cream cheese attempts (rotation noise; 0.86 under position and descent noise),
-    and 3 per demonstration would leave some missing)."""
+    and 3 per demonstration would leave some missing); expert_revision: the LIBERO expert's
+    revision (mode.envs.libero_expert.REVISIONS; None: its latest)."""
     s = SETUPS[setup]
     if s.benchmark == "metaworld":
-        if action_noise or descent_noise or rotation_noise:
+        if action_noise or descent_noise or rotation_noise or expert_revision is not None:
             raise ValueError(f"action_noise={action_noise}, descent_noise={descent_noise}, "
-                             f"rotation_noise={rotation_noise}: only LIBERO collection perturbs "
-                             f"its expert, and {setup} is a Meta-World setup")
+                             f"rotation_noise={rotation_noise}, expert_revision={expert_revision}: "
+                             f"only LIBERO collection has these settings, and {setup} is a "
+                             "Meta-World setup")
         collect_metaworld(s.tasks, demos, data, cameras=s.cameras, workers=workers)
     else:
         from mode.envs.libero_collect import collect_libero
         perturbed = bool(action_noise or descent_noise)
+        from mode.envs.libero_expert import REVISION
         collect_libero(s.benchmark, demos, data, cameras=s.cameras, workers=workers,
                        action_noise=action_noise, descent_noise=descent_noise,
-                       rotation_noise=rotation_noise, max_attempts=6 if perturbed else 3)
+                       rotation_noise=rotation_noise, max_attempts=6 if perturbed else 3,
+                       expert_revision=expert_revision or REVISION)
 
 
 def evaluate_setup(setup: str, policy: Path, tasks: str | list[str], episodes: int, seed: int,

@@ -102,6 +102,12 @@ VARIANTS: dict[str, tuple[str, dict, int]] = {
     "dense_active_dartpos_r2_vel": ("dense_active", {"action_noise": 0.1, "expert_revision": 2,
                                                      "velocities": True,
                                                      "state_key": VEL_STATE}, 50),
+    # ... and on revision 1's data (the better policies), collected again with the velocities
+    # by the package's revision-1 expert (the same seeds as libero_object_50_dartpos0.1.hdf5).
+    "mode_dartpos_vel": ("mode", {"action_noise": 0.1, "velocities": True,
+                                  "state_key": VEL_STATE}, 50),
+    "dense_active_dartpos_vel": ("dense_active", {"action_noise": 0.1, "velocities": True,
+                                                  "state_key": VEL_STATE}, 50),
 }
 # Overrides that choose the demonstrations, not the training or the model. A LIBERO variant
 # without "expert_revision" was collected by the expert's revision 1; "velocities": its file
@@ -123,8 +129,8 @@ def demos_file(setup: str, demos: int, out: Path, workers: int, action_noise: fl
     state parts, which older files lack): collected once; a
     smaller count is the first `demos` demonstrations of each task of a larger file of the
     same kind when one exists (the same expert's episodes). A LIBERO file from another
-    revision of the expert than the one asked for is refused, and so is collecting for a
-    revision that is not this package's (check out the commit that had it)."""
+    revision of the expert than the one asked for is refused; a missing one is collected by
+    that revision (mode.envs.libero_expert.REVISIONS)."""
     kind = "dart" if rotation_noise else "dartpos"
     tag = (f"_{kind}{action_noise:g}" if action_noise else "") + \
         (f"_desc{descent_noise:g}" if descent_noise else "") + \
@@ -143,14 +149,14 @@ def demos_file(setup: str, demos: int, out: Path, workers: int, action_noise: fl
     larger = sorted((int(n), p) for p, n in counts.items() if n.isdigit() and int(n) > demos)
     if not larger:
         if libero:
-            from mode.envs.libero_expert import REVISION
-            if expert_revision != REVISION:
+            from mode.envs.libero_expert import REVISIONS
+            if expert_revision not in REVISIONS:
                 raise SystemExit(f"{path.name}: demonstrations of the LIBERO expert's revision "
-                                 f"{expert_revision}, and this package's expert is revision "
-                                 f"{REVISION} (mode.envs.libero_expert.REVISION); collect them "
-                                 "with the commit that had that revision")
+                                 f"{expert_revision}, and the expert has revisions "
+                                 f"{list(REVISIONS)} (mode.envs.libero_expert.REVISIONS)")
         collect_setup(setup, demos, path, workers, action_noise=action_noise,
-                      descent_noise=descent_noise, rotation_noise=rotation_noise)
+                      descent_noise=descent_noise, rotation_noise=rotation_noise,
+                      expert_revision=expert_revision if libero else None)
         return path
     if libero:
         check_revision(larger[0][1], expert_revision, velocities)

@@ -154,6 +154,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
     try:
         if args.benchmark == "libero":
             from mode.envs.libero_collect import collect_libero
+            from mode.envs.libero_expert import REVISION
             tasks = None if args.tasks in (None, "all") else parse_indices(args.tasks)
             summary = collect_libero(args.suite, args.episodes, args.out, tasks=tasks,
                                      cameras=cameras, size=args.size, workers=args.workers,
@@ -161,11 +162,14 @@ def cmd_collect(args: argparse.Namespace) -> int:
                                      action_noise=args.action_noise,
                                      noise_correlation=args.noise_correlation,
                                      descent_noise=args.descent_noise,
-                                     rotation_noise=args.rotation_noise)
+                                     rotation_noise=args.rotation_noise,
+                                     expert_revision=args.expert_revision or REVISION)
         else:
-            if args.action_noise or args.descent_noise or args.rotation_noise:
-                raise ValueError("--action-noise / --descent-noise / --rotation-noise: only "
-                                 "LIBERO collection perturbs its expert")
+            if args.action_noise or args.descent_noise or args.rotation_noise or \
+                    args.expert_revision is not None:
+                raise ValueError("--action-noise / --descent-noise / --rotation-noise / "
+                                 "--expert-revision: only LIBERO collection has a scripted "
+                                 "expert with these settings")
             from mode.envs.collect import collect_metaworld
             summary = collect_metaworld(args.tasks or "mt10", args.episodes, args.out,
                                         cameras=cameras, size=args.size, workers=args.workers,
@@ -359,6 +363,9 @@ def main(argv: list[str] | None = None) -> int:
     collect.add_argument("--rotation-noise", action="store_true",
                          help="with --action-noise: perturb the rotation too (the first DART "
                               "files; the expert does not correct it, so the gripper tilts)")
+    collect.add_argument("--expert-revision", type=int, default=None,
+                         help="LIBERO: the scripted expert's revision (mode.envs.libero_expert."
+                              "REVISIONS; default its latest)")
     ev = sub.add_parser("eval", help="evaluate a saved policy in simulation")
     ev.add_argument("--policy", required=True, help="save_pretrained folder, or 'expert'")
     ev.add_argument("--benchmark", default="metaworld-mt10",

@@ -428,12 +428,14 @@ def test_collect_only_makes_each_demonstration_file_once_largest_first(tmp_path,
                 args if parts is None else {**args, "state_parts": list(parts)})
 
     def collect(setup, demos, path, workers, action_noise=0.0, descent_noise=0.0,
-                rotation_noise=False):
+                rotation_noise=False, expert_revision=None):
+        libero = setup.startswith("libero")
+        assert (expert_revision is not None) == libero      # LIBERO names the revision
         calls.append(("collect", setup, demos, path.name, workers, action_noise)
                      + ((descent_noise,) if descent_noise else ())
-                     + (("rotation",) if rotation_noise else ()))
-        libero = setup.startswith("libero")
-        demo_file(path, REVISION if libero else None, RECORDED if libero else None)
+                     + (("rotation",) if rotation_noise else ())
+                     + ((f"r{expert_revision}",) if libero and expert_revision != REVISION else ()))
+        demo_file(path, expert_revision, RECORDED if libero else None)
 
     def subset(src, dst, per_task):
         calls.append(("subset", src.name, dst.name, per_task))
@@ -447,15 +449,19 @@ def test_collect_only_makes_each_demonstration_file_once_largest_first(tmp_path,
                      ("subset", "mt10_50.hdf5", "mt10_25.hdf5", 25)]
     assert diagnose.main(argv) == 0 and len(calls) == 2
     assert not (tmp_path / "diag_mode_15000steps_seed0").exists()      # nothing trained
-    # LIBERO variants without "expert_revision" use files of the expert's revision 1, which
-    # this package no longer collects; found, they serve (such files carry no revision).
+    # LIBERO variants without "expert_revision" use files of the expert's revision 1: found,
+    # they serve (such files carry no revision); missing, the revision-1 expert collects them.
     # Perturbed-execution files are never a subset of the clean ones, nor clean ones of theirs.
     calls.clear()
     argv = ["--setup", "libero_object", "--variants", "mode_dart,dense_active_dart,mode",
-            "--collect-only", "--workers", "2", "--out", str(tmp_path)]
-    with pytest.raises(SystemExit, match="revision 1, and this package's expert is revision 2"):
-        diagnose.main(argv)
-    assert calls == []
+            "--collect-only", "--workers", "2", "--out", str(tmp_path / "fresh")]
+    (tmp_path / "fresh").mkdir()
+    assert diagnose.main(argv) == 0
+    assert calls == [("collect", "libero_object", 50, "libero_object_50_dart0.1.hdf5", 2, 0.1,
+                      "rotation", "r1"), ("collect", "libero_object", 50, "libero_object_50.hdf5",
+                                          2, 0.0, "r1")]
+    calls.clear()
+    argv[-1] = str(tmp_path)
     demo_file(tmp_path / "libero_object_100.hdf5")
     demo_file(tmp_path / "libero_object_50_dart0.1.hdf5")
     assert diagnose.main(argv) == 0

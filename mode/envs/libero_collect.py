@@ -40,7 +40,7 @@ import numpy as np
 
 from .collection import check_first_attempt, collect_episodes
 from .libero import CAMERAS, STATE_PARTS, LiberoTask, suite_tasks
-from .libero_expert import REVISION, PickPlaceExpert, goal_of
+from .libero_expert import REVISION, REVISIONS, PickPlaceExpert, goal_of
 from .runner import EpisodePool
 
 SEED_BASE, SEEDS_PER_TASK = 10_000_000, 100_000
@@ -82,11 +82,11 @@ class ArmNoise:
 
 def make_libero_expert_episode(suite: str, cameras: list[str], size: int,
                                action_noise: float = 0.0, noise_correlation: float = 0.9,
-                               descent_noise: float = 0.0, rotation_noise: bool = False
-                               ) -> Callable[[dict], dict]:
-    """Episode factory for EpisodePool: job {"task_index", "seed"} -> a recorded expert episode
-    (executed with arm noise when action_noise or descent_noise > 0; the clean expert actions
-    recorded)."""
+                               descent_noise: float = 0.0, rotation_noise: bool = False,
+                               expert_revision: int = REVISION) -> Callable[[dict], dict]:
+    """Episode factory for EpisodePool: job {"task_index", "seed"} -> a recorded episode of the
+    expert's revision `expert_revision` (executed with arm noise when action_noise or
+    descent_noise > 0; the clean expert actions recorded)."""
     envs: dict[int, LiberoTask] = {}
 
     def episode(job: dict) -> dict:
@@ -94,7 +94,8 @@ def make_libero_expert_episode(suite: str, cameras: list[str], size: int,
         if i not in envs:
             envs[i] = LiberoTask(suite, i, cameras, size, state_key=None)
         env = envs[i]
-        expert = PickPlaceExpert(goal_of(env.parsed_problem), np.random.default_rng(job["seed"]))
+        expert = PickPlaceExpert(goal_of(env.parsed_problem), np.random.default_rng(job["seed"]),
+                                 expert_revision)
         # Its own stream: the expert's draws (its grasp choices) stay those of the clean run.
         noise = ArmNoise(action_noise, noise_correlation, np.random.default_rng(
             [job["seed"], 1]), ARM_DIMS if rotation_noise else POSITION_DIMS) \
@@ -136,13 +137,15 @@ def collect_libero(suite: str, episodes: int, out: str | Path, tasks: list[int] 
                    max_attempts: int = 3, timeout_s: float = 600.0,
                    progress: bool = True, first_attempt: int = 0, action_noise: float = 0.0,
                    noise_correlation: float = 0.9, descent_noise: float = 0.0,
-                   rotation_noise: bool = False) -> dict[str, Any]:
+                   rotation_noise: bool = False,
+                   expert_revision: int = REVISION) -> dict[str, Any]:
     """Collect `episodes` successful demonstrations per task of `suite` into `out` (HDF5); the
     report (per task: kept, attempts, expert success rate) also goes to <out>.json. Layouts are
     seeded by attempts first_attempt, first_attempt + 1, ... of each task (a held-out set starts
     above the max_attempts * episodes attempts of the set it is held out from). action_noise /
     noise_correlation / descent_noise / rotation_noise: perturbed execution (module docstring;
-    0: the expert's own actions)."""
+    0: the expert's own actions); expert_revision: which revision of the script
+    (mode.envs.libero_expert.REVISIONS) acts, recorded in the file."""
     names = suite_tasks(suite)
     indices = list(range(len(names))) if tasks is None else list(tasks)
     bad = [i for i in indices if not 0 <= i < len(names)]
@@ -156,12 +159,16 @@ def collect_libero(suite: str, episodes: int, out: str | Path, tasks: list[int] 
              "descent_noise")
     if not isinstance(rotation_noise, bool):
         raise ValueError(f"rotation_noise={rotation_noise!r}: must be a bool")
+    if expert_revision not in REVISIONS:
+        raise ValueError(f"expert_revision={expert_revision!r}: the LIBERO expert has revisions "
+                         f"{list(REVISIONS)}")
     pool = EpisodePool("mode.envs.libero_collect:make_libero_expert_episode",
                        {"suite": suite, "cameras": cameras, "size": size,
                         "action_noise": float(action_noise),
                         "noise_correlation": float(noise_correlation),
                         "descent_noise": float(descent_noise),
-                        "rotation_noise": rotation_noise}, workers=workers,
+                        "rotation_noise": rotation_noise,
+                        "expert_revision": int(expert_revision)}, workers=workers,
                        timeout_s=timeout_s)
     jobs = [{"task": names[i], "task_index": i, "seed": collect_seed(i, first_attempt + k)}
             for i in indices for k in range(episodes)]
@@ -175,5 +182,6 @@ def collect_libero(suite: str, episodes: int, out: str | Path, tasks: list[int] 
                          "action_noise": float(action_noise),
                          "noise_correlation": float(noise_correlation),
                          "descent_noise": float(descent_noise),
-                         "rotation_noise": rotation_noise, "expert_revision": REVISION}})
+                         "rotation_noise": rotation_noise,
+                         "expert_revision": int(expert_revision)}})
     return {**summary, "suite": suite}

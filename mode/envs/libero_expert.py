@@ -24,7 +24,10 @@ import numpy as np
 # Revisions of the script, recorded in every collected file's env_args (older files have none:
 # revision 1). 2: once centred, the descent no longer stops to centre again, and it ends on
 # contact (a stall); revision 1's tall-bottle descents ran to PHASE_TIMEOUT (closes timed by a
-# counter; bottle episodes 175-197 steps against 123-133 for the boxes).
+# counter; bottle episodes 175-197 steps against 123-133 for the boxes). Both are kept: the
+# policies trained on revision 1's data are the better ones (docs/RESULTS.md), and a file's
+# demonstrations can be collected again from its revision. REVISION: the default.
+REVISIONS = (1, 2)
 REVISION = 2
 POS_SCALE = 0.05       # OSC_POSE: an action of 1 moves the target 5 cm (robosuite's output_max)
 ROT_SCALE = 0.5        # ... and turns it 0.5 rad
@@ -38,8 +41,10 @@ YAW_TOLERANCE = 0.08   # rad: the gripper is turned to the object before it desc
 # centre is empty); everything else at its origin, turned to its yaw.
 RIM = {"bowl": np.array([0.0, 0.047, 0.045])}
 # A descent that goes down less than STALL_DROP in STALL_STEPS steps has met the object (the
-# fingers or the palm on a tall bottle's top, which it cannot pass) and closes there.
-STALL_STEPS, STALL_DROP = 6, 0.002
+# fingers or the palm on a tall bottle's top, which it cannot pass) and closes there. Revision 1
+# asked for STALL_STEPS consecutive steps of less than STILL_STEP each, which its re-centring
+# (a step that centres is not a descent step) never let happen on a tall bottle.
+STALL_STEPS, STALL_DROP, STILL_STEP = 6, 0.002, 0.001
 
 
 class NoExpertError(ValueError):
@@ -73,12 +78,16 @@ def goal_of(parsed_problem: dict) -> PickPlaceGoal:
 
 
 class PickPlaceExpert:
-    """One episode of the pick-and-place script; act(raw) -> a 7-d action in [-1, 1]."""
+    """One episode of the pick-and-place script (revision `revision` of REVISIONS);
+    act(raw) -> a 7-d action in [-1, 1]."""
 
     PHASES = ("above", "descend", "grasp", "lift", "carry", "lower", "release")
 
-    def __init__(self, goal: PickPlaceGoal, rng: np.random.Generator):
-        self.goal = goal
+    def __init__(self, goal: PickPlaceGoal, rng: np.random.Generator, revision: int = REVISION):
+        if revision not in REVISIONS:
+            raise ValueError(f"expert revision {revision!r}: the script has revisions "
+                             f"{list(REVISIONS)}")
+        self.goal, self.revision = goal, revision
         jitter = rng.normal(0.0, 0.005, 3)                 # waypoint offsets of this episode
         self.carry_extra = float(rng.uniform(-0.02, 0.02))
         rim = next((v for k, v in RIM.items() if k in goal.obj), None)
@@ -95,8 +104,10 @@ class PickPlaceExpert:
         self.held = self.grasp_at * [1, 1, 0] if rim is not None else np.zeros(3)
         self.phase, self.count = 0, 0
         self.lift_z: float | None = None       # fixed when the lift starts (the object rises)
-        # The gripper's heights since the descent began (centred once), the last STALL_STEPS + 1.
+        # The gripper's heights since the descent began (centred once), the last STALL_STEPS + 1;
+        # revision 1: the steps in a row it moved less than STILL_STEP, and the last height.
         self.descent_z: list[float] = []
+        self.still, self.last_z = 0, None
 
     @property
     def done(self) -> bool:
@@ -121,8 +132,10 @@ class PickPlaceExpert:
             # mid-descent made a tall bottle (its top pressed, pushed a few mm aside) alternate
             # pressing and re-centring until the phase timed out, and the close then came at
             # a moment no observation shows.
-            centring = name == "descend" and not self.descent_z and \
-                bool(np.linalg.norm((goal - eef)[:2]) > XY_TOLERANCE)
+            # (Revision 1 centred again whenever the gripper was off by more than the
+            # tolerance, in the descent and while it closed.)
+            off = bool(np.linalg.norm((goal - eef)[:2]) > XY_TOLERANCE)
+            centring = off and (self.revision == 1 or name == "descend" and not self.descent_z)
             if centring:
                 goal[2] = eef[2]
         elif name == "lift":
@@ -147,7 +160,11 @@ class PickPlaceExpert:
     def _advance(self, name: str, distance: float, z: float, centring: bool,
                  turn: float) -> None:
         self.count += 1
-        if name == "descend" and not centring:
+        if name == "descend" and self.revision == 1:
+            self.still = self.still + 1 if self.last_z is not None and not centring and \
+                abs(z - self.last_z) < STILL_STEP else 0
+            self.last_z = z
+        elif name == "descend" and not centring:
             self.descent_z = (self.descent_z + [z])[-(STALL_STEPS + 1):]
         if name == "grasp":
             reached = self.count > GRASP_STEPS
@@ -155,8 +172,11 @@ class PickPlaceExpert:
             return
         else:
             close = distance < {"descend": 0.01, "above": 0.01}.get(name, 0.02)
-            stalled = name == "descend" and len(self.descent_z) > STALL_STEPS and \
-                self.descent_z[0] - z < STALL_DROP
+            if self.revision == 1:
+                stalled = name == "descend" and self.still >= STALL_STEPS
+            else:
+                stalled = name == "descend" and len(self.descent_z) > STALL_STEPS and \
+                    self.descent_z[0] - z < STALL_DROP
             aligned = name != "above" or abs(turn) < YAW_TOLERANCE    # turned before going down
             reached = ((close or stalled) and aligned and not centring) or \
                 self.count > PHASE_TIMEOUT

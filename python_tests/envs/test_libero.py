@@ -189,16 +189,18 @@ def test_expert_goals_and_phases_without_the_simulator():
     assert expert.lift_z == pytest.approx(0.28)           # max(object + 0.15, basket + carry)
 
 
-def test_a_descent_blocked_by_the_object_ends_in_a_stall_not_the_timeout():
+@pytest.mark.parametrize("revision", [1, 2])
+def test_a_descent_blocked_by_the_object_ends_in_a_stall_not_the_timeout(revision):
     """A tall bottle's top stops the fingers above the grasp point, and pressing on it tips it
     a few millimetres aside, one way and then the other. The descent must end on the stall and
     close there, not alternate pressing and re-centring until PHASE_TIMEOUT (a close timed by
     a counter that no observation shows). Kinematic stand-in: 2 cm per unit of action, no lower
     than the top; each press that starts tips the bottle 3 mm, the other way than the last,
-    and it stands up again when the press ends."""
+    and it stands up again when the press ends. Revision 1 (kept to collect its data again) is
+    the script that ran to the timeout."""
     from mode.envs import libero_expert as le
     expert = le.PickPlaceExpert(le.PickPlaceGoal("in", "milk_1", "basket_1"),
-                                np.random.default_rng(0))
+                                np.random.default_rng(0), revision)
     rest, top = np.array([0.2, 0.0, 0.05]), 0.05 + 0.03     # the bottle's origin and its top
     raw = {"robot0_eef_pos": np.array([0.2, 0.0, 0.2]), "milk_1_pos": rest.copy(),
            "basket_1_pos": np.array([-0.2, 0.3, 0.0])}
@@ -215,8 +217,13 @@ def test_a_descent_blocked_by_the_object_ends_in_a_stall_not_the_timeout():
         raw["robot0_eef_pos"] = eef
         raw["milk_1_pos"] = rest + [0.003 * side * pressed, 0.0, 0.0]
     descent = phases.count("descend")
+    if revision == 1:                                  # pressing and re-centring, to the end
+        assert phases[-1] == "grasp" and descent == le.PHASE_TIMEOUT + 1, descent
+        return
     assert phases[-1] == "grasp" and descent < le.PHASE_TIMEOUT // 2, descent
     assert raw["robot0_eef_pos"][2] == pytest.approx(top)     # closes on the top it met
+    with pytest.raises(ValueError, match=r"revision 3: the script has revisions \[1, 2\]"):
+        le.PickPlaceExpert(expert.goal, np.random.default_rng(0), 3)
 
 
 def test_the_expert_grasps_a_tall_bottle_on_contact_when_installed():

@@ -218,9 +218,11 @@ def test_cli_collect_and_eval(tmp_path, capsys):
     (["collect", "metaworld", "--episodes", "0", "--out", "x.hdf5"], "must be > 0"),
     (["collect", "metaworld", "--tasks", "nope", "--out", "x.hdf5"], "unknown Meta-World task"),
     (["collect", "metaworld", "--descent-noise", "0.03", "--out", "x.hdf5"],
-     "only LIBERO collection perturbs its expert"),
+     "only LIBERO collection has a scripted expert with these settings"),
     (["collect", "metaworld", "--action-noise", "0.1", "--out", "x.hdf5"],
-     "only LIBERO collection perturbs its expert"),
+     "only LIBERO collection has a scripted expert with these settings"),
+    (["collect", "metaworld", "--expert-revision", "1", "--out", "x.hdf5"],
+     "only LIBERO collection has a scripted expert with these settings"),
     (["eval", "--policy", "expert", "--episodes-per-task", "many"], "is not an integer"),
     (["eval", "--policy", "expert", "--seeds", "1", "1"], "distinct"),
     (["eval", "--policy", "/no/such/dir"], "no such directory"),
@@ -238,7 +240,8 @@ def test_cli_rejects_bad_arguments(argv, message, capsys, tmp_path, monkeypatch)
 
 def test_cli_collect_libero_passes_the_perturbation_settings(tmp_path, monkeypatch):
     """mode collect libero --action-noise / --noise-correlation / --descent-noise /
-    --rotation-noise reach collect_libero as they were given."""
+    --rotation-noise / --expert-revision reach collect_libero as they were given (the
+    expert's latest revision by default)."""
     import mode.envs.libero_collect as libero_collect
     seen = {}
 
@@ -254,7 +257,10 @@ def test_cli_collect_libero_passes_the_perturbation_settings(tmp_path, monkeypat
     assert (seen["suite"], seen["episodes"], seen["action_noise"], seen["noise_correlation"],
             seen["descent_noise"], seen["rotation_noise"]) == ("libero_object", 3, 0.1, 0.8,
                                                                0.03, False)
+    from mode.envs.libero_expert import REVISION
+    assert seen["expert_revision"] == REVISION
     assert main(argv + ["--rotation-noise"]) == 0 and seen["rotation_noise"] is True
+    assert main(argv + ["--expert-revision", "1"]) == 0 and seen["expert_revision"] == 1
 
 
 def test_rollout_measures_the_action_jump_at_seams_and_within_chunks():
