@@ -134,3 +134,16 @@ def sample(model: Any, cond: dict[str, Tensor], noise: Tensor, steps: int = 10,
     with torch.inference_mode():
         return check_finite_actions(ddim(lambda x, s: edm.denoise(model, x, s, cond)[0],
                                          noise * sigmas[0].item(), sigmas, inpaint))
+
+
+def medoid(chunks: Tensor) -> Tensor:
+    """[B, N, chunk, action_dim] -> [B, chunk, action_dim]: per batch row, the one of its N
+    sampled chunks whose summed Euclidean distance to the other N - 1 is least (ties: the first).
+    A sample of the policy, never an average of several: averaging chunks that disagree (a
+    gripper closing now in one, two steps later in another) gives an action none of them takes."""
+    if chunks.dim() != 4:
+        raise ValueError(f"medoid: expected [B, N, chunk, action_dim], got {tuple(chunks.shape)}")
+    flat = chunks.reshape(chunks.shape[0], chunks.shape[1], -1)
+    best = torch.cdist(flat, flat).sum(-1).argmin(-1)                    # [B]
+    return chunks[torch.arange(chunks.shape[0], device=chunks.device), best]
+

@@ -16,7 +16,7 @@ FORMAT_VERSION = 1
 # loaded with other values (MoDEPolicy.from_pretrained(path, **settings), mode eval --setting).
 INFERENCE_SETTINGS = ("steps", "schedule", "sigma_min", "sigma_max", "n_action_steps",
                       "binary_actions", "replan_on_switch", "replan_switch_age", "rtc",
-                      "rtc_schedule", "rtc_horizon")
+                      "rtc_schedule", "rtc_horizon", "n_samples")
 GOALS = ("task", "state")
 RTC_FORMS = ("auto", "inpaint", "trained")
 STATE_NORMS = ("mean_std", "min_max")
@@ -74,6 +74,11 @@ class PolicyConfig(DictConfig):
     replan (0: only a chunk's first action may switch). 0 makes a policy that samples "switch
     in a step or two" from the state just before the switch hesitate there, replanning at every
     step (LIBERO-Object: grasps and releases delayed past the episode's end)."""
+    n_samples: int = 1
+    """Chunks sampled per observation, each from its own noise, of which the one returned is
+    their medoid (mode.diffusion.medoid: the least summed distance to the others, in normalised
+    action units): a consensus that keeps a sample's own actions. 1 (the default): one sample,
+    as in the paper. Costs n_samples times the denoiser's batch; not with real-time chunking."""
     shift_pad: int = 4
     """DrQ random-shift padding in training (0 disables)."""
     rtc: str = "auto"
@@ -105,7 +110,7 @@ class PolicyConfig(DictConfig):
             raise ValueError(f"PolicyConfig.{name}={getattr(self, name)!r}: {why}")
 
         check_ints(self, ("action_dim", "image_size", "task_dim", "steps", "n_action_steps",
-                          "format_version"))
+                          "n_samples", "format_version"))
         check_ints(self, ("state_dim", "shift_pad", "rtc_horizon", "replan_switch_age"),
                    minimum=0)
         check_finite_numbers(self, ("sigma_min", "sigma_max"))

@@ -24,7 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from ..data.normalize import NormStats
-from ..diffusion import EDM, Inpaint, make_inpaint, sample
+from ..diffusion import EDM, Inpaint, make_inpaint, medoid, sample
 from ..inference import ActionQueue
 from ..nn.encoders import FiLMResNet, random_shift
 from ..nn.registry import build_denoiser
@@ -277,17 +277,31 @@ class MoDEPolicy(ActionQueue, nn.Module):
         obs, batched = self.prepare_observation(obs)
         B = self.check_observation(obs)
         cfg = self.config
+        N = cfg.n_samples                       # chunks per observation (their medoid returned)
         if noise is None:
-            noise = torch.randn(B, cfg.model.action_horizon, cfg.action_dim,
+            noise = torch.randn(B * N, cfg.model.action_horizon, cfg.action_dim,
                                 device=self.model_device)
+        elif N > 1 and (not isinstance(noise, Tensor) or noise.dim() != 3
+                        or noise.shape[0] != B * N):
+            raise ValueError(f"noise: n_samples={N} needs [{B} * {N}, chunk, action_dim] (the "
+                             f"noises of observation b at rows b * {N} ...), got "
+                             f"{tuple(getattr(noise, 'shape', ()))}")
+        if N > 1 and (inference_delay or prev_chunk_left_over is not None):
+            raise ValueError(f"n_samples={N} with real-time chunking (inference_delay, "
+                             "prev_chunk_left_over): a consensus of chunks is not a "
+                             "continuation of one; use n_samples=1")
         inpaint = self._inpaint(obs, noise, inference_delay, prev_chunk_left_over)
         was_training = self.training
         self.eval()
         try:
             cond = self.encode(obs)
+            if N > 1:
+                cond = {k: v.repeat_interleave(N, dim=0) for k, v in cond.items()}
             out = sampler(cond, noise) if inpaint is None else sampler(cond, noise, inpaint)
         finally:
             self.train(was_training)
+        if N > 1:
+            out = medoid(out.reshape(B, N, *out.shape[1:]))
         member = self._member(obs)
         actions = self.stats.snap_actions(self.stats.unnormalize_actions(out, member),
                                           cfg.binary_actions, member)

@@ -145,3 +145,17 @@ def test_non_finite_actions_are_never_returned(path):
             mode.compile_cached(bad, precision="float32")
     with pytest.raises(FloatingPointError, match="NaN or inf actions at batch index"):
         run(random_cond(cfg, 2), torch.randn(2, cfg.action_horizon, cfg.action_dim))
+
+
+def test_medoid_picks_the_sample_nearest_the_others_by_hand():
+    """Three one-number chunks 0, 1 and 10: summed distances 11, 10 and 19, so 1 is the
+    medoid (the mean, 3.67, is none of them); a tie goes to the first; the shape is checked."""
+    from mode.diffusion import medoid
+    chunks = torch.tensor([0.0, 1.0, 10.0]).reshape(1, 3, 1, 1)
+    assert medoid(chunks).item() == 1.0
+    two = torch.stack([chunks[0], torch.tensor([5.0, -5.0, 4.0]).reshape(3, 1, 1)])
+    assert medoid(two).flatten().tolist() == [1.0, 4.0]       # per batch row: 1, and 4 (sums 11, 19, 10)
+    assert medoid(torch.tensor([2.0, 7.0]).reshape(1, 2, 1, 1)).item() == 2.0    # tie: first
+    with pytest.raises(ValueError, match="expected \\[B, N, chunk, action_dim\\]"):
+        medoid(torch.zeros(3, 1, 1))
+

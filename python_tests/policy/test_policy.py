@@ -166,6 +166,41 @@ def test_compile_cached_policy_matches_the_policy(dataset):
     assert fast.select_action(obs).shape == (3, 3)
 
 
+def test_n_samples_returns_the_medoid_of_the_chunks_each_noise_gives(dataset):
+    """n_samples = 3: the chunk returned for an observation is the one of its three samples
+    (noise rows 3b, 3b + 1, 3b + 2) with the least summed distance to the other two, in
+    normalised units; PyTorch and compile_cached return the same one; refused with RTC."""
+    policy = tiny_policy(dataset).eval()
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    obs = obs_batch(dataset, [3, 4])
+    noise = torch.randn(6, 5, 3)
+    single = policy.predict_action_chunk(obs_batch(dataset, [3, 3, 3, 4, 4, 4]), noise)
+    norm = policy.stats.normalize_actions(single).reshape(2, 3, -1)
+    for b in range(2):                                        # the medoid, by hand
+        d = [sum(float((norm[b, i] - norm[b, j]).norm()) for j in range(3)) for i in range(3)]
+        assert len(set(d)) == 3                               # no tie decides it
+        best = int(np.argmin(d))
+        policy.config.n_samples = 3
+        got = policy.predict_action_chunk(obs, noise)
+        torch.testing.assert_close(got[b], single[3 * b + best], rtol=1e-5, atol=1e-6)
+        policy.config.n_samples = 1
+    policy.config.n_samples = 3
+    fast = mode.compile_cached(policy, precision="float32")
+    diff = (fast.predict_action_chunk(obs, noise) - policy.predict_action_chunk(obs, noise)).abs()
+    assert diff.max() <= 1e-4 * (1 + policy.stats.action_max.abs().max())
+    assert policy.predict_action_chunk(obs).shape == (2, 5, 3)        # its own noise, 6 rows
+    with pytest.raises(ValueError, match=r"n_samples=3 needs \[2 \* 3, chunk, action_dim\]"):
+        policy.predict_action_chunk(obs, torch.randn(2, 5, 3))
+    with pytest.raises(ValueError, match="n_samples=3 with real-time chunking"):
+        policy.predict_action_chunk(obs, noise, inference_delay=1,
+                                    prev_chunk_left_over=torch.zeros(2, 4, 3))
+    policy.config.n_samples = 1
+    with pytest.raises(ValueError, match="PolicyConfig.n_samples="):
+        tiny_policy(dataset, n_samples=0)
+
+
 def test_config_validation_names_the_field(dataset):
     with pytest.raises(ValueError, match="PolicyConfig.goal="):
         tiny_policy(dataset, goal="joystick")
