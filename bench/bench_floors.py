@@ -11,7 +11,9 @@ the summary takes the median over runs, and the median of the fp32 / int8 ratios
 Probes: torch.sum over 1 GiB (read GB/s, torch's threads); the peak of each path's mix (the
 median of 7 runs of PEAK_ITERATIONS); and, beside them, what the kernel itself reaches
 through packed_linear at 14 rows on a weight that fits the L2 caches (how much of its peak the
-kernel's loop keeps, before the rest of the chunk).
+kernel's loop keeps, before the rest of the chunk). The peak is also measured again just before
+every chunk (median of 3), and each chunk set beside that floor: the machine's speed drifts
+between minutes on a shared VM, and this fraction follows it (fraction_of_floor_beside).
 """
 
 from __future__ import annotations
@@ -57,18 +59,29 @@ PEAK_MIX = {("int8", "avx2"): "quads_avx2", ("float32", "avx2"): "rows_fma_avx2"
 PEAK_ITERATIONS = 1 << 22
 
 
-def peak(compute: str, threads: int) -> dict | None:
-    """The peak multiply-add rate of the kernel a `compute` weight packs for here, or None where
-    no mix of that kernel is built (the floor is then not measured)."""
+def peak_mix(compute: str) -> tuple[str, str | None]:
+    """(the kernel a `compute` weight packs for here, its peak mix or None where none is built)."""
     kernel = native.dot_kernel(compute)
     mix = PEAK_MIX.get((compute, kernel))
-    if mix is None or mix not in native.peak_mixes():
-        return {"kernel": kernel, "mix": None, "macs_per_s": None}
-    rates = [native.peak_rate(mix, PEAK_ITERATIONS, threads) for _ in range(7)]
+    return kernel, mix if mix in native.peak_mixes() else None
+
+
+def peak_rates(mix: str, threads: int, repeats: int) -> list[dict]:
+    rates = [native.peak_rate(mix, PEAK_ITERATIONS, threads) for _ in range(repeats)]
     bad = [r for r in rates
            if r["checksum"] != native.peak_checksum(mix, PEAK_ITERATIONS, r["threads"])]
     if bad:
         raise RuntimeError(f"peak_rate({mix}) returned a wrong checksum: {bad[0]}")
+    return rates
+
+
+def peak(compute: str, threads: int) -> dict | None:
+    """The peak multiply-add rate of the kernel a `compute` weight packs for here, or None where
+    no mix of that kernel is built (the floor is then not measured)."""
+    kernel, mix = peak_mix(compute)
+    if mix is None:
+        return {"kernel": kernel, "mix": None, "macs_per_s": None}
+    rates = peak_rates(mix, threads, 7)
     return {"kernel": kernel, "mix": mix, "threads": rates[0]["threads"],
             "macs_per_s": statistics.median(r["macs_per_s"] for r in rates)}
 
@@ -87,16 +100,26 @@ def one_run(chunks: int, preset: str = "paper") -> dict:
     fast = {p: mode.compile_cached(model, precision=p, threads=threads)
             for p in ("float32", "int8")}
     times: dict[str, list[float]] = {p: [] for p in fast}
+    # The peak of each path's mix measured again just before each of its chunks (median of 3):
+    # on this shared VM the machine's speed drifts between minutes (the peak of one run has read
+    # 96 and 166 G/s), so a floor taken beside its chunk says how close the kernels come to
+    # what the machine gave at that moment.
+    beside: dict[str, list[float]] = {p: [] for p in fast}
+    mixes = {p: peak_mix(p)[1] for p in fast}
     for p in fast:
         fast[p].sample(cond, noise)
     for _ in range(chunks):
         for p, f in fast.items():
+            if mixes[p]:
+                beside[p].append(statistics.median(
+                    r["macs_per_s"] for r in peak_rates(mixes[p], threads, 3)))
             t0 = time.perf_counter()
             f.sample(cond, noise)
             times[p].append(time.perf_counter() - t0)
     for p, f in fast.items():
         out["paths"][p] = {"chunk_ms": 1e3 * statistics.median(times[p]),
                            "chunks_ms": [1e3 * t for t in times[p]],
+                           "peaks_beside_macs_per_s": beside[p] or None,
                            "kernel": getattr(f.layers[0], "kernel", None) if f.layers else None}
     out["pair_ratios"] = [a / b for a, b in zip(times["float32"], times["int8"])]
     return out
@@ -117,7 +140,14 @@ def summarize(runs: list[dict]) -> dict:
         binding = "memory" if compute is None or memory >= compute else "compute"
         floor = memory if compute is None else max(memory, compute)
         kernel_rate = probes["int8_macs" if p == "int8" else "fp32_macs"]
+        # Each chunk against the floor measured just before it (its run's read probe for memory).
+        beside = [max(1e3 * active * bytes_per * steps / (r["probes"]["read_gbs"] * 1e9),
+                      1e3 * macs / pk) / c
+                  for r in runs if r["paths"][p].get("peaks_beside_macs_per_s")
+                  for pk, c in zip(r["paths"][p]["peaks_beside_macs_per_s"],
+                                   r["paths"][p]["chunks_ms"])]
         paths[p] = {"chunk_ms_median": ms, "chunk_ms_runs": [r["paths"][p]["chunk_ms"] for r in runs],
+                    "fraction_of_floor_beside": med(beside) if beside else None,
                     "kernel": runs[0]["paths"][p]["kernel"], "memory_floor_ms": memory,
                     "peak_mix": runs[0]["peaks"][p]["mix"], "peak_macs_per_s": peak_rate,
                     "compute_floor_ms": compute, "binding_floor": binding,
@@ -155,7 +185,9 @@ def main(argv: list[str] | None = None) -> int:
     summary["targets"] = {
         "int8 >= 2.0x fp32": summary["int8_speedup_vs_fp32"] >= 2.0,
         "int8 >= 2.0x fp32, paired chunks": summary["int8_speedup_paired"] >= 2.0,
-        "int8 >= 70% of its binding floor": summary["paths"]["int8"]["fraction_of_floor"] >= 0.7}
+        "int8 >= 70% of its binding floor": summary["paths"]["int8"]["fraction_of_floor"] >= 0.7,
+        "int8 >= 70% of its binding floor, measured beside each chunk":
+            (summary["paths"]["int8"]["fraction_of_floor_beside"] or 0) >= 0.7}
     # The checkout the script ran from, and the commit the extension was configured at (an
     # editable build keeps the commit of its last CMake configure).
     head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
@@ -170,7 +202,9 @@ def main(argv: list[str] | None = None) -> int:
                    else f"{path['compute_floor_ms']:.0f} ms")
         print(f"{name:8s} {path['chunk_ms_median']:7.1f} ms/chunk ({path['kernel']}); floors: "
               f"memory {path['memory_floor_ms']:.0f} ms, compute {compute} "
-              f"({path['binding_floor']} binds, {100 * path['fraction_of_floor']:.0f}% of it)")
+              f"({path['binding_floor']} binds, {100 * path['fraction_of_floor']:.0f}% of it; "
+              f"{100 * (path['fraction_of_floor_beside'] or float('nan')):.0f}% of the floor "
+              "measured beside each chunk)")
     print(f"int8 {summary['int8_speedup_vs_fp32']:.2f}x fp32 (medians), "
           f"{summary['int8_speedup_paired']:.2f}x (paired chunks); probes {summary['probes']}")
     out = Path(args.out or Path(__file__).parent / "results" / "floors.json")

@@ -342,7 +342,8 @@ def floors_table(result: dict) -> str:
     """bench_floors.py: the paper chunk at batch 1, fp32 and W8A8, beside the memory floor (weight
     bytes over the read probe) and the compute floor (multiply-adds over the peak rate of the
     path's instruction mix on registers; files before the peak probe used the kernel's own rate
-    at 14 rows, which is not a floor: their compute column says so)."""
+    at 14 rows, which is not a floor: their compute column says so). Files since 2026-12-24 also
+    set each chunk beside the peak measured just before it (the median of those fractions)."""
     p = result["probes"]
     lines = [f"{cpu_line(result['cpu'])}; paper preset, batch 1; {len(result['runs'])} runs "
              f"(fresh processes) of {len(result['runs'][0]['paths']['int8']['chunks_ms'])} "
@@ -351,8 +352,9 @@ def floors_table(result: dict) -> str:
              f"weights: int8 {p['int8_macs'] / 1e9:.1f} G multiply-adds/s, fp32 "
              f"{p['fp32_macs'] / 1e9:.1f} G/s.", "",
              "| path | kernel | ms / chunk (runs) | memory floor ms | peak mix (G multiply-adds/s) "
-             "| compute floor ms | binds | of the binding floor | packed_linear probe of the peak |",
-             "| --- | --- | --- | ---: | --- | ---: | --- | ---: | ---: |"]
+             "| compute floor ms | binds | of the binding floor | of the floor beside each chunk "
+             "| packed_linear probe of the peak |",
+             "| --- | --- | --- | ---: | --- | ---: | --- | ---: | ---: | ---: |"]
     for name, r in result["paths"].items():
         runs = ", ".join(f"{x:.0f}" for x in r["chunk_ms_runs"])
         if "peak_mix" not in r:
@@ -364,9 +366,12 @@ def floors_table(result: dict) -> str:
             compute = f"{r['compute_floor_ms']:.0f}"
         loop = (f"{100 * r['kernel_fraction_of_peak']:.0f}%"
                 if r.get("kernel_fraction_of_peak") else "-")
+        beside = (f"{100 * r['fraction_of_floor_beside']:.0f}%"
+                  if r.get("fraction_of_floor_beside") else "-")
         lines.append(f"| {name} | {r['kernel']} | {r['chunk_ms_median']:.0f} ({runs}) | "
                      f"{r['memory_floor_ms']:.0f} | {mix} | {compute} | "
-                     f"{r['binding_floor']} | {100 * r['fraction_of_floor']:.0f}% | {loop} |")
+                     f"{r['binding_floor']} | {100 * r['fraction_of_floor']:.0f}% | {beside} | "
+                     f"{loop} |")
     paired = result.get("int8_speedup_paired")
     lines += ["", f"W8A8 {result['int8_speedup_vs_fp32']:.2f}x fp32 (medians over runs)" +
               (f", {paired:.2f}x over the pairs of chunks timed side by side" if paired else "") +

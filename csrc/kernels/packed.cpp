@@ -20,6 +20,13 @@ namespace {
 // size (126 rows: two of 63, not 120 + 6, which gave one thread 20x the other's work).
 constexpr int64_t kBlockM = 120;
 
+// Panel jobs are handed out 4 at a time as threads come free, not split in equal halves up
+// front: on a shared VM one core often runs slower for a while, and with a static split the other
+// waited for it at every barrier (8.5% of a 2-thread W8A8 chunk's samples were OpenMP waits).
+// Measured on the 2-core Zen 3 EPYC, paper chunk, 4 alternating runs each: W8A8 317 -> 301 ms,
+// fp32 unchanged. Every job writes its own outputs in a fixed order: the bits do not change.
+constexpr int kJobsPerGrab = 4;
+
 int64_t block_rows(int64_t m) {
   const int64_t blocks = (m + kBlockM - 1) / kBlockM;
   return (m + blocks - 1) / blocks;
@@ -75,7 +82,7 @@ void packed_linear(const float* x, int64_t m, int64_t ldx, const PackedMatrix& w
   {
     float* acc = accs + omp_get_thread_num() * per_thread;
     // Jobs run row-block-major, so each thread keeps its rows of x in cache across panels.
-#pragma omp for schedule(static)
+#pragma omp for schedule(dynamic, kJobsPerGrab)
     for (int64_t job = 0; job < blocks * groups; ++job) {
       const int64_t p0 = (job % groups) * G, m0 = (job / groups) * mb;
       const int64_t mc = std::min(mb, m - m0), np = std::min(G, panels - p0);
@@ -193,10 +200,10 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
 #pragma omp parallel num_threads(nt)
     {
       float* acc = accs + omp_get_thread_num() * per_thread;
-#pragma omp for schedule(static)
+#pragma omp for schedule(dynamic, kJobsPerGrab)
       for (int64_t job = 0; job < up_jobs; ++job) up(acc, job);
       // (implicit barrier: every hidden unit is ready before the down-projection)
-#pragma omp for schedule(static)
+#pragma omp for schedule(dynamic, kJobsPerGrab)
       for (int64_t job = 0; job < down_jobs; ++job) down(acc, job);
     }
     return;
@@ -206,7 +213,7 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
 #pragma omp parallel num_threads(nt)
   {
     float* acc = accs + omp_get_thread_num() * per_thread;
-#pragma omp for schedule(static)
+#pragma omp for schedule(dynamic, kJobsPerGrab)
     for (int64_t job = 0; job < up_jobs; ++job) up(acc, job);
     release_tiles(ks);
   }
@@ -215,7 +222,7 @@ void PackedExperts::forward(const float* x, int64_t m, const int64_t* ids, const
 #pragma omp parallel num_threads(nt)
   {
     float* acc = accs + omp_get_thread_num() * per_thread;
-#pragma omp for schedule(static)
+#pragma omp for schedule(dynamic, kJobsPerGrab)
     for (int64_t job = 0; job < down_jobs; ++job) down(acc, job);
     release_tiles(ks);
   }

@@ -53,3 +53,43 @@ def test_bad_arguments_are_named(args, message):
 def test_unknown_mix_checksum_is_refused():
     with pytest.raises(ValueError, match="unknown peak mix 'nope'"):
         native.peak_checksum("nope", 1, 1)
+
+
+def _bench_floors():
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[2] / "bench" / "bench_floors.py"
+    spec = importlib.util.spec_from_file_location("bench_floors", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_floors_beside_each_chunk_by_hand():
+    """bench_floors.summarize: each chunk set beside the peak measured just before it. With 1e9
+    active parameters, 14 tokens and 10 steps a chunk is 1.4e11 multiply-adds; int8 weights are
+    1e10 bytes a chunk, 100 ms at the read probe's 100 GB/s. A 1e12/s peak makes the compute
+    floor 140 ms (it binds): chunks of 200 and 280 ms are at 70% and 50% of it. A 0.5e12/s peak
+    beside a 400 ms chunk: 280 ms, 70%. Median 70%; over the medians (peak 1e12, chunk 280 ms)
+    the plain fraction is 50%."""
+    bf = _bench_floors()
+    paths = {p: {"chunk_ms": 280.0, "chunks_ms": [200.0, 280.0, 400.0], "kernel": "avx2",
+                 "peaks_beside_macs_per_s": [1e12, 1e12, 0.5e12]} for p in ("float32", "int8")}
+    peaks = {p: {"kernel": "avx2", "mix": "m", "threads": 2, "macs_per_s": 1e12}
+             for p in ("float32", "int8")}
+    run = {"active_params": 10**9, "probes": {"read_gbs": 100.0, "int8_macs": 5e11,
+                                              "fp32_macs": 5e11},
+           "peaks": peaks, "paths": paths, "pair_ratios": [1.0, 1.0, 1.0]}
+    s = bf.summarize([run])
+    i8 = s["paths"]["int8"]
+    assert s["macs_per_chunk"] == 14 * 10**10
+    assert i8["memory_floor_ms"] == pytest.approx(100.0)
+    assert i8["compute_floor_ms"] == pytest.approx(140.0) and i8["binding_floor"] == "compute"
+    assert i8["fraction_of_floor"] == pytest.approx(0.5)
+    assert i8["fraction_of_floor_beside"] == pytest.approx(0.7)
+    # fp32 weights are 4e10 bytes, 400 ms at 100 GB/s: memory binds beside every chunk.
+    assert s["paths"]["float32"]["fraction_of_floor_beside"] == pytest.approx(400 / 280)
+    # A run without the chunk-side peaks (an older file) gives None, not a number.
+    for p in paths.values():
+        p["peaks_beside_macs_per_s"] = None
+    assert bf.summarize([run])["paths"]["int8"]["fraction_of_floor_beside"] is None
