@@ -412,6 +412,7 @@ BLOCKS = {
     "train_demo_epyc": lambda: train_tables(read("train_demo_epyc.json")),
     "train_demo_zen4": lambda: train_tables(read("train_demo_zen4.json")),
     "floors_zen4": lambda: floors_table(read("floors_zen4_2026-12-23.json")),
+    "floors_zen3": lambda: floors_table(read("floors_zen3_2026-12-24.json")),
     "epyc": lambda: inference_tables(read("inference.json")),
     "before_after": lambda: before_after([("ab_2026-12-15/small_base.json",
                                            "ab_2026-12-15/small_dev.json"),

@@ -86,7 +86,7 @@ def inference_table(records: list[dict], notes: dict[str, dict] | None = None) -
             changed = ", ".join(f"{k} {json.dumps(x)}" for k, x in v["overrides"].items())
             rows.append(f"| {r['run']} | {v['episodes']} | {changed} | {v['own_success']:.3f} | "
                         f"{v['success']:.3f} | {v['success'] - v['own_success']:+.3f} | {lost} | "
-                        f"{gained} | {r['machine']['cpu']} |")
+                        f"{gained} | {v.get('machine', r['machine'])['cpu']} |")
         conclusion = note_of(r["_stem"], notes).get("conclusion")
         if conclusion:
             lines.append(f"- {r['run']}: {conclusion}")
@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             "name": name, "overrides": overrides, "episodes": len(got), "final": args.final,
             "own_success": sum(own.values()) / len(own), "success": sum(got.values()) / len(got),
             "per_task": {t: v["success_mean"] for t, v in info["per_task"].items()},
-            "eval_wall_s": time.perf_counter() - t0, "git": git_commit(),
+            "eval_wall_s": time.perf_counter() - t0, "git": git_commit(), "machine": info["machine"],
             "outcomes": [[t, e, own[(t, e)], got[(t, e)]] for t, e in sorted(got)]})
         record.update(machine=info["machine"], git=git_commit())
         write(target, record)
