@@ -78,7 +78,9 @@ class PolicyConfig(DictConfig):
     """Chunks sampled per observation, each from its own noise, of which the one returned is
     their medoid (mode.diffusion.medoid: the least summed distance to the others, in normalised
     action units): a consensus that keeps a sample's own actions. 1 (the default): one sample,
-    as in the paper. Costs n_samples times the denoiser's batch; not with real-time chunking."""
+    as in the paper. Costs n_samples times the denoiser's batch; not with real-time chunking.
+    Measured on LIBERO-Object (the 15000-step checkpoint, 500 episodes): 8 samples lowered
+    success from 0.85 to 0.82 (docs/RESULTS.md, inference settings)."""
     shift_pad: int = 4
     """DrQ random-shift padding in training (0 disables)."""
     rtc: str = "auto"
