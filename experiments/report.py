@@ -424,8 +424,16 @@ def checkpoints_table(cards: list[dict], results: Path = RESULTS) -> str:
         run = results / f"checkpoint_{c['name']}_eval.json"
         if run.is_file():
             r = json.loads(run.read_text())
+            s = json.loads((HERE.parent / c["summary"]).read_text())
+            final = s.get("final") or {"outcomes": s["outcomes"][str(c["steps"])]}
+            level = (s.get("final") or s).get("machine", s["machine"])["kernel_isa"]
+            own = {(t, k): ok for t, k, ok in final["outcomes"]}
+            differ = sum(bool(e["success"]) != own[(e["task"], e["episode"])]
+                         for e in r["episodes"])
             gave = (f"{r['aggregate']['success_mean']:.3f} ({r['aggregate']['episodes']}; "
-                    f"{r['machine']['cpu']}, package {r['machine']['mode_commit'][:7]})")
+                    f"{r['machine']['cpu']}, {r['machine']['kernel_isa']} kernels, package "
+                    f"{r['machine']['mode_commit'][:7]}; {differ} episodes differ from the "
+                    f"run's, evaluated with {level} kernels)")
         else:
             gave = "not run yet"
         rows.append(f"| `checkpoints/{c['name']}` | {c['setup']} | {c['variant']} (seed "

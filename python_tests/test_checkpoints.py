@@ -64,7 +64,10 @@ def test_the_card_matches_the_committed_summary(card):
 
 def test_its_command_reproduced_the_run_episode_by_episode(card):
     """experiments/results/checkpoint_<name>_eval.json: the eval_info.json its eval_command
-    wrote from a checkout; every episode's outcome is the diagnosis run's."""
+    wrote from a checkout; on the run's kernel level every episode's outcome is the diagnosis
+    run's. On another level (AVX2 against AVX-512: fp32 sums in another order, actions that
+    differ by about 1e-7) a contact can go the other way: at most 1% of the episodes may differ
+    (measured: 3 of 500 for the 15000-step LIBERO-Object checkpoint, avx512 run, avx2 command)."""
     path = ROOT / "experiments" / "results" / f"checkpoint_{card['name']}_eval.json"
     if not path.is_file():
         pytest.skip(f"{path.name}: the command has not been run and committed yet")
@@ -74,7 +77,14 @@ def test_its_command_reproduced_the_run_episode_by_episode(card):
     # The card's figure is the run's largest evaluation: its final one where it has one.
     final = summary.get("final") or {"outcomes": summary["outcomes"][str(card["steps"])]}
     recorded = {(t, k): ok for t, k, ok in final["outcomes"]}
-    assert ran == recorded
-    assert info["aggregate"]["success_mean"] == pytest.approx(card["success_mean"])
+    assert set(ran) == set(recorded)
+    differ = [k for k in ran if ran[k] != recorded[k]]
+    run_level = (summary.get("final") or summary).get("machine", summary["machine"])["kernel_isa"]
+    if info["machine"]["kernel_isa"] == run_level:
+        assert not differ, differ
+    else:
+        assert len(differ) <= 0.01 * len(ran), differ
+    assert info["aggregate"]["success_mean"] == pytest.approx(
+        card["success_mean"], abs=len(differ) / len(ran) + 1e-9)
     benchmark = "metaworld" if card["setup"].startswith("mt") else card["setup"]
     assert info["compiled"] and info["benchmark"] == benchmark
