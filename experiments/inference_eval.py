@@ -78,7 +78,8 @@ def inference_table(records: list[dict], notes: dict[str, dict] | None = None) -
     on the same episodes, and in how many episodes the outcome changed each way."""
     notes, lines = notes or {}, []
     rows = ["| run | episodes | settings changed | success (own) | success | difference | lost | "
-            "gained | CPU |", "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | --- |"]
+            "gained | failures: not lifted / dropped / wrong object | CPU |",
+            "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | --- | --- |"]
     for r in records:
         for v in r["variants"]:
             lost = sum(a and not b for _, _, a, b in v["outcomes"])
@@ -86,11 +87,26 @@ def inference_table(records: list[dict], notes: dict[str, dict] | None = None) -
             changed = ", ".join(f"{k} {json.dumps(x)}" for k, x in v["overrides"].items())
             rows.append(f"| {r['run']} | {v['episodes']} | {changed} | {v['own_success']:.3f} | "
                         f"{v['success']:.3f} | {v['success'] - v['own_success']:+.3f} | {lost} | "
-                        f"{gained} | {v.get('machine', r['machine'])['cpu']} |")
+                        f"{gained} | {failures(v.get('outcome_classes'))} | "
+                        f"{v.get('machine', r['machine'])['cpu']} |")
         conclusion = note_of(r["_stem"], notes).get("conclusion")
         if conclusion:
             lines.append(f"- {r['run']}: {conclusion}")
     return "\n".join(rows + ([""] + lines if lines else []))
+
+
+def failures(classes: dict | None) -> str:
+    """'38 / 18 / 0' from per-task outcome classes; '-' for a row without them."""
+    if not classes:
+        return "-"
+    total = lambda c: sum(v.get(c, 0) for v in classes.values())  # noqa: E731
+    return f"{total('not_lifted')} / {total('dropped')} / {total('wrong_object')}"
+
+
+def outcome_classes(info: dict) -> dict:
+    """Per task, how many episodes ended in each of mode.envs.libero_outcome's classes (success,
+    wrong object, dropped, not lifted), from an eval_info; {} for a benchmark without them."""
+    return {t: v["outcomes"] for t, v in info["per_task"].items() if v.get("outcomes")}
 
 
 def write(target: Path, record: dict) -> None:
@@ -130,12 +146,20 @@ def main(argv: list[str] | None = None) -> int:
     if record["variants"] and not target.is_file():         # the first form's rows, kept
         write(target, record)
     for name, overrides in variants:
+        folder = run / "inference_eval" / f"eval_{name}{'_final' * args.final}"
         if (name, args.final) in done:
+            # A row from before the outcome classes were kept gets them from its evaluation's
+            # eval_info.json where that folder is still there.
+            row = next(v for v in record["variants"]
+                       if (v["name"], v.get("final", False)) == (name, args.final))
+            if "outcome_classes" not in row and (folder / "eval_info.json").is_file():
+                row["outcome_classes"] = outcome_classes(
+                    json.loads((folder / "eval_info.json").read_text()))
+                write(target, record)
             continue
         t0 = time.perf_counter()
         info = evaluate_setup(result["setup"], run / "policy", "all", episodes, result["seed"],
-                              run / "inference_eval" / f"eval_{name}{'_final' * args.final}",
-                              args.workers, result["compiled_eval"], settings=overrides)
+                              folder, args.workers, result["compiled_eval"], settings=overrides)
         check_episodes(info, f"{run} {name}")
         got = {(e["task"], e["episode"]): bool(e["success"]) for e in info["episodes"]}
         if set(got) != set(own):
@@ -145,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
             "own_success": sum(own.values()) / len(own), "success": sum(got.values()) / len(got),
             "per_task": {t: v["success_mean"] for t, v in info["per_task"].items()},
             "eval_wall_s": time.perf_counter() - t0, "git": git_commit(), "machine": info["machine"],
+            "outcome_classes": outcome_classes(info),
             "outcomes": [[t, e, own[(t, e)], got[(t, e)]] for t, e in sorted(got)]})
         record.update(machine=info["machine"], git=git_commit())
         write(target, record)

@@ -542,7 +542,9 @@ def test_inference_eval_pairs_the_curve_or_the_final_episodes(tmp_path, monkeypa
         assert folder == run / "policy" and settings == {"n_action_steps": 5}   # at load time
         eps = [{"task": t, "episode": e, "success": True, "error": None}
                for t in "ab" for e in range(episodes)]
-        return {"episodes": eps, "per_task": {t: {"success_mean": 1.0} for t in "ab"},
+        return {"episodes": eps, "per_task": {
+            "a": {"success_mean": 1.0}, "b": {"success_mean": 1.0, "outcomes": {
+                "not_lifted": 1, "dropped": 2, "wrong_object": 3}}},
                 "machine": {"cpu": "test"}}
     monkeypatch.setattr(ie, "evaluate_setup", evaluate)
     assert ie.main([str(run), "--variant", "n5:n_action_steps=5"]) == 0
@@ -555,6 +557,22 @@ def test_inference_eval_pairs_the_curve_or_the_final_episodes(tmp_path, monkeypa
     assert rows[0]["own_success"] == 0.5 and rows[1]["own_success"] == 0.5
     assert [o[2:] for o in rows[1]["outcomes"]] == [[True, True], [False, True],
                                                     [False, True], [True, True]]
+    # Outcome classes per task where the benchmark gives them, and their sums in the table.
+    assert rows[1]["outcome_classes"] == {"b": {"not_lifted": 1, "dropped": 2,
+                                                "wrong_object": 3}}
+    assert ie.failures(rows[1]["outcome_classes"]) == "1 / 2 / 3" and ie.failures(None) == "-"
+    # A row written before the classes were kept gets them from its evaluation's folder.
+    record = json.loads((run / "inference_eval.json").read_text())
+    del record["variants"][1]["outcome_classes"]
+    (run / "inference_eval.json").write_text(json.dumps(record))
+    folder = run / "inference_eval" / "eval_n5_final"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "eval_info.json").write_text(json.dumps({"per_task": {
+        "a": {"outcomes": {"dropped": 4}}}}))
+    assert ie.main([str(run), "--variant", "n5:n_action_steps=5", "--final"]) == 0
+    assert calls == [1, 2]
+    rows = json.loads((run / "inference_eval.json").read_text())["variants"]
+    assert rows[1]["outcome_classes"] == {"a": {"dropped": 4}}
     (run / "result.json").write_text(json.dumps({
         "setup": "libero_object", "seed": 0, "steps": 4000, "compiled_eval": True,
         "curve": [{"step": 4000, "episodes_per_task": 1}], "outcomes": {"4000": curve}}))
