@@ -86,11 +86,10 @@ def collect_setup(setup: str, demos: int, data: Path, workers: int,
     else:
         from mode.envs.libero_collect import collect_libero
         perturbed = bool(action_noise or descent_noise)
-        from mode.envs.libero_expert import REVISION
         collect_libero(s.benchmark, demos, data, cameras=s.cameras, workers=workers,
                        action_noise=action_noise, descent_noise=descent_noise,
                        rotation_noise=rotation_noise, max_attempts=6 if perturbed else 3,
-                       expert_revision=expert_revision or REVISION)
+                       expert_revision=expert_revision)
 
 
 def evaluate_setup(setup: str, policy: Path, tasks: str | list[str], episodes: int, seed: int,

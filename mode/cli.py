@@ -163,7 +163,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
                                      noise_correlation=args.noise_correlation,
                                      descent_noise=args.descent_noise,
                                      rotation_noise=args.rotation_noise,
-                                     expert_revision=args.expert_revision or REVISION)
+                                     expert_revision=REVISION if args.expert_revision is None
+                                     else args.expert_revision)
         else:
             if args.action_noise or args.descent_noise or args.rotation_noise or \
                     args.expert_revision is not None:

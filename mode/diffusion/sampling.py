@@ -146,4 +146,3 @@ def medoid(chunks: Tensor) -> Tensor:
     flat = chunks.reshape(chunks.shape[0], chunks.shape[1], -1)
     best = torch.cdist(flat, flat).sum(-1).argmin(-1)                    # [B]
     return chunks[torch.arange(chunks.shape[0], device=chunks.device), best]
-

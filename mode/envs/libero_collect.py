@@ -138,14 +138,14 @@ def collect_libero(suite: str, episodes: int, out: str | Path, tasks: list[int] 
                    progress: bool = True, first_attempt: int = 0, action_noise: float = 0.0,
                    noise_correlation: float = 0.9, descent_noise: float = 0.0,
                    rotation_noise: bool = False,
-                   expert_revision: int = REVISION) -> dict[str, Any]:
+                   expert_revision: int | None = None) -> dict[str, Any]:
     """Collect `episodes` successful demonstrations per task of `suite` into `out` (HDF5); the
     report (per task: kept, attempts, expert success rate) also goes to <out>.json. Layouts are
     seeded by attempts first_attempt, first_attempt + 1, ... of each task (a held-out set starts
     above the max_attempts * episodes attempts of the set it is held out from). action_noise /
     noise_correlation / descent_noise / rotation_noise: perturbed execution (module docstring;
     0: the expert's own actions); expert_revision: which revision of the script
-    (mode.envs.libero_expert.REVISIONS) acts, recorded in the file."""
+    (mode.envs.libero_expert.REVISIONS) acts, recorded in the file (None: REVISION)."""
     names = suite_tasks(suite)
     indices = list(range(len(names))) if tasks is None else list(tasks)
     bad = [i for i in indices if not 0 <= i < len(names)]
@@ -159,6 +159,8 @@ def collect_libero(suite: str, episodes: int, out: str | Path, tasks: list[int] 
              "descent_noise")
     if not isinstance(rotation_noise, bool):
         raise ValueError(f"rotation_noise={rotation_noise!r}: must be a bool")
+    if expert_revision is None:
+        expert_revision = REVISION
     if expert_revision not in REVISIONS:
         raise ValueError(f"expert_revision={expert_revision!r}: the LIBERO expert has revisions "
                          f"{list(REVISIONS)}")

@@ -421,6 +421,12 @@ def test_perturbed_collection_leaves_the_path_and_records_the_experts_actions(tm
     with pytest.raises(ValueError, match="noise_correlation=1.5"):
         collect_libero("libero_object", 1, tmp_path / "x.hdf5", tasks=[0], workers=0,
                        progress=False, action_noise=0.1, noise_correlation=1.5)
+    # An unknown revision is refused up front, 0 included (None alone means REVISION).
+    for bad in (0, 3):
+        with pytest.raises(ValueError, match=rf"expert_revision={bad}: the LIBERO expert has "
+                                             r"revisions \[1, 2\]"):
+            collect_libero("libero_object", 1, tmp_path / "x.hdf5", tasks=[0], workers=0,
+                           progress=False, expert_revision=bad)
 
 
 def test_dart_noise_moves_the_position_and_leaves_the_grippers_orientation_alone():
