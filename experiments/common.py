@@ -74,7 +74,7 @@ def collect_setup(setup: str, demos: int, data: Path, workers: int,
     mode.envs.libero_collect, with twice the attempts: under noise the expert kept as few as
     0.36 of its cream cheese attempts (rotation noise; 0.86 under position and descent noise),
     and 3 per demonstration would leave some missing); expert_revision: the LIBERO expert's
-    revision (mode.envs.libero_expert.REVISIONS; None: its latest)."""
+    revision (mode.envs.libero_expert.REVISIONS; None: its default, REVISION)."""
     s = SETUPS[setup]
     if s.benchmark == "metaworld":
         if action_noise or descent_noise or rotation_noise or expert_revision is not None:

@@ -94,6 +94,13 @@ VARIANTS: dict[str, tuple[str, dict, int]] = {
     # (a close timed by a counter no observation shows, 55-60 steps of pressing per episode).
     "mode_dartpos_r2": ("mode", {"action_noise": 0.1, "expert_revision": 2}, 50),
     "dense_active_dartpos_r2": ("dense_active", {"action_noise": 0.1, "expert_revision": 2}, 50),
+    # Revision 3: revision 2's contact-ended descent, but the close holds the height the stall
+    # ended at instead of pressing on, so the bottle hangs nearer the gripper's axis (carry
+    # offset 5-6 mm on official states 0-4 of milk, ketchup and salad dressing, against 8-13 for
+    # revision 2 and 2-5 for revision 1) while the close comes on contact (step 48-52, against
+    # 108-112 at revision 1's phase timeout).
+    "mode_dartpos_r3": ("mode", {"action_noise": 0.1, "expert_revision": 3}, 50),
+    "dense_active_dartpos_r3": ("dense_active", {"action_noise": 0.1, "expert_revision": 3}, 50),
     # ... with the arm's and the fingers' velocities in the state: revision 2 closes once the
     # descent has stalled for STALL_STEPS steps and lifts GRASP_STEPS after the close, moments
     # that one observation of positions cannot tell from the arm still moving onto the object.

@@ -366,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
                               "files; the expert does not correct it, so the gripper tilts)")
     collect.add_argument("--expert-revision", type=int, default=None,
                          help="LIBERO: the scripted expert's revision (mode.envs.libero_expert."
-                              "REVISIONS; default its latest)")
+                              "REVISIONS; default REVISION, the one the package's figures use)")
     ev = sub.add_parser("eval", help="evaluate a saved policy in simulation")
     ev.add_argument("--policy", required=True, help="save_pretrained folder, or 'expert'")
     ev.add_argument("--benchmark", default="metaworld-mt10",

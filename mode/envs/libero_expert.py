@@ -26,8 +26,11 @@ import numpy as np
 # contact (a stall); revision 1's tall-bottle descents ran to PHASE_TIMEOUT (closes timed by a
 # counter; bottle episodes 175-197 steps against 123-133 for the boxes). Both are kept: the
 # policies trained on revision 1's data are the better ones (docs/RESULTS.md), and a file's
-# demonstrations can be collected again from its revision. REVISION: the default.
-REVISIONS = (1, 2)
+# demonstrations can be collected again from its revision. 3: revision 2's descent, but once it
+# stalls on a tall bottle's top the close holds that height instead of pressing on to the grasp
+# point, so the fingers do not close on a bottle that the press is still tipping aside.
+# REVISION: the default.
+REVISIONS = (1, 2, 3)
 REVISION = 2
 POS_SCALE = 0.05       # OSC_POSE: an action of 1 moves the target 5 cm (robosuite's output_max)
 ROT_SCALE = 0.5        # ... and turns it 0.5 rad
@@ -108,6 +111,7 @@ class PickPlaceExpert:
         # revision 1: the steps in a row it moved less than STILL_STEP, and the last height.
         self.descent_z: list[float] = []
         self.still, self.last_z = 0, None
+        self.stall_z: float | None = None      # revision 3: the height a stalled descent ended at
 
     @property
     def done(self) -> bool:
@@ -138,6 +142,8 @@ class PickPlaceExpert:
             centring = off and (self.revision == 1 or name == "descend" and not self.descent_z)
             if centring:
                 goal[2] = eef[2]
+            elif name == "grasp" and self.stall_z is not None:
+                goal[2] = self.stall_z
         elif name == "lift":
             if self.lift_z is None:
                 self.lift_z = max(obj[2] + 0.15, target[2] + CARRY[g.relation])
@@ -181,4 +187,6 @@ class PickPlaceExpert:
             reached = ((close or stalled) and aligned and not centring) or \
                 self.count > PHASE_TIMEOUT
         if reached:
+            if name == "descend" and stalled and self.revision >= 3:
+                self.stall_z = z
             self.phase, self.count = self.phase + 1, 0

@@ -189,7 +189,7 @@ def test_expert_goals_and_phases_without_the_simulator():
     assert expert.lift_z == pytest.approx(0.28)           # max(object + 0.15, basket + carry)
 
 
-@pytest.mark.parametrize("revision", [1, 2])
+@pytest.mark.parametrize("revision", [1, 2, 3])
 def test_a_descent_blocked_by_the_object_ends_in_a_stall_not_the_timeout(revision):
     """A tall bottle's top stops the fingers above the grasp point, and pressing on it tips it
     a few millimetres aside, one way and then the other. The descent must end on the stall and
@@ -204,12 +204,14 @@ def test_a_descent_blocked_by_the_object_ends_in_a_stall_not_the_timeout(revisio
     rest, top = np.array([0.2, 0.0, 0.05]), 0.05 + 0.03     # the bottle's origin and its top
     raw = {"robot0_eef_pos": np.array([0.2, 0.0, 0.2]), "milk_1_pos": rest.copy(),
            "basket_1_pos": np.array([-0.2, 0.3, 0.0])}
-    phases, pressed, side = [], False, 1.0
+    phases, pressed, side, grasp_dz = [], False, 1.0, []
     for _ in range(3 * le.PHASE_TIMEOUT):
         phases.append(expert.PHASES[expert.phase])
-        if phases[-1] == "grasp":
+        if phases[-1] == "grasp" and (revision == 1 or len(grasp_dz) == 3):
             break
         action = expert.act(raw)
+        if phases[-1] == "grasp":                      # the close's first commanded heights
+            grasp_dz.append(action[2] * le.POS_SCALE)
         eef = raw["robot0_eef_pos"] + 0.02 * action[:3]
         side = -side if eef[2] < top and not pressed else side
         pressed = eef[2] < top
@@ -222,8 +224,13 @@ def test_a_descent_blocked_by_the_object_ends_in_a_stall_not_the_timeout(revisio
         return
     assert phases[-1] == "grasp" and descent < le.PHASE_TIMEOUT // 2, descent
     assert raw["robot0_eef_pos"][2] == pytest.approx(top)     # closes on the top it met
-    with pytest.raises(ValueError, match=r"revision 3: the script has revisions \[1, 2\]"):
-        le.PickPlaceExpert(expert.goal, np.random.default_rng(0), 3)
+    if revision == 2:          # presses on toward the grasp point, 2.5 cm under the top
+        assert all(dz == pytest.approx(rest[2] + 0.005 - top) for dz in grasp_dz), grasp_dz
+    else:                      # holds the height where the stall ended: no press while closing
+        assert all(dz == pytest.approx(0.0, abs=1e-12) for dz in grasp_dz), grasp_dz
+        assert expert.stall_z == pytest.approx(top)
+    with pytest.raises(ValueError, match=r"revision 4: the script has revisions \[1, 2, 3\]"):
+        le.PickPlaceExpert(expert.goal, np.random.default_rng(0), 4)
 
 
 def test_the_expert_grasps_a_tall_bottle_on_contact_when_installed():
