@@ -158,6 +158,17 @@ def git_commit() -> str:
         return "unknown"
 
 
+def classes_of(task: dict) -> dict | None:
+    """One task's episodes per outcome class of an eval_info's per_task entry (LIBERO
+    pick-and-place: mode.envs.libero_outcome; None where the task cannot tell), with
+    "never_closed" (its failed episodes that never commanded the gripper closed) where the
+    evaluation counted closes."""
+    classes = task.get("outcomes")
+    if classes is None or task.get("never_closed") is None:
+        return classes
+    return {**classes, "never_closed": task["never_closed"]}
+
+
 def check_episodes(info: dict, what: str) -> None:
     """Refuse an evaluation in which an episode raised: a crashed episode is not a failed one,
     and a success rate that counted it would mean nothing."""

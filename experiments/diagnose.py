@@ -32,8 +32,8 @@ import h5py
 import torch
 
 import mode
-from common import (RUNS, SETUPS, cacheable, check_episodes, collect_setup, evaluate_setup,
-                    git_commit, prepare, setup_dir)
+from common import (RUNS, SETUPS, cacheable, check_episodes, classes_of, collect_setup,
+                    evaluate_setup, git_commit, prepare, setup_dir)
 from mode.data.hdf5 import demo_names, instruction_of
 from mode.diffusion import get_sigmas
 from mode.train import Trainer
@@ -286,7 +286,7 @@ def evaluate_checkpoint(setup: str, run_dir: Path, step: int, episodes: int, see
               "outcomes": [[e["task"], e["episode"], bool(e["success"])] for e in info["episodes"]],
               # Episodes per class of what they did with the objects, per task (LIBERO
               # pick-and-place: mode.envs.libero_outcome; None where the task cannot tell).
-              "outcome_classes": {t: v.get("outcomes") for t, v in info["per_task"].items()},
+              "outcome_classes": {t: classes_of(v) for t, v in info["per_task"].items()},
               "machine": info["machine"], "git": git_commit()}
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.with_suffix(".tmp")

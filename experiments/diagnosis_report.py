@@ -78,6 +78,12 @@ def outcome_mismatches(records: list[dict]) -> list[str]:
     return bad
 
 
+def not_lifted_cell(counts: dict) -> str:
+    """'21' episodes never lifted, '21 (15 never closed)' where the closes were counted."""
+    shut = counts.get("never_closed")
+    return f"{counts.get('not_lifted', 0)}" + ("" if shut is None else f" ({shut} never closed)")
+
+
 def failure_split(record: dict) -> dict[str, int] | None:
     """The final evaluation's episodes per outcome class, summed over tasks (None for a run
     evaluated before episodes were classed, or on a benchmark that does not class them)."""
@@ -86,7 +92,10 @@ def failure_split(record: dict) -> dict[str, int] | None:
     if not counts:
         return None
     from mode.envs.libero_outcome import CLASSES
-    return {k: sum(c.get(k, 0) for c in counts) for k in CLASSES}
+    split = {k: sum(c.get(k, 0) for c in counts) for k in CLASSES}
+    if any("never_closed" in c for c in counts):       # evaluated since closes are counted
+        split["never_closed"] = sum(c.get("never_closed", 0) for c in counts)
+    return split
 
 
 def diagnosis_table(records: list[dict], notes: dict[str, dict]) -> str:
@@ -117,7 +126,7 @@ def diagnosis_table(records: list[dict], notes: dict[str, dict]) -> str:
         timing = "-" if per_step is None or note.get("timing") == "not comparable" else \
             f"{per_step:.2f}"
         split = failure_split(r)
-        failed = (f"{split['wrong_object']} / {split['dropped']} / {split['not_lifted']} | "
+        failed = (f"{split['wrong_object']} / {split['dropped']} / {not_lifted_cell(split)} | "
                   if split else " | ") if classed else ""
         rows.append(f"| {r['variant']} (seed {r['seed']}) | {r['demos_per_task']} | {r['steps']} | "
                     + " | ".join(cells) + f" | {final_cell} | {failed}{raw} | "

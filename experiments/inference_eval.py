@@ -26,8 +26,8 @@ import sys
 import time
 from pathlib import Path
 
-from common import check_episodes, evaluate_setup, git_commit
-from diagnosis_report import note_of
+from common import check_episodes, classes_of, evaluate_setup, git_commit
+from diagnosis_report import not_lifted_cell, note_of
 
 FORMAT = "mode-inference-eval/1"
 
@@ -100,13 +100,16 @@ def failures(classes: dict | None) -> str:
     if not classes:
         return "-"
     total = lambda c: sum(v.get(c, 0) for v in classes.values())  # noqa: E731
-    return f"{total('not_lifted')} / {total('dropped')} / {total('wrong_object')}"
+    counted = any("never_closed" in v for v in classes.values())
+    lifted = not_lifted_cell({"not_lifted": total("not_lifted"),
+                              **({"never_closed": total("never_closed")} if counted else {})})
+    return f"{lifted} / {total('dropped')} / {total('wrong_object')}"
 
 
 def outcome_classes(info: dict) -> dict:
     """Per task, how many episodes ended in each of mode.envs.libero_outcome's classes (success,
     wrong object, dropped, not lifted), from an eval_info; {} for a benchmark without them."""
-    return {t: v["outcomes"] for t, v in info["per_task"].items() if v.get("outcomes")}
+    return {t: classes_of(v) for t, v in info["per_task"].items() if v.get("outcomes")}
 
 
 def write(target: Path, record: dict) -> None:

@@ -561,6 +561,19 @@ def test_inference_eval_pairs_the_curve_or_the_final_episodes(tmp_path, monkeypa
     assert rows[1]["outcome_classes"] == {"b": {"not_lifted": 1, "dropped": 2,
                                                 "wrong_object": 3}}
     assert ie.failures(rows[1]["outcome_classes"]) == "1 / 2 / 3" and ie.failures(None) == "-"
+    # Evaluated since the closes are counted: the episodes never lifted that never closed.
+    counted = {"a": {"not_lifted": 4, "never_closed": 3}, "b": {"not_lifted": 2, "dropped": 1,
+                                                               "never_closed": 0}}
+    assert ie.failures(counted) == "6 (3 never closed) / 1 / 0"
+    assert ie.outcome_classes({"per_task": {
+        "a": {"outcomes": {"not_lifted": 4}, "never_closed": 3},
+        "b": {"outcomes": {"success": 1}, "never_closed": None}, "c": {"outcomes": None}}}) == \
+        {"a": {"not_lifted": 4, "never_closed": 3}, "b": {"success": 1}}
+    from diagnosis_report import failure_split
+    assert failure_split({"final": {"outcome_classes": counted}}) == {
+        "success": 0, "wrong_object": 0, "dropped": 1, "not_lifted": 6, "never_closed": 3}
+    assert "never_closed" not in failure_split({"final": {"outcome_classes": {
+        "a": {"not_lifted": 1}}}})
     # A row written before the classes were kept gets them from its evaluation's folder.
     record = json.loads((run / "inference_eval.json").read_text())
     del record["variants"][1]["outcome_classes"]

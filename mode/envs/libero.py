@@ -201,7 +201,7 @@ class LiberoTask:
         success = bool(done)                     # LIBERO's env is done exactly at success
         self.success = success
         if self.lifts is not None:
-            self.lifts.update(raw)
+            self.lifts.update(raw, action[6])
         return raw, success, success or self.t >= self.max_steps
 
     @staticmethod

@@ -17,6 +17,10 @@ the container (the basket, a plate) is left out, as it is what the object goes i
 A dropped episode also says how close the goal's object came to the container while lifted
 (closest_carry_m, horizontal): near zero, it was over the container and missed on the way
 down; a few centimetres, it was let go short of it; far, it fell on the way.
+Given the commanded gripper (LIBERO: > 0 closes), every episode also counts its closes (the
+steps where the command turns from open to closed) and the step of the first: an object never
+lifted with no close at all is a policy that hovered at the object and never decided to grasp,
+not a grasp that slipped.
 """
 
 from __future__ import annotations
@@ -42,6 +46,10 @@ class LiftTracker:
         self.start: dict[str, np.ndarray] = {}
         self.rise: dict[str, float] = {}
         self.first_lifted: str | None = None
+        # Closes of the commanded gripper; None until a step gives the command.
+        self.closes: int | None = None
+        self.first_close: int | None = None
+        self.closed, self.steps = False, 0
 
     def reset(self, raw: dict[str, Any]) -> None:
         missing = [o for o in self.objects if f"{o}_pos" not in raw]
@@ -53,8 +61,18 @@ class LiftTracker:
         self.first_lifted = None
         self.closest = None
         self.last = dict(self.start)
+        self.closes, self.first_close, self.closed, self.steps = None, None, False, 0
 
-    def update(self, raw: dict[str, Any]) -> None:
+    def update(self, raw: dict[str, Any], gripper: float | None = None) -> None:
+        """One step's observation `raw`, reached by commanding the gripper `gripper`."""
+        self.steps += 1
+        if gripper is not None:
+            closed = float(gripper) > 0.0
+            self.closes = self.closes or 0
+            if closed and not self.closed:
+                self.closes += 1
+                self.first_close = self.steps if self.first_close is None else self.first_close
+            self.closed = closed
         for o in self.objects:
             pos = np.asarray(raw[f"{o}_pos"], dtype=np.float64)
             self.last[o] = pos
@@ -82,5 +100,6 @@ class LiftTracker:
         return {"class": kind, "goal_object": self.goal_object, "lifted": lifted,
                 "first_lifted": self.first_lifted, "moved": moved,
                 "goal_rise_m": round(self.rise[self.goal_object], 4),
-                "closest_carry_m": None if self.closest is None else round(self.closest, 4)}
+                "closest_carry_m": None if self.closest is None else round(self.closest, 4),
+                "closes": self.closes, "first_close_step": self.first_close}
 

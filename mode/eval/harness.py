@@ -207,6 +207,14 @@ def outcome_counts(episodes: list[dict]) -> dict[str, int] | None:
     return dict(sorted(Counter(classes).items())) if classes else None
 
 
+def never_closed(episodes: list[dict]) -> int | None:
+    """Failed episodes whose gripper was never commanded closed (mode.envs.libero_outcome's
+    "closes"), None when no episode counted its closes."""
+    counted = [e for e in episodes if (e.get("outcome") or {}).get("closes") is not None]
+    return sum(not e["success"] and e["outcome"]["closes"] == 0 for e in counted) \
+        if counted else None
+
+
 def summarize(episodes: list[dict], tasks: list[str], seeds: list[int]) -> dict[str, Any]:
     per_task: dict[str, Any] = {}
     by_seed = {s: [] for s in seeds}
@@ -219,7 +227,8 @@ def summarize(episodes: list[dict], tasks: list[str], seeds: list[int]) -> dict[
                           "success_std": float(np.std(list(rates.values()))),
                           "per_seed": {str(s): r for s, r in rates.items()},
                           "mean_length": float(np.mean([e["length"] for e in mine])),
-                          "episodes": len(mine), "outcomes": outcome_counts(mine)}
+                          "episodes": len(mine), "outcomes": outcome_counts(mine),
+                          "never_closed": never_closed(mine)}
     per_seed = {str(s): float(np.mean(r)) for s, r in by_seed.items()}
     replans = [ms for e in episodes for ms in e.get("replan_ms", [])]
     every_step = [ms for e in episodes for ms in e.get("step_ms", [])]
@@ -241,6 +250,7 @@ def summarize(episodes: list[dict], tasks: list[str], seeds: list[int]) -> dict[
         "seam_jump": mean_of(episodes, "seam_jump"),
         "inner_jump": mean_of(episodes, "inner_jump"),
         "outcomes": outcome_counts(episodes),
+        "never_closed": never_closed(episodes),
     }
     return {"per_task": per_task, "per_seed": per_seed, "aggregate": aggregate}
 

@@ -351,6 +351,36 @@ def test_lift_tracker_classes_without_the_simulator():
         tracker.reset({"basket_1_pos": np.zeros(3)})
 
 
+def test_lift_tracker_counts_the_commanded_closes():
+    """Closes are the steps where the gripper command turns from open (<= 0) to closed (> 0);
+    an episode without commands has no count (None), not zero closes. The harness counts the
+    failed episodes that never closed."""
+    from mode.envs.libero_outcome import LiftTracker
+    from mode.eval.harness import never_closed, summarize
+    at = {"milk_1_pos": np.array([0.0, 0.0, 0.07]), "basket_1_pos": np.array([0.0, 0.3, 0.0])}
+
+    def outcome(commands):
+        tracker = LiftTracker(["milk_1", "basket_1"], "milk_1", "basket_1")
+        tracker.reset(at)
+        for g in commands:
+            tracker.update(at, g)
+        return tracker.outcome(False)
+
+    got = outcome([-1.0, -1.0, 1.0, 0.5, -1.0, 0.0, 1.0, 1.0])
+    assert (got["closes"], got["first_close_step"]) == (2, 3)
+    got = outcome([-1.0] * 5 + [0.0])                     # 0 is not a close
+    assert (got["closes"], got["first_close_step"]) == (0, None)
+    assert outcome([1.0])["first_close_step"] == 1
+    assert outcome([None, None])["closes"] is None         # no command given: not counted
+    episodes = [{"task": "t", "seed": 0, "length": 5, "success": ok, "error": None,
+                 "outcome": {"class": c, "closes": n}}
+                for ok, c, n in ((False, "not_lifted", 0), (False, "not_lifted", 3),
+                                 (True, "success", 1), (False, "dropped", 0))]
+    assert never_closed(episodes) == 2
+    assert summarize(episodes, ["t"], [0])["per_task"]["t"]["never_closed"] == 2
+    assert never_closed([{**e, "outcome": {"class": "success"}} for e in episodes]) is None
+
+
 def test_an_expert_sent_to_another_object_is_a_wrong_object_episode():
     """The pick-and-place script aimed at a distractor of the scene: the episode fails, and its
     outcome names the distractor as the object lifted (what a policy that confuses the
@@ -429,9 +459,9 @@ def test_perturbed_collection_leaves_the_path_and_records_the_experts_actions(tm
         collect_libero("libero_object", 1, tmp_path / "x.hdf5", tasks=[0], workers=0,
                        progress=False, action_noise=0.1, noise_correlation=1.5)
     # An unknown revision is refused up front, 0 included (None alone means REVISION).
-    for bad in (0, 3):
+    for bad in (0, 4):
         with pytest.raises(ValueError, match=rf"expert_revision={bad}: the LIBERO expert has "
-                                             r"revisions \[1, 2\]"):
+                                             r"revisions \[1, 2, 3\]"):
             collect_libero("libero_object", 1, tmp_path / "x.hdf5", tasks=[0], workers=0,
                            progress=False, expert_revision=bad)
 
