@@ -29,6 +29,7 @@ from diagnosis_report import (FORMAT as DIAGNOSIS, diagnosis_records, diagnosis_
                               paired_seeds, pairs_records, pairs_table, records_of,
                               seed_pairs_table, setup_of, short_names)
 from failure_classes import FORMAT as FAILURES, failure_table
+from expert_grasp import FORMAT as EXPERT_GRASP, grasp_table as expert_grasp_table
 from grasp_trace import FORMAT as GRASP_TRACE, grasp_table
 from inference_eval import FORMAT as INFERENCE_EVAL, inference_table
 from mode.utils import doc_blocks
@@ -410,6 +411,9 @@ def blocks(results: Path = RESULTS) -> dict[str, str]:
     traced = records_of(results, GRASP_TRACE, "grasp_trace_*.json")
     if traced:
         out["grasp_trace"] = grasp_table(traced, notes())
+    revised = records_of(results, EXPERT_GRASP, "expert_grasp_*.json")
+    if revised:
+        out["expert_grasp"] = expert_grasp_table(revised, notes())
     return out
 
 

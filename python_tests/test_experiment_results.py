@@ -337,6 +337,64 @@ def test_grasp_trace_measures_the_close_against_the_object_by_hand():
     assert table.count("| diag_x |") == 2 and "AMD EPYC (? kernels), package abcdef0" in table
 
 
+def test_expert_grasp_times_the_close_and_measures_the_carry_offset_by_hand():
+    """experiments/expert_grasp.py on a scripted stand-in: the close step is the step of the
+    first grasp-phase action, the carry offset the median over the carry's steps of the
+    object's horizontal distance from the gripper (mm); the table has a column per revision."""
+    import expert_grasp
+
+    class Env:
+        t = 0
+
+        def reset(self, k):
+            self.t = 0
+            return self.raw(0.0)
+
+        def raw(self, dx):
+            return {"robot0_eef_pos": np.array([0.1, 0.2, 0.9]),
+                    "milk_1_pos": np.array([0.1 + dx, 0.2, 0.85])}
+
+        def step(self, action):
+            self.t += 1                    # offsets 3, 4, 0 mm over the three carry steps
+            success = self.t == 7          # LIBERO's env is done at success
+            return self.raw({4: 0.003, 5: 0.004}.get(self.t, 0.0)), success, success or self.t > 8
+
+    class Expert:
+        PHASES = ("above", "grasp", "carry", "release")
+        plan = [0, 0, 1, 1, 2, 2, 2, 3, 3]        # the phase at steps 0-8
+
+        def __init__(self):
+            self.step = 0
+
+        @property
+        def phase(self):
+            return self.plan[self.step]
+
+        @property
+        def done(self):
+            return self.step >= 8
+
+        def act(self, raw):
+            self.step += 1
+            return np.zeros(7)
+
+    row = expert_grasp.episode(Env(), Expert(), "milk_1", 3)
+    assert row == {"episode": 3, "success": True, "length": 7, "close_step": 2,
+                   "carry_offset_mm": 3.0}
+    rows = [row, {**row, "success": False, "length": 10, "close_step": None,
+                  "carry_offset_mm": None}, {**row, "close_step": 6, "carry_offset_mm": 5.0}]
+    s = expert_grasp.summary(rows)
+    assert s == {"success": 2 / 3, "length": 7.0, "close_step": 4.0, "carry_offset_mm": 4.0}
+    record = {"suite": "libero_object", "episodes": 3, "revisions": [1, 3],
+              "tasks": {"pick_up_the_milk_and_place_it_in_the_basket": {
+                  "1": {"summary": s}, "3": {"summary": {**s, "close_step": None}}}},
+              "machine": {"cpu": "AMD EPYC"}, "git": "abcdef0123", "_stem": "expert_grasp_x"}
+    table = expert_grasp.grasp_table([record])
+    assert "| task | revision 1 | revision 3 |" in table
+    assert "| milk | 0.67 / 7 / 4 / 4.0 | 0.67 / 7 / - / 4.0 |" in table
+    assert "official states 0-2" in table and "package abcdef0" in table
+
+
 def test_failure_classes_count_each_task_and_name_the_objects_lifted():
     """experiments/failure_classes.py on the harness's summary of hand-made episodes: per
     task, the episodes of each class add up to the episodes; the wrong-object column names what
