@@ -50,6 +50,15 @@ def summary(rows: list[dict]) -> dict:
             "close_step": med("close_step"), "carry_offset_mm": med("carry_offset_mm")}
 
 
+def cell(s: dict) -> str:
+    """'1.00 / 136 / 49 / 6.0' (success / length / close step / carry offset); '-' for a
+    median that has no episodes."""
+    def fmt(x: float | None, digits: int = 0) -> str:
+        return "-" if x is None else f"{x:.{digits}f}"
+    return (f"{s['success']:.2f} / {fmt(s['length'])} / {fmt(s['close_step'])} / "
+            f"{fmt(s['carry_offset_mm'], 1)}")
+
+
 def grasp_table(records: list[dict], notes: dict[str, dict] | None = None) -> str:
     """One row per task, a column group per revision: success, median length, close step and
     carry offset."""
@@ -64,12 +73,7 @@ def grasp_table(records: list[dict], notes: dict[str, dict] | None = None) -> st
                 "| --- |" + " --- |" * len(revisions)]
         for task, by_rev in r["tasks"].items():
             name = task.removeprefix("pick_up_the_").split("_and_")[0].replace("_", " ")
-            cells = []
-            for v in revisions:
-                s = by_rev[v]["summary"]
-                fmt = lambda x, d=0: "-" if x is None else f"{x:.{d}f}"  # noqa: E731
-                cells.append(f"{s['success']:.2f} / {fmt(s['length'])} / "
-                             f"{fmt(s['close_step'])} / {fmt(s['carry_offset_mm'], 1)}")
+            cells = [cell(by_rev[v]["summary"]) for v in revisions]
             out.append(f"| {name} | " + " | ".join(cells) + " |")
         out += ["", f"Run on {r['machine']['cpu']}, package {r['git'][:7]}."]
         conclusion = note_of(r["_stem"], notes).get("conclusion")
@@ -83,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     from mode.envs.libero import LiberoTask, suite_tasks
     from mode.envs.libero_expert import REVISIONS, PickPlaceExpert, goal_of
     from mode.eval.harness import machine_info
+    from mode.utils.atomic import atomic_write
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--suite", default="libero_object")
     p.add_argument("--episodes", type=int, default=5, help="official initial states per task")
@@ -91,9 +96,10 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     revisions = [int(v) for v in args.revisions.split(",")]
     unknown = sorted(set(revisions) - set(REVISIONS))
-    if unknown or args.episodes < 1:
-        raise SystemExit(f"--revisions {unknown} unknown (the expert has {list(REVISIONS)})"
-                         if unknown else "--episodes must be at least 1")
+    if unknown:
+        raise SystemExit(f"--revisions {unknown} unknown (the expert has {list(REVISIONS)})")
+    if args.episodes < 1:
+        raise SystemExit("--episodes must be at least 1")
     tasks = {}
     for index, task in enumerate(suite_tasks(args.suite)):
         env = LiberoTask(args.suite, index, (), 128, "state", None)
@@ -110,10 +116,8 @@ def main(argv: list[str] | None = None) -> int:
               "revisions": revisions, "tasks": tasks, "machine": machine_info(),
               "git": git_commit()}
     args.out.mkdir(parents=True, exist_ok=True)
-    target = args.out / f"expert_grasp_{args.suite}.json"
-    tmp = target.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record, indent=1) + "\n")
-    tmp.replace(target)
+    atomic_write(args.out / f"expert_grasp_{args.suite}.json",
+                 lambda p: p.write_text(json.dumps(record, indent=1) + "\n"))
     return 0
 
 

@@ -28,6 +28,7 @@ from common import git_commit
 from mode.envs.libero import LiberoTask, suite_tasks
 from mode.envs.libero_expert import PickPlaceExpert, goal_of, wrap, yaw
 from mode.eval.harness import load_agent, machine_info
+from mode.utils.atomic import atomic_write
 
 FORMAT = "mode-grasp-trace/1"
 HERE = Path(__file__).parent
@@ -134,10 +135,8 @@ def main(argv: list[str] | None = None) -> int:
               "policy": {"rows": policy_rows, "summary": summary(policy_rows)},
               "machine": machine_info(), "git": git_commit()}
     args.out.mkdir(parents=True, exist_ok=True)
-    target = args.out / f"grasp_trace_{args.suite}_{args.run.name}_{args.task}.json"
-    tmp = target.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record, indent=1) + "\n")
-    tmp.replace(target)
+    atomic_write(args.out / f"grasp_trace_{args.suite}_{args.run.name}_{args.task}.json",
+                 lambda p: p.write_text(json.dumps(record, indent=1) + "\n"))
     print(json.dumps({"expert": record["expert"]["summary"],
                       "policy": record["policy"]["summary"]}))
     return 0

@@ -241,7 +241,7 @@ def test_cli_rejects_bad_arguments(argv, message, capsys, tmp_path, monkeypatch)
 def test_cli_collect_libero_passes_the_perturbation_settings(tmp_path, monkeypatch):
     """mode collect libero --action-noise / --noise-correlation / --descent-noise /
     --rotation-noise / --expert-revision reach collect_libero as they were given (the
-    expert's latest revision by default)."""
+    expert's default revision, REVISION, when none is given)."""
     import mode.envs.libero_collect as libero_collect
     seen = {}
 
