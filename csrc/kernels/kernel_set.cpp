@@ -107,16 +107,6 @@ void quads_panel(const PreparedRows& x, int64_t r0, int64_t m, const PackedMatri
      kp, w.scales(p), acc, accumulate);
 }
 
-// s8 activations interleaved with their magnitudes, 2 kp bytes a row (AVX2's VPMADDUBSW with
-// the sign trick).
-template <QuadsFn Fn>
-void quads_abs_panel(const PreparedRows& x, int64_t r0, int64_t m, const PackedMatrix& w,
-                     int64_t p, float* acc, bool accumulate) {
-  const int64_t kp = w.cols_padded();
-  Fn(x.qa.data() + r0 * 2 * kp, m, 2 * kp, x.scale.data() + r0,
-     static_cast<const int8_t*>(w.panel(p)), kp, w.scales(p), acc, accumulate);
-}
-
 // u8 = q + 128 activations and the column sums that undo the offset (VPDPBUSD).
 using QuadsU8Fn = void (*)(const uint8_t*, int64_t, int64_t, const float*, const int8_t*, int64_t,
                            const int32_t*, const float*, float*, bool);
@@ -129,6 +119,15 @@ void quads_u8_panel(const PreparedRows& x, int64_t r0, int64_t m, const PackedMa
 }
 
 #ifdef MODE_X86
+// The activations' sign masks interleaved with their magnitudes, 2 kp bytes a row, and each
+// row's sum of negative magnitudes (AVX2's VPMADDUBSW on |q| and w ^ mask).
+void quads_masked_panel(const PreparedRows& x, int64_t r0, int64_t m, const PackedMatrix& w,
+                        int64_t p, float* acc, bool accumulate) {
+  const int64_t kp = w.cols_padded();
+  quads_avx2(x.qm.data() + r0 * 2 * kp, m, 2 * kp, x.scale.data() + r0, x.neg_sum.data() + r0,
+             static_cast<const int8_t*>(w.panel(p)), kp, w.scales(p), acc, accumulate);
+}
+
 void pairs_amx_two(const PreparedRows& x, int64_t r0, int64_t m, const PackedMatrix& w,
                    int64_t p, float* acc0, float* acc1, bool accumulate) {
   const int64_t kp = w.cols_padded();
@@ -208,8 +207,8 @@ void fill_dot(KernelSet& ks, Layout layout, DotKernel k) {
       ks.unsigned_q = true;
       break;
     case DotKernel::kAvx2:
-      ks.dot = pairs ? pairs_panel<pairs_avx2> : quads_abs_panel<quads_avx2>;
-      ks.abs_q = !pairs;
+      ks.dot = pairs ? pairs_panel<pairs_avx2> : quads_masked_panel;
+      ks.masked_q = !pairs;
       break;
     case DotKernel::kGeneric: break;
   }

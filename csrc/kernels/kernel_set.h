@@ -40,7 +40,7 @@ struct KernelSet {
   Layout layout = Layout::kRows;
   int group = 1;                 // panels per job: 2 for the AMX kernels (two B tiles per pass)
   bool unsigned_q = false;       // quads: activations stored as u8 = q + 128 (VPDPBUSD: u8 x s8)
-  bool abs_q = false;            // quads: q interleaved with |q| (AVX2's VPMADDUBSW |q| x sign(q) w)
+  bool masked_q = false;         // quads: q's sign masks interleaved with |q| (AVX2's VPMADDUBSW)
   bool tiles = false;            // the panel kernel configures AMX tiles
   RowsPanel rows = nullptr;      // rows layout
   DotPanel dot = nullptr;        // pairs / quads

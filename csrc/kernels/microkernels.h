@@ -47,12 +47,13 @@ float quantize_row_generic(const float* x, int64_t k, bool unsigned_q, int8_t* q
 void bf16_row_generic(const float* x, int64_t k, uint16_t* out);
 
 // The peak loops (kernels/peak.h): a kernel's instruction mix on registers only, returning the
-// sum of every accumulator lane. quads: kPeakQuadsRows rows of activation bytes peak_quads_a(r)
-// (|q| and the sign prepared, as the kernel reads them) against weight bytes kPeakQuadsW0 and
-// kPeakQuadsW1, so every int32 lane gains 4 * a_r * w an iteration; rows: kPeakFmaChains FMA
+// sum of every accumulator lane. quads: kPeakQuadsRows rows of activation bytes q = peak_quads_a(r)
+// (the sign mask and |q| prepared, as the kernel reads them) against weight bytes kPeakQuadsW0
+// and kPeakQuadsW1, so every int32 lane gains 4 * |q| * (q < 0 ? ~w : w) an iteration (the raw
+// sums, before the kernel adds back the row's negative magnitudes); rows: kPeakFmaChains FMA
 // chains of 1 * 0.5 (exact in fp32 to 2^24 iterations).
 constexpr int kPeakQuadsRows = 2;
-constexpr int8_t kPeakQuadsW0 = 3, kPeakQuadsW1 = -5;
+constexpr int8_t kPeakQuadsW0 = 3, kPeakQuadsW1 = -6;
 constexpr int8_t peak_quads_a(int r) { return static_cast<int8_t>(r % 2 ? -(r + 1) : r + 1); }
 constexpr int kPeakFmaChains = 12;
 
@@ -69,14 +70,16 @@ void swiglu_epilogue_avx2(const float* acc, int64_t m, const float* bias, float 
                           int64_t ld);
 float quantize_row_avx2(const float* x, int64_t k, bool unsigned_q, int8_t* q, bool* finite);
 void bf16_row_avx2(const float* x, int64_t k, uint16_t* out);
-// AVX2 dot kernels (microkernel_avx2_dot.cpp): pairs with FMA; quads with VPMADDUBSW on s8
-// activations interleaved with their magnitudes (xqa row: q[4j:4j+4], |q|[4j:4j+4], ...; ldx in
-// bytes of xqa, 2 kp per row; no offset), or with AVX-VNNI's ymm VPDPBUSD on u8 = q + 128 and
+// AVX2 dot kernels (microkernel_avx2_dot.cpp): pairs with FMA; quads with VPMADDUBSW on the
+// activations' sign masks interleaved with their magnitudes (xqm row: m[4j:4j+4], |q|[4j:4j+4],
+// ...; m = q < 0 ? -1 : 0; ldx in bytes of xqm, 2 kp per row) and each row's sum of the
+// magnitudes of its negative q (neg_sum), or with AVX-VNNI's ymm VPDPBUSD on u8 = q + 128 and
 // the column sums.
 void pairs_avx2(const uint16_t* x, int64_t m, int64_t ldx, const uint16_t* w, int64_t kp,
                 float* acc, bool accumulate);
-void quads_avx2(const int8_t* xqa, int64_t m, int64_t ldx, const float* xscale, const int8_t* w,
-                int64_t kp, const float* wscale, float* acc, bool accumulate);
+void quads_avx2(const int8_t* xqm, int64_t m, int64_t ldx, const float* xscale,
+                const int32_t* neg_sum, const int8_t* w, int64_t kp, const float* wscale,
+                float* acc, bool accumulate);
 void quads_avxvnni(const uint8_t* x, int64_t m, int64_t ldx, const float* xscale,
                    const int8_t* w, int64_t kp, const int32_t* col_sums, const float* wscale,
                    float* acc, bool accumulate);

@@ -27,9 +27,12 @@ struct PreparedRows {
   int64_t m = 0, kp = 0;
   bool unsigned_q = false;
   std::vector<uint16_t> bf16;           // pairs: [m][kp]
-  bool abs_q = false;
+  bool masked_q = false;
   std::vector<int8_t> q;                // quads: [m][kp] (u8 bits when unsigned_q)
-  std::vector<int8_t> qa;               // quads with abs_q: [m][kp/4][8], each 4 q then their |q|
+  // quads with masked_q: [m][kp/4][8], each 4 sign masks (q < 0 ? -1 : 0) then their 4 |q|, and
+  // [m] the sum of |q| over the row's negative q (microkernel_avx2_dot.cpp says why).
+  std::vector<int8_t> qm;
+  std::vector<int32_t> neg_sum;
   std::vector<float> scale;             // quads: [m]
   std::vector<char> finite;             // quads: whether row r was finite (prepare_rows' check)
 };

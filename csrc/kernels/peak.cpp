@@ -29,8 +29,11 @@ struct Mix {
 
 double quads_gain() {             // 8 int32 lanes per accumulator, 2 accumulators per row
   double per_lane = 0;
-  for (int r = 0; r < kPeakQuadsRows; ++r)
-    per_lane += 4.0 * peak_quads_a(r) * (kPeakQuadsW0 + kPeakQuadsW1);
+  for (int r = 0; r < kPeakQuadsRows; ++r) {
+    const int q = peak_quads_a(r), u = q < 0 ? -q : q;
+    const auto signed_w = [q](int8_t w) { return q < 0 ? ~w : w; };   // w ^ sign mask
+    per_lane += 4.0 * u * (signed_w(kPeakQuadsW0) + signed_w(kPeakQuadsW1));
+  }
   return 8 * per_lane;
 }
 

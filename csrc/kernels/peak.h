@@ -19,7 +19,7 @@ struct PeakRate {
   double checksum = 0;
 };
 
-// mix: "quads_avx2" (the AVX2 int8 kernel's 2 VPSIGNB, 2 VPMADDUBSW, 2 VPMADDWD and 2 VPADDD
+// mix: "quads_avx2" (the AVX2 int8 kernel's 2 VPXOR, 2 VPMADDUBSW, 2 VPMADDWD and 2 VPADDD
 // per 64 multiply-adds) or "rows_fma_avx2" (the fp32 kernel's VFMADD231PS ymm).
 // Throws std::invalid_argument for an unknown mix, one this CPU cannot run, iterations outside
 // [1, 2^24] (where the checksum is exact) or threads < 0 (0: OpenMP's default).

@@ -34,8 +34,11 @@ void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, const Kerne
   out.unsigned_q = kernels.unsigned_q;
   out.q.assign(static_cast<size_t>(m * kp), out.unsigned_q ? int8_t(-128) : int8_t(0));
   out.scale.assign(static_cast<size_t>(m), 0.0f);
-  out.abs_q = kernels.abs_q;
-  if (out.abs_q) out.qa.resize(static_cast<size_t>(2 * m * kp));
+  out.masked_q = kernels.masked_q;
+  if (out.masked_q) {
+    out.qm.resize(static_cast<size_t>(2 * m * kp));
+    out.neg_sum.assign(static_cast<size_t>(m), 0);
+  }
   std::vector<char>& finite = out.finite;
   finite.assign(static_cast<size_t>(m), 1);
 #pragma omp parallel for num_threads(nt) schedule(static)
@@ -45,13 +48,17 @@ void prepare_rows(const float* x, int64_t m, int64_t ldx, int64_t k, const Kerne
         kernels.quantize_row(x + r * ldx, k, out.unsigned_q, out.q.data() + r * kp, &ok);
     finite[r] = ok;
     out.scale[r] = int8_scale(amax);
-    if (out.abs_q) {                       // |q| <= 127: no overflow
+    if (out.masked_q) {                    // |q| <= 127, and 127 kp fits an int32 (K bound)
       const int8_t* qr = out.q.data() + r * kp;
-      int8_t* ar = out.qa.data() + r * 2 * kp;
+      int8_t* mr = out.qm.data() + r * 2 * kp;
+      int32_t neg = 0;
       for (int64_t c = 0; c < kp; ++c) {
-        ar[8 * (c / 4) + c % 4] = qr[c];
-        ar[8 * (c / 4) + 4 + c % 4] = static_cast<int8_t>(qr[c] < 0 ? -qr[c] : qr[c]);
+        const int8_t q = qr[c];
+        mr[8 * (c / 4) + c % 4] = static_cast<int8_t>(q < 0 ? -1 : 0);
+        mr[8 * (c / 4) + 4 + c % 4] = static_cast<int8_t>(q < 0 ? -q : q);
+        if (q < 0) neg -= q;
       }
+      out.neg_sum[r] = neg;
     }
   }
   for (int64_t r = 0; r < m; ++r)

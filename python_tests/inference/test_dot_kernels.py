@@ -99,6 +99,34 @@ def test_each_dot_kernel_matches_the_reference_at_batch_1_to_14(compute, kernel)
             torch.testing.assert_close(got.double(), ref, atol=1e-5 * (1 + K ** 0.5), rtol=1e-5)
 
 
+@pytest.mark.parametrize("kernel", DOT_KERNELS["int8"])
+def test_int8_sums_are_exact_at_the_extremes_of_the_int32_range(kernel):
+    """K = 133120 (the largest the int32 sums allow) with every q at -127 or +127 against
+    weights of +-127: the true sums reach +-127 * 127 * K = +-2147092480, just inside int32.
+    AVX2's kernel multiplies |q| by w XOR sign(q), whose raw sum reaches 127 * 128 * K and
+    wraps; its correction must bring back the exact value. Rows: all -127, all +127, and
+    alternating signs (sums of 0)."""
+    if kernel not in native.available_dot_kernels("int8"):
+        pytest.skip(f"this CPU cannot run the {kernel} kernel")
+    K = 133120
+    w = torch.ones(3, K)
+    w[1] = -1.0
+    w[2, 1::2] = -1.0
+    x = torch.ones(4, K)
+    x[0] = -1.0
+    x[2, ::2] = -1.0
+    x[3, :7] = -0.5                          # q = -64 on 7 columns (rounding half away: 63.5)
+    with running_on("int8", ("kernel", kernel)):
+        lin = native.PackedLinear(w, "int8", "int8")
+    got = lin(x)
+    qx, sx = quantize_rows(x)
+    qw, sw = quantize_rows(w)
+    sums = qx.long() @ qw.long().T
+    assert sums.abs().max().item() == 127 * 127 * K           # the extreme is reached
+    expected = torch.from_numpy(sums.numpy().astype(np.float32) * (sx.numpy() * sw.numpy().T))
+    assert torch.equal(got, expected), (got - expected).abs().max()
+
+
 @settings(max_examples=30, deadline=None)
 @given(M=st.integers(1, 40), N=st.integers(1, 50), K=st.integers(1, 300))
 def test_bf16_compute_rounds_activations_and_weights_only(M, N, K):

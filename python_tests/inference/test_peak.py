@@ -12,11 +12,13 @@ needs_mix = pytest.mark.skipif(not MIXES, reason="this CPU runs no peak mix (no 
 
 
 def test_checksum_closed_form_by_hand():
-    # quads: rows a = 1 and -2, weights 3 and -5: 8 lanes x 4 a (3 - 5) per row = -64 + 128.
-    assert native.peak_checksum("quads_avx2", 1, 1) == 64
+    # quads: rows q = 1 and -2 against weights 3 and -6, as the kernel multiplies them: |q| by
+    # the weight XOR q's sign mask (w for q >= 0, ~w = -w - 1 for q < 0), 4 bytes a lane:
+    # row 1: 4 * 1 * (3 - 6) = -12; row 2: 4 * 2 * (~3 + ~-6) = 8 * (-4 + 5) = 8; 8 lanes x -4.
+    assert native.peak_checksum("quads_avx2", 1, 1) == -32
     # rows: 12 chains x 8 lanes x (1 * 0.5).
     assert native.peak_checksum("rows_fma_avx2", 1, 1) == 48
-    assert native.peak_checksum("quads_avx2", 1000, 2) == 1000 * 2 * 64
+    assert native.peak_checksum("quads_avx2", 1000, 2) == 1000 * 2 * -32
 
 
 @needs_mix
