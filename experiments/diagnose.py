@@ -101,6 +101,12 @@ VARIANTS: dict[str, tuple[str, dict, int]] = {
     # 108-112 at revision 1's phase timeout).
     "mode_dartpos_r3": ("mode", {"action_noise": 0.1, "expert_revision": 3}, 50),
     "dense_active_dartpos_r3": ("dense_active", {"action_noise": 0.1, "expert_revision": 3}, 50),
+    # Revision 4: revision 1 (re-centring in the descent, pressing while closing: the data of the
+    # best policies) with revision 2's stall rule alone, so a tall bottle closes on the contact
+    # that stopped it and not at the 80-step timeout that the 15000-step revision-1 policy never
+    # learned to predict (3 of its 5 milk failures on states 0-9 never closed).
+    "mode_dartpos_r4": ("mode", {"action_noise": 0.1, "expert_revision": 4}, 50),
+    "dense_active_dartpos_r4": ("dense_active", {"action_noise": 0.1, "expert_revision": 4}, 50),
     # ... with the arm's and the fingers' velocities in the state: revision 2 closes once the
     # descent has stalled for STALL_STEPS steps and lifts GRASP_STEPS after the close, moments
     # that one observation of positions cannot tell from the arm still moving onto the object.

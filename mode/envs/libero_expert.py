@@ -29,8 +29,13 @@ import numpy as np
 # demonstrations can be collected again from its revision. 3: revision 2's descent, but once it
 # stalls on a tall bottle's top the close holds that height instead of pressing on to the grasp
 # point, so the fingers do not close on a bottle that the press is still tipping aside.
+# 4: revision 1 in everything but when a stalled descent ends: revision 2's stall rule (the
+# gripper went down less than STALL_DROP over its last STALL_STEPS descent steps, re-centring
+# steps left out), so a tall bottle's close comes on the contact that stopped it, not at the
+# timeout; it keeps revision 1's re-centring in the descent and its press while closing. A
+# descent that reaches its grasp point (the boxes') never stalls, so it is revision 1's.
 # REVISION: the default.
-REVISIONS = (1, 2, 3)
+REVISIONS = (1, 2, 3, 4)
 REVISION = 2
 POS_SCALE = 0.05       # OSC_POSE: an action of 1 moves the target 5 cm (robosuite's output_max)
 ROT_SCALE = 0.5        # ... and turns it 0.5 rad
@@ -139,7 +144,8 @@ class PickPlaceExpert:
             # (Revision 1 centred again whenever the gripper was off by more than the
             # tolerance, in the descent and while it closed.)
             off = bool(np.linalg.norm((goal - eef)[:2]) > XY_TOLERANCE)
-            centring = off and (self.revision == 1 or name == "descend" and not self.descent_z)
+            centring = off and (self.revision in (1, 4) or
+                                name == "descend" and not self.descent_z)
             if centring:
                 goal[2] = eef[2]
             elif name == "grasp" and self.stall_z is not None:
@@ -187,6 +193,6 @@ class PickPlaceExpert:
             reached = ((close or stalled) and aligned and not centring) or \
                 self.count > PHASE_TIMEOUT
         if reached:
-            if name == "descend" and stalled and self.revision >= 3:
+            if name == "descend" and stalled and self.revision == 3:
                 self.stall_z = z
             self.phase, self.count = self.phase + 1, 0

@@ -189,7 +189,41 @@ def test_expert_goals_and_phases_without_the_simulator():
     assert expert.lift_z == pytest.approx(0.28)           # max(object + 0.15, basket + carry)
 
 
-@pytest.mark.parametrize("revision", [1, 2, 3])
+def test_revision_4_is_revision_1_where_nothing_blocks_the_descent():
+    """Revision 4 changes only how a stalled descent ends, so an episode whose descent reaches the
+    grasp point (a box, whose fingers pass its sides) gives revision 1's actions exactly, step
+    for step, re-centring included: the kinematic stand-in, with the object pushed 3 mm aside at
+    the first step below 7 cm over it so that both re-centre. Revision 2, which does not centre again
+    once going down, differs there."""
+    from mode.envs import libero_expert as le
+
+    def episode(revision):
+        expert = le.PickPlaceExpert(le.PickPlaceGoal("in", "butter_1", "basket_1"),
+                                    np.random.default_rng(3), revision)
+        raw = {"robot0_eef_pos": np.array([0.0, 0.0, 0.3]),
+               "butter_1_pos": np.array([0.2, 0.0, 0.02]),
+               "basket_1_pos": np.array([-0.2, 0.3, 0.0])}
+        actions, held, pushed = [], False, False
+        while not expert.done and len(actions) < 400:
+            low = raw["robot0_eef_pos"][2] < raw["butter_1_pos"][2] + 0.07   # going down
+            if expert.PHASES[expert.phase] == "descend" and low and not pushed:
+                raw["butter_1_pos"] = raw["butter_1_pos"] + [0.003, 0.0, 0.0]
+                pushed = True
+            actions.append(expert.act(raw))
+            raw["robot0_eef_pos"] = raw["robot0_eef_pos"] + 0.02 * actions[-1][:3]
+            held = actions[-1][6] > 0 and (held or np.linalg.norm(
+                raw["robot0_eef_pos"] - raw["butter_1_pos"]) < 0.02)
+            if held:
+                raw["butter_1_pos"] = raw["robot0_eef_pos"] - [0, 0, 0.005]
+        assert expert.done
+        return np.array(actions)
+
+    r1, r4, r2 = episode(1), episode(4), episode(2)
+    assert r1.shape == r4.shape and np.array_equal(r1, r4)
+    assert r1.shape != r2.shape or not np.array_equal(r1, r2)
+
+
+@pytest.mark.parametrize("revision", [1, 2, 3, 4])
 def test_a_descent_blocked_by_the_object_ends_in_a_stall_not_the_timeout(revision):
     """A tall bottle's top stops the fingers above the grasp point, and pressing on it tips it
     a few millimetres aside, one way and then the other. The descent must end on the stall and
@@ -204,7 +238,7 @@ def test_a_descent_blocked_by_the_object_ends_in_a_stall_not_the_timeout(revisio
     rest, top = np.array([0.2, 0.0, 0.05]), 0.05 + 0.03     # the bottle's origin and its top
     raw = {"robot0_eef_pos": np.array([0.2, 0.0, 0.2]), "milk_1_pos": rest.copy(),
            "basket_1_pos": np.array([-0.2, 0.3, 0.0])}
-    phases, pressed, side, grasp_dz = [], False, 1.0, []
+    phases, pressed, side, grasp_dz, descend_dz = [], False, 1.0, [], []
     for _ in range(3 * le.PHASE_TIMEOUT):
         phases.append(expert.PHASES[expert.phase])
         if phases[-1] == "grasp" and (revision == 1 or len(grasp_dz) == 3):
@@ -212,6 +246,8 @@ def test_a_descent_blocked_by_the_object_ends_in_a_stall_not_the_timeout(revisio
         action = expert.act(raw)
         if phases[-1] == "grasp":                      # the close's first commanded heights
             grasp_dz.append(action[2] * le.POS_SCALE)
+        elif phases[-1] == "descend":
+            descend_dz.append(action[2])
         eef = raw["robot0_eef_pos"] + 0.02 * action[:3]
         side = -side if eef[2] < top and not pressed else side
         pressed = eef[2] < top
@@ -224,13 +260,25 @@ def test_a_descent_blocked_by_the_object_ends_in_a_stall_not_the_timeout(revisio
         return
     assert phases[-1] == "grasp" and descent < le.PHASE_TIMEOUT // 2, descent
     assert raw["robot0_eef_pos"][2] == pytest.approx(top)     # closes on the top it met
-    if revision == 2:          # presses on toward the grasp point, 2.5 cm under the top
-        assert all(dz == pytest.approx(rest[2] + 0.005 - top) for dz in grasp_dz), grasp_dz
+    press = rest[2] + 0.005 - top      # on toward the grasp point, 2.5 cm under the top
+    if revision == 2:          # presses on while it closes
+        assert all(dz == pytest.approx(press) for dz in grasp_dz), grasp_dz
+        assert expert.stall_z is None
+    elif revision == 4:        # presses on, and (revision 1's close) stops to centre again
+        assert all(dz in (pytest.approx(press), 0.0) for dz in grasp_dz), grasp_dz
+        assert any(dz == pytest.approx(press) for dz in grasp_dz) and 0.0 in grasp_dz
+        assert expert.stall_z is None
     else:                      # holds the height where the stall ended: no press while closing
         assert all(dz == pytest.approx(0.0, abs=1e-12) for dz in grasp_dz), grasp_dz
         assert expert.stall_z == pytest.approx(top)
-    with pytest.raises(ValueError, match=r"revision 4: the script has revisions \[1, 2, 3\]"):
-        le.PickPlaceExpert(expert.goal, np.random.default_rng(0), 4)
+    # Revision 4 keeps revision 1's re-centring: once pressing began, its descent stops to
+    # centre again (steps that command no height change) each time the press tips the bottle;
+    # revisions 2 and 3 centre only before going down.
+    began = next(i for i, dz in enumerate(descend_dz) if dz < 0)
+    recentred = sum(dz == 0.0 for dz in descend_dz[began:])
+    assert (recentred > 0) == (revision == 4), recentred
+    with pytest.raises(ValueError, match=r"revision 5: the script has revisions \[1, 2, 3, 4\]"):
+        le.PickPlaceExpert(expert.goal, np.random.default_rng(0), 5)
 
 
 def test_the_expert_grasps_a_tall_bottle_on_contact_when_installed():
@@ -459,9 +507,9 @@ def test_perturbed_collection_leaves_the_path_and_records_the_experts_actions(tm
         collect_libero("libero_object", 1, tmp_path / "x.hdf5", tasks=[0], workers=0,
                        progress=False, action_noise=0.1, noise_correlation=1.5)
     # An unknown revision is refused up front, 0 included (None alone means REVISION).
-    for bad in (0, 4):
+    for bad in (0, 5):
         with pytest.raises(ValueError, match=rf"expert_revision={bad}: the LIBERO expert has "
-                                             r"revisions \[1, 2, 3\]"):
+                                             r"revisions \[1, 2, 3, 4\]"):
             collect_libero("libero_object", 1, tmp_path / "x.hdf5", tasks=[0], workers=0,
                            progress=False, expert_revision=bad)
 
