@@ -90,7 +90,7 @@ def one_run(chunks: int, preset: str = "paper") -> dict:
     cfg, model, cond, noise = bench_model(preset, 1)
     active = mode.count_parameters(model)["active"]
     threads = torch.get_num_threads()
-    out = {"active_params": active, "probes": {
+    out = {"cpu": cpu_info(), "active_params": active, "probes": {
         "read_gbs": read_bandwidth(),
         "int8_macs": dot_rate("int8", 512, 2048),
         "fp32_macs": dot_rate("float32", 512, 1024)},

@@ -380,6 +380,25 @@ def floors_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def one_run_ab(folder: str) -> str:
+    """Alternating fresh-process runs of `bench_floors.py --one-run` with two builds of _C, files
+    <set>_<build>_<i>.json (build old or new, run in the order old 1, new 1, old 2, ...): each
+    run's median chunks and the median of its fp32 / int8 pair ratios."""
+    runs: dict[tuple[str, str], list[dict]] = {}
+    for f in sorted((RESULTS / folder).glob("*_*_*.json")):
+        tag, build, _ = f.stem.split("_")
+        runs.setdefault((tag, build), []).append(json.loads(f.read_text()))
+    lines = ["| set | build | int8 ms / chunk (runs) | fp32 ms / chunk (runs) | paired fp32 / int8 "
+             "(runs) | median paired |", "| --- | --- | --- | --- | --- | ---: |"]
+    for (tag, build), rs in sorted(runs.items(), key=lambda kv: (kv[0][0], kv[0][1] == "new")):
+        paired = [statistics.median(r["pair_ratios"]) for r in rs]
+        ms = {p: ", ".join(f"{r['paths'][p]['chunk_ms']:.0f}" for r in rs)
+              for p in ("int8", "float32")}
+        lines.append(f"| {tag} | {build} | {ms['int8']} | {ms['float32']} | "
+                     f"{', '.join(f'{x:.2f}' for x in paired)} | {statistics.median(paired):.2f}x |")
+    return "\n".join(lines)
+
+
 # The README's blocks: key -> how to make it from the committed result files.
 BLOCKS = {
     "floors_epyc": lambda: floors_table(read("floors_epyc_2026-12-18b.json")),
@@ -413,6 +432,9 @@ BLOCKS = {
     "train_demo_zen4": lambda: train_tables(read("train_demo_zen4.json")),
     "floors_zen4": lambda: floors_table(read("floors_zen4_2026-12-23.json")),
     "floors_zen3": lambda: floors_table(read("floors_zen3_2026-12-24.json")),
+    "floors_zen3_xor_first": lambda: floors_table(read("floors_zen3_2026-12-24b.json")),
+    "floors_zen3_xor": lambda: floors_table(read("floors_zen3_2026-12-24c.json")),
+    "avx2_xor_ab": lambda: one_run_ab("ab_2026-12-24_avx2_xor"),
     "epyc": lambda: inference_tables(read("inference.json")),
     "before_after": lambda: before_after([("ab_2026-12-15/small_base.json",
                                            "ab_2026-12-15/small_dev.json"),
