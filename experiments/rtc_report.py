@@ -5,12 +5,13 @@ jump at chunk seams against within chunks; and docs/rtc_delay.png. A library of 
 renders the block rtc_delay.
 
 A run trained with prefixes (rtc_form "trained") is its own model: its rows are labelled
-"<join>, prefix-trained", so "rtc, prefix-trained" is the trained form of real-time chunking and
+"<join>, prefix-trained (<variant>)", so "rtc, prefix-trained" is the trained form of real-time chunking and
 "rtc" the inpainting form on the ordinary model.
 """
 
 from __future__ import annotations
 
+import re
 import statistics
 from collections import defaultdict
 from pathlib import Path
@@ -19,7 +20,13 @@ from diagnosis_report import note_of, setup_of
 
 
 def runner(record: dict, row: dict) -> str:
-    return row["join"] + (", prefix-trained" if record.get("rtc_form") == "trained" else "")
+    """The row's label: the join, and for a prefix-trained model which one (the variant in its
+    file's name: mode_rtc4 and mode_rtc4_exp draw their prefixes by different laws, so their
+    rows are not seeds of one model)."""
+    if record.get("rtc_form") != "trained":
+        return row["join"]
+    variant = re.search(r"diag_(.+?)_\d+steps_seed", record.get("_stem", ""))
+    return row["join"] + ", prefix-trained" + (f" ({variant.group(1)})" if variant else "")
 
 
 def cells(records: list[dict]) -> dict[tuple[str, int, int], dict[str, list]]:
