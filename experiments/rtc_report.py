@@ -5,8 +5,8 @@ jump at chunk seams against within chunks; and docs/rtc_delay.png. A library of 
 renders the block rtc_delay.
 
 A run trained with prefixes (rtc_form "trained") is its own model: its rows are labelled
-"<join>, prefix-trained (<variant>)", so "rtc, prefix-trained" is the trained form of real-time chunking and
-"rtc" the inpainting form on the ordinary model.
+"<join>, prefix-trained (<variant>)", so "rtc, prefix-trained (...)" is the trained form of
+real-time chunking and "rtc" the inpainting form on the ordinary model.
 """
 
 from __future__ import annotations

@@ -157,39 +157,30 @@ MODE_AVX2 void quads_tile(bool prefetch, const int8_t* xqm, int64_t ldx, const f
   // load (from L1: next to free).
   const int8_t* pf = w + (prefetch ? kPrefetchBytes : 0);
   int64_t n = kp / 4;
+  // One statement for every MR: the row pointers a smaller tile leaves out of ROWS stay
+  // operands, pointing at row 0 and never read.
+#define MODE_QUADS_ASM(ROWS)                                                                 \
+  __asm__ volatile(MODE_QUADS_LOOP(ROWS)                                                     \
+                   : [n] "+r"(n), [w] "+r"(w), [pf] "+r"(pf), [x0] "+r"(x0), [x1] "+r"(x1),  \
+                     [x2] "+r"(x2), [x3] "+r"(x3)                                            \
+                   : [ones] "r"(kOnes16), [out] "r"(&sums[0][0])                             \
+                   : "memory", "cc", "xmm0", "xmm1", "xmm2", "xmm3", "xmm4", "xmm5", "xmm6", \
+                     "xmm7", "xmm8", "xmm9", "xmm10", "xmm11", "xmm12", "xmm13", "xmm14")
+  static_assert(MR >= 1 && MR <= 4, "quads_tile: 1 to 4 rows");
   if (n <= 0) {
     std::memset(sums, 0, sizeof(sums));
   } else if constexpr (MR == 4) {
-    __asm__ volatile(MODE_QUADS_LOOP(MODE_QUADS_ROW("x0", "0", "1") MODE_QUADS_ROW("x1", "2", "3")
-                                     MODE_QUADS_ROW("x2", "4", "5") MODE_QUADS_ROW("x3", "6", "7"))
-                     : [n] "+r"(n), [w] "+r"(w), [pf] "+r"(pf), [x0] "+r"(x0), [x1] "+r"(x1),
-                       [x2] "+r"(x2), [x3] "+r"(x3)
-                     : [ones] "r"(kOnes16), [out] "r"(&sums[0][0])
-                     : "memory", "cc", "xmm0", "xmm1", "xmm2", "xmm3", "xmm4", "xmm5", "xmm6",
-                       "xmm7", "xmm8", "xmm9", "xmm10", "xmm11", "xmm12", "xmm13", "xmm14");
+    MODE_QUADS_ASM(MODE_QUADS_ROW("x0", "0", "1") MODE_QUADS_ROW("x1", "2", "3")
+                   MODE_QUADS_ROW("x2", "4", "5") MODE_QUADS_ROW("x3", "6", "7"));
   } else if constexpr (MR == 3) {
-    __asm__ volatile(MODE_QUADS_LOOP(MODE_QUADS_ROW("x0", "0", "1") MODE_QUADS_ROW("x1", "2", "3")
-                                     MODE_QUADS_ROW("x2", "4", "5"))
-                     : [n] "+r"(n), [w] "+r"(w), [pf] "+r"(pf), [x0] "+r"(x0), [x1] "+r"(x1),
-                       [x2] "+r"(x2)
-                     : [ones] "r"(kOnes16), [out] "r"(&sums[0][0])
-                     : "memory", "cc", "xmm0", "xmm1", "xmm2", "xmm3", "xmm4", "xmm5", "xmm6",
-                       "xmm7", "xmm8", "xmm9", "xmm10", "xmm11", "xmm12", "xmm13", "xmm14");
+    MODE_QUADS_ASM(MODE_QUADS_ROW("x0", "0", "1") MODE_QUADS_ROW("x1", "2", "3")
+                   MODE_QUADS_ROW("x2", "4", "5"));
   } else if constexpr (MR == 2) {
-    __asm__ volatile(MODE_QUADS_LOOP(MODE_QUADS_ROW("x0", "0", "1") MODE_QUADS_ROW("x1", "2", "3"))
-                     : [n] "+r"(n), [w] "+r"(w), [pf] "+r"(pf), [x0] "+r"(x0), [x1] "+r"(x1)
-                     : [ones] "r"(kOnes16), [out] "r"(&sums[0][0])
-                     : "memory", "cc", "xmm0", "xmm1", "xmm2", "xmm3", "xmm4", "xmm5", "xmm6",
-                       "xmm7", "xmm8", "xmm9", "xmm10", "xmm11", "xmm12", "xmm13", "xmm14");
+    MODE_QUADS_ASM(MODE_QUADS_ROW("x0", "0", "1") MODE_QUADS_ROW("x1", "2", "3"));
   } else {
-    static_assert(MR == 1, "quads_tile: 1 to 4 rows");
-    __asm__ volatile(MODE_QUADS_LOOP(MODE_QUADS_ROW("x0", "0", "1"))
-                     : [n] "+r"(n), [w] "+r"(w), [pf] "+r"(pf), [x0] "+r"(x0)
-                     : [ones] "r"(kOnes16), [out] "r"(&sums[0][0])
-                     : "memory", "cc", "xmm0", "xmm1", "xmm2", "xmm3", "xmm4", "xmm5", "xmm6",
-                       "xmm7", "xmm8", "xmm9", "xmm10", "xmm11", "xmm12", "xmm13", "xmm14");
+    MODE_QUADS_ASM(MODE_QUADS_ROW("x0", "0", "1"));
   }
-  (void)x1, (void)x2, (void)x3;
+#undef MODE_QUADS_ASM
 #pragma GCC unroll 4
   for (int r = 0; r < MR; ++r) {
     const __m256i neg = _mm256_set1_epi32(neg_sum[r]);
